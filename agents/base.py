@@ -1,0 +1,128 @@
+"""The Agent protocol, a base class with SB3-style ``predict``, and config validation."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from riskmpc.envs.model import CartPoleModel
+
+
+class ConfigError(TypeError, ValueError):
+    """An agent's configuration is invalid (unknown key or bad value).
+
+    Both a ``ValueError`` and a ``TypeError``, so it is caught as either.
+    """
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What the harness drives. An agent updates its own estimator from the observation
+    sequence and its own previous action."""
+
+    def reset(self, observation: ArrayLike, *, seed: int | None = None) -> None:
+        """Start an episode whose first observation is ``observation (4,)``."""
+
+    def act(self, observation: ArrayLike) -> NDArray[np.float32]:
+        """Force [N] to apply now, shape ``(1,)``, within the model's force bound."""
+
+    def diagnostics(self) -> dict[str, Any]:
+        """What the agent knows of itself after the last ``act`` (estimate, radius, solve time, ...)."""
+
+
+def build_config(config_cls: type, agent_name: str, config: dict[str, Any]) -> Any:
+    """Make a ``config_cls`` dataclass from ``config``; unknown keys raise :class:`ConfigError`."""
+    fields = {f.name for f in dataclasses.fields(config_cls) if f.init}
+    unknown = sorted(set(config) - fields)
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {unknown} for agent {agent_name!r}; "
+                          f"allowed: {sorted(fields)}")
+    try:
+        return config_cls(**config)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"agent {agent_name!r}: {exc}") from exc
+
+
+class BaseAgent:
+    """Shared plumbing: config handling, input checks and SB3's ``predict``.
+
+    Subclasses set ``name`` and ``Config`` (a dataclass whose fields are the agent's
+    config keys, validated in ``__post_init__``) and implement :meth:`_reset` and
+    :meth:`_act`. ``requires_true_params = True`` marks an agent (the oracle) that the
+    harness must construct with ``params=(m, l)``.
+    """
+
+    name: ClassVar[str] = "base"
+    requires_true_params: ClassVar[bool] = False
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        pass
+
+    def __init__(self, model: CartPoleModel, **config: Any) -> None:
+        if not isinstance(model, CartPoleModel):
+            raise TypeError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
+        self.model = model
+        self.config = build_config(type(self).Config, self.name, config)
+        self._started = False
+
+    # --- to implement ---------------------------------------------------------------
+    def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
+        raise NotImplementedError
+
+    def _act(self, observation: NDArray[np.float64]) -> float:
+        raise NotImplementedError
+
+    # --- public ------------------------------------------------------------------------
+    def reset(self, observation: ArrayLike, *, seed: int | None = None) -> None:
+        """Start an episode at ``observation (4,)``; ``seed`` fixes the agent's own randomness."""
+        self._reset(_as_observation(observation), None if seed is None else int(seed))
+        self._started = True
+
+    def act(self, observation: ArrayLike) -> NDArray[np.float32]:
+        """Force [N] for ``observation (4,)``, shape ``(1,)``, clipped to the force bound."""
+        if not self._started:
+            raise RuntimeError(f"{self.name}: act() called before reset(observation)")
+        u = float(self._act(_as_observation(observation)))
+        bound = self.model.force_bound
+        if not np.isfinite(u):
+            raise FloatingPointError(f"{self.name} produced a non-finite action {u}")
+        return np.array([min(max(u, -bound), bound)], dtype=np.float32)
+
+    def diagnostics(self) -> dict[str, Any]:
+        return {}
+
+    def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """SB3's ``PolicyPredictor.predict`` for one environment.
+
+        ``observation`` is ``(4,)`` or a batch ``(1, 4)`` from a single-env VecEnv; the
+        agent resets itself where ``episode_start`` is true (or before its first call).
+        Returns ``(action, state)`` with action ``(1,)`` or ``(1, 1)`` to match.
+        """
+        obs = np.asarray(observation, dtype=float)
+        batched = obs.ndim == 2
+        if batched and obs.shape[0] != 1:
+            raise ValueError(f"{self.name} is stateful and drives one environment; got a batch of "
+                             f"{obs.shape[0]} observations: use a single-env VecEnv (n_envs=1)")
+        single = obs[0] if batched else obs
+        starting = not self._started or (episode_start is not None
+                                         and bool(np.asarray(episode_start).reshape(-1)[0]))
+        if starting:
+            self.reset(single)
+        action = self.act(single)
+        return (action[None, :] if batched else action), state
+
+
+def _as_observation(observation: ArrayLike) -> NDArray[np.float64]:
+    obs = np.asarray(observation, dtype=float)
+    if obs.shape != (4,):
+        raise ValueError(f"observation must have shape (4,), got {obs.shape}")
+    if not np.all(np.isfinite(obs)):
+        raise ValueError(f"observation must be finite, got {obs}")
+    return obs

@@ -1,0 +1,105 @@
+"""Agents by name, through the ``riskmpc.agents`` entry-point group.
+
+Our built-ins are registered in ``pyproject.toml`` exactly as a plug-in would be; a
+third-party package adds an agent with one entry point::
+
+    [project.entry-points."riskmpc.agents"]
+    my-agent = "my_package.module:MyAgent"
+
+The object behind the entry point is called as ``obj(model, **config)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Any
+
+from riskmpc.envs.model import CartPoleModel
+
+GROUP = "riskmpc.agents"
+
+
+class UnknownAgentError(ValueError):
+    """No installed agent has this name."""
+
+
+class AgentLoadError(ImportError):
+    """An agent's entry point could not be imported (a broken plug-in)."""
+
+
+class DuplicateAgentError(ValueError):
+    """Two installed distributions register an agent under one name."""
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One registered agent: its name, ``module:attr`` target and the distribution it comes from."""
+
+    name: str
+    target: str
+    distribution: str
+    version: str
+
+
+def _specs() -> list[AgentSpec]:
+    seen: dict[tuple[str, str, str], AgentSpec] = {}
+    for dist in metadata.distributions():
+        dist_name = dist.metadata["Name"] or "?"
+        for ep in dist.entry_points:
+            if ep.group == GROUP:
+                spec = AgentSpec(ep.name, ep.value, dist_name, dist.version or "?")
+                seen.setdefault((spec.name, spec.target, spec.distribution), spec)
+    return sorted(seen.values(), key=lambda s: (s.name, s.distribution))
+
+
+def list_agents() -> dict[str, list[AgentSpec]]:
+    """Installed agents by name. A name with more than one spec is a conflict (see
+    :func:`duplicate_agents`); nothing is imported."""
+    out: dict[str, list[AgentSpec]] = {}
+    for spec in _specs():
+        out.setdefault(spec.name, []).append(spec)
+    return out
+
+
+def duplicate_agents() -> dict[str, list[AgentSpec]]:
+    """Names registered by more than one distribution (or twice with different targets)."""
+    return {name: specs for name, specs in list_agents().items() if len(specs) > 1}
+
+
+def get_agent_spec(name: str) -> AgentSpec:
+    """The one spec registered as ``name``; raises if unknown or registered twice."""
+    agents = list_agents()
+    if name not in agents:
+        raise UnknownAgentError(f"unknown agent {name!r}; installed agents: {sorted(agents)}")
+    specs = agents[name]
+    if len(specs) > 1:
+        where = ", ".join(f"{s.target} from {s.distribution}" for s in specs)
+        raise DuplicateAgentError(f"agent name {name!r} is registered more than once ({where}); "
+                                  "uninstall one of the distributions")
+    return specs[0]
+
+
+def load_agent_class(name: str) -> Any:
+    """Import the object registered as ``name`` (a class or factory ``(model, **config)``)."""
+    spec = get_agent_spec(name)
+    module, _, attr = spec.target.partition(":")
+    try:
+        obj: Any = __import__(module, fromlist=["_"])
+        for part in attr.split(".") if attr else ():
+            obj = getattr(obj, part)
+    except Exception as exc:  # a broken plug-in must fail alone, with its name
+        raise AgentLoadError(f"agent {name!r} ({spec.target} from {spec.distribution}) "
+                             f"failed to load: {type(exc).__name__}: {exc}") from exc
+    return obj
+
+
+def make_agent(name: str, model: CartPoleModel, **config: Any) -> Any:
+    """Build the agent registered as ``name`` from the public ``model`` and its ``config``.
+
+    Raises:
+        UnknownAgentError: no such agent (the message lists the installed ones).
+        AgentLoadError: the agent's module failed to import.
+        ConfigError: an unknown config key (the message lists the allowed ones) or bad value.
+    """
+    return load_agent_class(name)(model, **config)

@@ -1,0 +1,46 @@
+"""The ``riskmpc`` command line.
+
+Each subcommand lives in its own module with ``register(subparsers)``, which adds its
+parser and sets ``func``; the list below is the only place that knows them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from importlib import metadata
+
+SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full ``riskmpc`` parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="riskmpc",
+        description="Learning-based, risk-averse MPC on a cart-pole with hidden mass and length.")
+    parser.add_argument("--version", action="version",
+                        version=f"riskmpc {metadata.version('riskmpc')}")
+    subparsers = parser.add_subparsers(title="commands", metavar="COMMAND")
+    for name in SUBCOMMAND_MODULES:
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``riskmpc`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
