@@ -232,17 +232,18 @@ class HPDRegion(CredibleRegion):
         return HPDRegion(self.origin, self.cell, members, self.density, self.threshold,
                          self.level)
 
-    def _hull_candidates(self) -> NDArray[np.float64]:
-        """Corners of the first and last member cell of every grid row: the convex hull
-        of the union of cells is spanned by them."""
+    def _hull_candidates(self, inset: float = 0.0) -> NDArray[np.float64]:
+        """Corners of the first and last member cell of every grid row (the convex hull of
+        the union of cells is spanned by them), moved ``inset`` cells towards the cell's
+        centre."""
         ii, jj = self._cells[:, 0], self._cells[:, 1]
         rows = np.unique(ii)
         first = np.array([jj[ii == r].min() for r in rows])
         last = np.array([jj[ii == r].max() for r in rows])
-        cells = np.concatenate([np.stack([rows, first], -1), np.stack([rows, last], -1)])
-        lows = self._cell_lows(cells)
-        corners = [lows, lows + self.cell, lows + self.cell * [1, 0], lows + self.cell * [0, 1]]
-        return np.concatenate(corners)
+        lows = self._cell_lows(np.concatenate([np.stack([rows, first], -1),
+                                               np.stack([rows, last], -1)]))
+        offsets = np.array([[0, 0], [1, 1], [1, 0], [0, 1]]) * (1 - 2 * inset) + inset
+        return (lows[None, :, :] + offsets[:, None, :] * self.cell).reshape(-1, 2)
 
     @property
     def diameter(self) -> float:
@@ -252,20 +253,22 @@ class HPDRegion(CredibleRegion):
 
     def scenarios(self, n: int) -> NDArray[np.float64]:
         """The centre of the densest cell, then for ``n - 1`` directions evenly spread on
-        the circle (in coordinates scaled by the bounding box) the member-cell centre
-        farthest along it: the mode and the region's extreme points, all inside it."""
+        the circle (in coordinates scaled by the bounding box) the region's farthest point
+        along it (a hull corner, moved 1e-6 of a cell inwards so that :meth:`contains`
+        holds): the mode and the extreme points."""
         n = _positive_int(n)
-        centres = self._cell_lows(self._cells) + 0.5 * self.cell
         dens = self.density[self._cells[:, 0], self._cells[:, 1]]
-        picks = [int(np.argmax(dens))]
+        points = [self._cell_lows(self._cells[np.argmax(dens)]) + 0.5 * self.cell]
         if n > 1:
+            corners = self._hull_candidates(inset=1e-6)
             low, high = self.bounding_box()
-            scaled = (centres - 0.5 * (low + high)) / np.maximum(high - low, 1e-300)
+            scaled = (corners - 0.5 * (low + high)) / np.maximum(high - low, 1e-300)
             angles = 2.0 * np.pi * np.arange(n - 1) / (n - 1)
             dirs = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
-            picks += np.argmax(scaled @ dirs.T, axis=0).tolist()
-        _, first = np.unique(picks, return_index=True)
-        return centres[np.asarray(picks)[np.sort(first)]]
+            points += list(corners[np.argmax(scaled @ dirs.T, axis=0)])
+        points = np.array(points)
+        _, first = np.unique(points, axis=0, return_index=True)
+        return points[np.sort(first)]
 
 
 def _positive_int(n: int) -> int:
