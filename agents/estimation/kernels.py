@@ -151,32 +151,62 @@ def normalise(log_w, d2, beta, out_log_w, out_w):
 
 
 @numba.njit(**_JIT)
+def _tails(values, weights, target, bins=64):
+    """The particles in the lower and in the upper tail of ``values`` that hold mass
+    ``>= target`` each (found on a ``bins``-cell weighted histogram, so in O(N)), sorted
+    from the outermost inwards: ``(lower indices, upper indices)``."""
+    n = values.shape[0]
+    lo, hi = values.min(), values.max()
+    scale = bins / (hi - lo) if hi > lo else 0.0
+    hist = np.zeros(bins)
+    cell = np.empty(n, dtype=np.intp)
+    for i in range(n):
+        cell[i] = min(int((values[i] - lo) * scale), bins - 1)
+        hist[cell[i]] += weights[i]
+    first, acc = 0, hist[0]
+    while acc < target and first < bins - 1:
+        first += 1
+        acc += hist[first]
+    last, acc = bins - 1, hist[bins - 1]
+    while acc < target and last > 0:
+        last -= 1
+        acc += hist[last]
+    lower = np.flatnonzero(cell <= first)
+    upper = np.flatnonzero(cell >= last)
+    return lower[np.argsort(values[lower])], upper[np.argsort(-values[upper])]
+
+
+@numba.njit(**_JIT)
 def eti_box(particles, weights, level):
     """Equal-tail box ``(low (2,), high (2,))`` with joint mass ``>= level``.
 
     The depth of a particle on an axis is the smaller of the mass at-or-below and the
     mass at-or-above it; a particle is kept at trimming ``tau`` iff its depth exceeds
     ``tau`` on both axes. Sorting by the smaller depth gives the largest ``tau`` whose kept
-    set has mass ``>= level``; the box is the bounding box of the kept particles.
+    set has mass ``>= level``; the box is the bounding box of the kept particles. Since
+    the two tails of an axis are disjoint, ``tau <= (1 - level) / 2 + max w``, so only the
+    particles within that mass of an end of an axis need a depth: selection, not sorting.
     """
     n = particles.shape[0]
+    target = 0.5 * (1.0 - level) + 2.0 * weights.max() + 1e-12
     depth = np.full(n, np.inf)
     for d in range(2):
-        order = np.argsort(particles[:, d])
-        cdf = 0.0
-        for r in range(n):
-            i = order[r]
-            above = 1.0 - cdf
-            cdf += weights[i]
-            depth[i] = min(depth[i], min(cdf, above))
-    order = np.argsort(-depth)
-    acc = 0.0
-    cut = depth[order[n - 1]]
-    for r in range(n):
-        acc += weights[order[r]]
-        if acc >= level - 1e-12:
-            cut = depth[order[r]]
-            break
+        for tail in _tails(particles[:, d], weights, target):
+            cdf = 0.0
+            for i in tail:
+                cdf += weights[i]
+                depth[i] = min(depth[i], cdf)
+    finite = np.flatnonzero(depth < np.inf)
+    kept_mass = 1.0 - weights[finite].sum()
+    cut = np.inf  # the particles deep inside on both axes may already be enough
+    if kept_mass < level - 1e-12:
+        order = finite[np.argsort(-depth[finite])]
+        cut = depth[order[-1]]
+        for i in order:
+            kept_mass += weights[i]
+            if kept_mass >= level - 1e-12:
+                cut = depth[i]
+                break
     low = np.full(2, np.inf)
     high = np.full(2, -np.inf)
     for i in range(n):

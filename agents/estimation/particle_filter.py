@@ -69,14 +69,14 @@ class FilterStep:
 
 def _state(value: ArrayLike, name: str) -> NDArray[np.float64]:
     arr = np.asarray(value, dtype=float)
-    if arr.shape != (4,) or not np.all(np.isfinite(arr)):
+    if arr.shape != (4,) or not math.isfinite(float(arr.sum())):
         raise ValueError(f"{name} must be 4 finite numbers [m, m/s, rad, rad/s], got {value!r}")
     return arr
 
 
 def _force(value: ArrayLike) -> float:
     arr = np.asarray(value, dtype=float)
-    if arr.size != 1 or not np.isfinite(arr).all():
+    if arr.size != 1 or not math.isfinite(float(arr.reshape(-1)[0])):
         raise ValueError(f"u_prev must be one finite force [N], got {value!r}")
     return float(arr.reshape(()))
 

@@ -21,6 +21,7 @@ forward-shrinking rule of eq. (14) never accepts a region that sticks out of ``A
 from __future__ import annotations
 
 import abc
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -127,9 +128,10 @@ class BoxRegion(CredibleRegion):
         high = np.array(high, dtype=float)
         if low.shape != (2,) or high.shape != (2,):
             raise ValueError(f"low and high must have shape (2,), got {low.shape}, {high.shape}")
-        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        (l0, l1), (h0, h1) = low.tolist(), high.tolist()
+        if not all(math.isfinite(v) for v in (l0, l1, h0, h1)):
             raise ValueError(f"box corners must be finite, got low={low}, high={high}")
-        if np.any(low > high):
+        if l0 > h0 or l1 > h1:
             raise ValueError(f"box is inverted: need low <= high per axis, got {low}, {high}")
         low.flags.writeable = high.flags.writeable = False
         self.low, self.high, self.level = low, high, level
@@ -324,7 +326,7 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
         raise ValueError(f"particles must have shape (N, 2) with N >= 1, got {pts.shape}")
     if w.shape != pts.shape[:1]:
         raise ValueError(f"weights must have shape ({pts.shape[0]},), got {w.shape}")
-    if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+    if not (np.isfinite(pts).all() and np.isfinite(w).all() and (w >= 0).all() and w.sum() > 0):
         raise ValueError("particles must be finite and weights finite, >= 0, with a positive sum")
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must lie in (0, 1), got {level!r}")
