@@ -2,8 +2,9 @@
 
 For each cloud size N, runs the filter and the forward-shrinking ambiguity set (ETI,
 level 0.9) over a recorded 60-step trajectory of the env under random forces, and prints
-the median time of one full step (``ParticleFilter.update`` + ``AmbiguitySet.update``),
-its parts, an HPD region for comparison, and — as a baseline measured in the same run —
+the median time of one full step (``ParticleFilter.update`` + ``AmbiguitySet.update``) in
+wall-clock and in this thread's CPU time (less disturbed when other jobs share the
+cores), its parts, an HPD region for comparison, and — as a baseline measured in the same run —
 one evaluation of the NumPy reference dynamics ``model.step`` for the N particles.
 Timings are medians over all steps of all repeats; the machine may be shared, so compare
 the ratios of one run rather than absolute figures across runs.
@@ -50,28 +51,32 @@ def median_us(samples: list[float]) -> float:
 
 
 def bench_size(model, transitions, n: int, repeats: int) -> dict[str, float]:
-    full, filt, region, hpd, numpy_step = [], [], [], [], []
+    full, cpu, filt, region, hpd, numpy_step = [], [], [], [], [], []
     support = (model.prior_low, model.prior_high)
     for rep in range(repeats + 1):  # repeat 0 warms up (numba compilation, caches)
         pf = ParticleFilter(model, n, rng=np.random.default_rng(rep))
         amb = AmbiguitySet(0.9, "eti")
         for x_prev, u, x in transitions:
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             pf.update(x_prev, u, x)
             t1 = time.perf_counter()
             amb.update(pf.particles, pf.weights)
             t2 = time.perf_counter()
+            c2 = time.thread_time()
             credible_region(pf.particles, pf.weights, 0.9, "hpd", support=support)
             t3 = time.perf_counter()
             model.step(x_prev, u, pf.particles)
             t4 = time.perf_counter()
             if rep:
                 full.append(t2 - t0)
+                cpu.append(c2 - c0)
                 filt.append(t1 - t0)
                 region.append(t2 - t1)
                 hpd.append(t3 - t2)
                 numpy_step.append(t4 - t3)
-    return {"n": n, "full_us": median_us(full), "filter_us": median_us(filt),
+    return {"n": n, "full_us": median_us(full), "full_cpu_us": median_us(cpu),
+            "filter_us": median_us(filt),
             "eti_region_us": median_us(region), "hpd_region_us": median_us(hpd),
             "numpy_step_us": median_us(numpy_step)}
 
@@ -107,13 +112,13 @@ def main() -> None:
     args = parser.parse_args()
     model, transitions = record(60)
     rows = []
-    print(f"{'N':>8} {'full':>10} {'filter':>10} {'ETI+eq14':>10} {'HPD':>10} "
+    print(f"{'N':>8} {'full':>10} {'full CPU':>10} {'filter':>10} {'ETI+eq14':>10} {'HPD':>10} "
           f"{'np.step':>10} {'full/np.step':>12} {'full/N':>9}   [median us]")
     for n in args.sizes:
         repeats = max(1, args.repeats // 10) if n > 10_000 else args.repeats
         row = bench_size(model, transitions, n, repeats)
         rows.append(row)
-        print(f"{n:>8} {row['full_us']:>10.1f} {row['filter_us']:>10.1f} "
+        print(f"{n:>8} {row['full_us']:>10.1f} {row['full_cpu_us']:>10.1f} {row['filter_us']:>10.1f} "
               f"{row['eti_region_us']:>10.1f} {row['hpd_region_us']:>10.1f} "
               f"{row['numpy_step_us']:>10.1f} {row['full_us'] / row['numpy_step_us']:>12.2f} "
               f"{row['full_us'] / n * 1e3:>9.1f} ns")

@@ -39,12 +39,14 @@ def test_kernel_residuals_equal_the_numpy_dynamics():
     rng = np.random.default_rng(0)
     particles = MODEL.sample_prior(rng, 500)
     x_prev, x = rng.normal(size=4) * [1, 2, 3, 4], rng.normal(size=4)
-    moved, d2 = kernels.jitter_and_residuals(MODEL, particles, np.full(500, 1 / 500),
-                                             np.zeros(500, bool), np.zeros((500, 2)), 1.0,
-                                             np.zeros(2), x_prev, 3.7, x)
+    params = kernels.move_params(MODEL, 1.0, np.zeros(2))
+    moved, d2, d2_min = kernels.jitter_and_residuals(
+        params, particles, np.full(500, 1 / 500), np.zeros(500, bool), np.zeros((500, 2)),
+        x_prev.tolist(), 3.7, x.tolist())
     assert np.array_equal(moved, particles)
     reference = np.sum((x - MODEL.step(x_prev, 3.7, particles)) ** 2, axis=-1) / MODEL.noise_std ** 2
     np.testing.assert_allclose(d2, reference, rtol=1e-12)
+    assert d2_min == d2.min()
 
 
 def test_kernel_jitter_is_the_documented_liu_west_move():
@@ -55,8 +57,8 @@ def test_kernel_jitter_is_the_documented_liu_west_move():
     copies = rng.random(n) < 0.5
     z = rng.standard_normal((n, 2))
     floor = np.array([1e-3, 2e-3])
-    moved, _ = kernels.jitter_and_residuals(MODEL, particles, weights, copies, z, a, floor,
-                                            np.zeros(4), 0.0, np.zeros(4))
+    moved, _, _ = kernels.jitter_and_residuals(kernels.move_params(MODEL, a, floor), particles,
+                                               weights, copies, z, [0.0] * 4, 0.0, [0.0] * 4)
     mean = weights @ particles
     cov = ((particles - mean) * weights[:, None]).T @ (particles - mean)
     chol = np.linalg.cholesky((1 - a * a) * cov + np.diag(floor ** 2))
@@ -97,12 +99,11 @@ def test_weights_and_ess_are_consistent(threshold):
 def test_log_likelihoods_near_minus_1e4_normalise_to_finite_weights():
     d2 = 2e4 + np.array([0.0, 1.0, 2.0, 50.0])  # log-likelihoods ~ -1e4
     log_w, w = np.empty(4), np.empty(4)
-    ess = kernels.normalise(np.full(4, -np.log(4)), d2, 1.0, log_w, w)
+    ess, log_sum = kernels.normalise(np.full(4, -np.log(4)), d2, 1.0, log_w, w)
     expected = np.exp(-0.5 * (d2 - d2[0]))
     np.testing.assert_allclose(w, expected / expected.sum(), rtol=1e-12)
     assert np.all(np.isfinite(log_w)) and 1.0 <= ess <= 4.0
-    total = kernels.log_evidence(np.full(4, -np.log(4)), d2, 0.0)
-    assert np.isfinite(total) and total == pytest.approx(-1e4 + np.log(expected.sum() / 4))
+    assert log_sum == pytest.approx(-1e4 + np.log(expected.sum() / 4), rel=1e-12)
 
 
 def test_an_observation_no_particle_explains_is_flagged_and_stays_finite():

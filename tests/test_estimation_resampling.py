@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from riskmpc.agents.estimation import RESAMPLING_SCHEMES, resample
-from riskmpc.agents.estimation.kernels import invert_cdf
+from riskmpc.agents.estimation.resampling import invert_cdf
 
 SCHEMES = sorted(RESAMPLING_SCHEMES)
 

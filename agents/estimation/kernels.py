@@ -6,8 +6,9 @@
   numba (its ``_accelerations`` bound to the compiled
   :func:`riskmpc.envs.dynamics._accelerations`): no second copy of the dynamics; tests
   check it equals ``model.step``.
-- :func:`copies`: which resampled particles duplicate an earlier one.
 - :func:`normalise`: tempered log-weights, their log-sum-exp normalisation and the ESS.
+- :func:`gather`: the resampled cloud and which of its particles are copies.
+- :func:`cloud_mass`: validation of a weighted cloud in one pass.
 - :func:`eti_box`: the equal-tail credible box; :func:`invert_cdf`: resampling's lookup.
 """
 
@@ -51,9 +52,18 @@ def _reflect(v: float, lo: float, hi: float) -> float:
     return min(max(v, lo), hi)
 
 
+def move_params(model: CartPoleModel, shrink: float, floor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The constants of :func:`jitter_and_residuals`, packed once per filter: ``[a,
+    floor^2 (2), low (2), high (2), dt, M, g, 1 / sigma_w^2]``."""
+    return np.array([shrink, *(np.asarray(floor, dtype=float) ** 2), *model.prior_low,
+                     *model.prior_high, model.dt, model.cart_mass, model.gravity,
+                     1.0 / model.noise_std ** 2])
+
+
 @numba.njit(**_JIT)
-def _move_and_residuals(particles, weights, copies, z, shrink, floor_var, low, high, x0, x1, x2,
-                        x3, u, y0, y1, y2, y3, dt, cart_mass, gravity, inv_var, moved, d2):
+def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
+    shrink, fv0, fv1, lo0, lo1, hi0, hi1, dt, cart_mass, gravity, inv_var = params
+    x0, x1, x2, x3, u, y0, y1, y2, y3 = t
     n = particles.shape[0]
     mean0 = mean1 = 0.0
     for i in range(n):
@@ -66,11 +76,12 @@ def _move_and_residuals(particles, weights, copies, z, shrink, floor_var, low, h
         s00 += weights[i] * c0 * c0
         s01 += weights[i] * c0 * c1
         s11 += weights[i] * c1 * c1
-    h2 = 1.0 - shrink * shrink  # jitter covariance h2 * cov + diag(floor_var), Cholesky:
-    k00 = math.sqrt(h2 * s00 + floor_var[0])
+    h2 = 1.0 - shrink * shrink  # jitter covariance h2 * cov + diag(floor^2), Cholesky:
+    k00 = math.sqrt(h2 * s00 + fv0)
     k10 = h2 * s01 / k00
-    k11 = math.sqrt(max(h2 * s11 + floor_var[1] - k10 * k10, 0.0))
-    f0, f1 = math.sqrt(floor_var[0]), math.sqrt(floor_var[1])
+    k11 = math.sqrt(max(h2 * s11 + fv1 - k10 * k10, 0.0))
+    f0, f1 = math.sqrt(fv0), math.sqrt(fv1)
+    d2_min = np.inf
     for i in range(n):
         if copies[i]:
             m = mean0 + shrink * (particles[i, 0] - mean0) + k00 * z[i, 0]
@@ -78,61 +89,52 @@ def _move_and_residuals(particles, weights, copies, z, shrink, floor_var, low, h
         else:
             m = particles[i, 0] + f0 * z[i, 0]
             l = particles[i, 1] + f1 * z[i, 1]
-        m = _reflect(m, low[0], high[0])
-        l = _reflect(l, low[1], high[1])
+        m = _reflect(m, lo0, hi0)
+        l = _reflect(l, lo1, hi1)
         moved[i, 0] = m
         moved[i, 1] = l
         p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m, l, dt, cart_mass, gravity,
                                        _sin, _cos)
         r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
         d2[i] = r if r <= D2_CAP else D2_CAP  # also catches NaN
+        d2_min = min(d2_min, d2[i])
+    return d2_min
 
 
-def jitter_and_residuals(model: CartPoleModel, particles: NDArray[np.float64],
+def jitter_and_residuals(params: NDArray[np.float64], particles: NDArray[np.float64],
                          weights: NDArray[np.float64], copies: NDArray[np.bool_],
-                         z: NDArray[np.float64], shrink: float,
-                         floor: NDArray[np.float64], x_prev: NDArray[np.float64], u: float,
-                         x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+                         z: NDArray[np.float64], x_prev: list[float], u: float,
+                         x: list[float]) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """Jittered particles and their squared Mahalanobis transition residuals.
 
     With the weighted cloud's mean ``mu`` and covariance ``S``, a particle that is a copy
     made by the last resampling moves by ``theta_i^- = mu + a (theta_i - mu) + K z_i``,
     ``K K^T = (1 - a^2) S + diag(floor^2)`` (Liu-West move plus an isotropic floor), every
     other one by ``theta_i^- = theta_i + floor * z_i``; moves are reflected at and clipped
-    into the prior box. Then ``d2_i = ||x - f(x_prev, u, theta_i^-)||^2 / sigma_w^2`` (capped at :data:`D2_CAP`).
+    into the prior box. Then ``d2_i = ||x - f(x_prev, u, theta_i^-)||^2 / sigma_w^2``
+    (capped at :data:`D2_CAP`).
 
     Args:
+        params: :func:`move_params` (model constants, ``a``, floor [kg, m]).
         particles: ``(N, 2)`` [kg, m]; weights: ``(N,)`` normalised; copies: ``(N,)``
-            bool, which particles are copies (see :func:`copies`); z: ``(N, 2)``
-            standard normal draws; shrink: Liu-West ``a``; floor: ``(2,)`` [kg, m].
-        x_prev, x: ``(4,)`` [m, m/s, rad, rad/s]; u: force [N].
+            bool, which particles are copies (see :func:`gather`); z: ``(N, 2)``
+            standard normal draws.
+        x_prev, x: 4 floats each [m, m/s, rad, rad/s]; u: force [N].
 
     Returns:
-        ``(moved (N, 2), d2 (N,))``.
+        ``(moved (N, 2), d2 (N,), min d2)``.
     """
     n = particles.shape[0]
     moved, d2 = np.empty((n, 2)), np.empty(n)
-    _move_and_residuals(particles, weights, copies, z, shrink, floor * floor, model.prior_low,
-                        model.prior_high, *x_prev.tolist(), u, *x.tolist(), model.dt,
-                        model.cart_mass, model.gravity, 1.0 / model.noise_std ** 2, moved, d2)
-    return moved, d2
-
-
-@numba.njit(**_JIT)
-def log_evidence(log_w, d2, log_norm):
-    """``log sum_i w_i N(x; f_i, sigma^2 I)`` with ``log N = log_norm - d2 / 2``."""
-    top = -np.inf
-    for i in range(d2.shape[0]):
-        top = max(top, log_w[i] - 0.5 * d2[i])
-    acc = 0.0
-    for i in range(d2.shape[0]):
-        acc += math.exp(log_w[i] - 0.5 * d2[i] - top)
-    return log_norm + top + math.log(acc)
+    d2_min = _move_and_residuals(params, particles, weights, copies, z,
+                                 np.array([*x_prev, u, *x]), moved, d2)
+    return moved, d2, d2_min
 
 
 @numba.njit(**_JIT)
 def normalise(log_w, d2, beta, out_log_w, out_w):
-    """``log w_i' = log w_i - beta d2_i / 2`` normalised (log-sum-exp); returns the ESS."""
+    """``log w_i' = log w_i - beta d2_i / 2`` normalised (log-sum-exp) into ``out_log_w``
+    and ``out_w``; returns ``(ESS, log sum_i exp(log w_i - beta d2_i / 2))``."""
     top = -np.inf
     for i in range(d2.shape[0]):
         out_log_w[i] = log_w[i] - 0.5 * beta * d2[i]
@@ -141,17 +143,17 @@ def normalise(log_w, d2, beta, out_log_w, out_w):
     for i in range(d2.shape[0]):
         out_w[i] = math.exp(out_log_w[i] - top)
         acc += out_w[i]
-    log_acc = math.log(acc)
+    log_sum = top + math.log(acc)
     sq = 0.0
     for i in range(d2.shape[0]):
-        out_log_w[i] -= top + log_acc
+        out_log_w[i] -= log_sum
         out_w[i] /= acc
         sq += out_w[i] * out_w[i]
-    return 1.0 / sq
+    return 1.0 / sq, log_sum
 
 
 @numba.njit(**_JIT)
-def _tails(values, weights, target, bins=64):
+def _tails(values, weights, target, bins=1024):
     """The particles in the lower and in the upper tail of ``values`` that hold mass
     ``>= target`` each (found on a ``bins``-cell weighted histogram, so in O(N)), sorted
     from the outermost inwards: ``(lower indices, upper indices)``."""
@@ -177,8 +179,8 @@ def _tails(values, weights, target, bins=64):
 
 
 @numba.njit(**_JIT)
-def eti_box(particles, weights, level):
-    """Equal-tail box ``(low (2,), high (2,))`` with joint mass ``>= level``.
+def eti_box(particles, weights, level, box):
+    """Into ``box (2, 2)``: the equal-tail box ``[low, high]`` with joint mass ``>= level``.
 
     The depth of a particle on an axis is the smaller of the mass at-or-below and the
     mass at-or-above it; a particle is kept at trimming ``tau`` iff its depth exceeds
@@ -207,33 +209,51 @@ def eti_box(particles, weights, level):
             if kept_mass >= level - 1e-12:
                 cut = depth[i]
                 break
-    low = np.full(2, np.inf)
-    high = np.full(2, -np.inf)
+    box[0, :] = np.inf
+    box[1, :] = -np.inf
     for i in range(n):
         if depth[i] >= cut:
             for d in range(2):
-                low[d] = min(low[d], particles[i, d])
-                high[d] = max(high[d], particles[i, d])
-    return low, high
+                box[0, d] = min(box[0, d], particles[i, d])
+                box[1, d] = max(box[1, d], particles[i, d])
 
 
 @numba.njit(**_JIT)
-def invert_cdf(weights, positions):
-    """Index ``i`` with ``cdf[i-1] <= position < cdf[i]`` per position in ``[0, 1)``; the
-    last cdf value is forced to 1 and indices clipped to ``N - 1`` (round-off safe)."""
-    cdf = np.cumsum(weights)
-    cdf[-1] = 1.0
-    idx = np.searchsorted(cdf, positions, side="right")
-    return np.minimum(idx, weights.shape[0] - 1)
+def invert_cdf(weights, positions, out):
+    """Into ``out``: index ``i`` with ``cdf[i-1] <= position < cdf[i]`` per position in
+    ``[0, 1)``, for ``positions`` sorted ascending (one merge walk, O(N + n)). The walk
+    stops at the last particle, as if the last cdf value were 1: round-off cannot index
+    out of range. (Kernels write into given arrays: returning new ones costs more.)"""
+    n = weights.shape[0]
+    i, cdf = 0, weights[0]
+    for j in range(positions.shape[0]):
+        while positions[j] >= cdf and i < n - 1:
+            i += 1
+            cdf += weights[i]
+        out[j] = i
 
 
 @numba.njit(**_JIT)
-def copies(indices, n):
-    """``(len(indices),)`` bool: True where ``indices[j]`` already occurred before ``j``
-    (the offspring beyond the first of each resampled particle)."""
-    seen = np.zeros(n, dtype=np.bool_)
-    out = np.empty(indices.shape[0], dtype=np.bool_)
+def gather(particles, indices, out, copies):
+    """``out = particles[indices]`` ``(n, 2)``; ``copies (n,)``: whether ``indices[j]``
+    already occurred before ``j`` (the offspring to rejuvenate)."""
+    seen = np.zeros(particles.shape[0], dtype=np.bool_)
     for j in range(indices.shape[0]):
-        out[j] = seen[indices[j]]
-        seen[indices[j]] = True
-    return out
+        k = indices[j]
+        out[j, 0] = particles[k, 0]
+        out[j, 1] = particles[k, 1]
+        copies[j] = seen[k]
+        seen[k] = True
+
+
+@numba.njit(**_JIT)
+def cloud_mass(particles, weights):
+    """Total weight of a cloud, or -1 if a particle is not finite or a weight is negative
+    or not finite (one pass instead of several NumPy reductions)."""
+    total = 0.0
+    for i in range(particles.shape[0]):
+        if not (math.isfinite(particles[i, 0]) and math.isfinite(particles[i, 1])
+                and math.isfinite(weights[i]) and weights[i] >= 0.0):
+            return -1.0
+        total += weights[i]
+    return total

@@ -67,14 +67,17 @@ class FilterStep:
     tempering: float = 1.0
 
 
-def _state(value: ArrayLike, name: str) -> NDArray[np.float64]:
+def _state(value: ArrayLike, name: str) -> list[float]:
     arr = np.asarray(value, dtype=float)
-    if arr.shape != (4,) or not math.isfinite(float(arr.sum())):
+    values = arr.tolist() if arr.shape == (4,) else []
+    if not values or not all(map(math.isfinite, values)):
         raise ValueError(f"{name} must be 4 finite numbers [m, m/s, rad, rad/s], got {value!r}")
-    return arr
+    return values
 
 
 def _force(value: ArrayLike) -> float:
+    if type(value) is float and math.isfinite(value):
+        return value
     arr = np.asarray(value, dtype=float)
     if arr.size != 1 or not math.isfinite(float(arr.reshape(-1)[0])):
         raise ValueError(f"u_prev must be one finite force [N], got {value!r}")
@@ -127,7 +130,8 @@ class ParticleFilter:
         self.redraw_fraction = float(redraw_fraction)
         self._low, self._high = model.prior_low, model.prior_high
         self._log_norm = -2.0 * math.log(2.0 * math.pi * model.noise_std ** 2)
-        self._floor = self.jitter_std * (self._high - self._low)
+        self._move_params = kernels.move_params(model, self.jitter_shrinkage,
+                                                self.jitter_std * (self._high - self._low))
         self._uniform_w = np.full(self.n_particles, 1.0 / self.n_particles)
         self._uniform_log_w = np.full(self.n_particles, -math.log(self.n_particles))
         self._no_copies = np.zeros(self.n_particles, dtype=bool)
@@ -182,21 +186,24 @@ class ParticleFilter:
         x_prev, x = _state(x_prev, "x_prev"), _state(x, "x")
         u = _force(u_prev)
         n = self.n_particles
-        particles, d2 = kernels.jitter_and_residuals(
-            self.model, self._particles, self._weights, self._copies,
-            self._rng.standard_normal((n, 2)), self.jitter_shrinkage, self._floor, x_prev, u, x)
-        log_evidence = float(kernels.log_evidence(self._log_weights, d2, self._log_norm))
-        d2_min = float(d2.min())
+        particles, d2, d2_min = kernels.jitter_and_residuals(
+            self._move_params, self._particles, self._weights, self._copies,
+            self._rng.standard_normal((n, 2)), x_prev, u, x)
+        log_w, weights = np.empty(n), np.empty(n)
+        ess, log_sum = kernels.normalise(self._log_weights, d2, 1.0, log_w, weights)
+        log_evidence = self._log_norm + log_sum
         degenerate = d2_min > DEGENERACY_D2
         beta = DEGENERACY_D2 / d2_min if degenerate else 1.0
-        log_w, weights = np.empty(n), np.empty(n)
-        ess = min(max(float(kernels.normalise(self._log_weights, d2, beta, log_w, weights)), 1.0), n)
+        if degenerate:
+            ess, _ = kernels.normalise(self._log_weights, d2, beta, log_w, weights)
+        ess = min(max(ess, 1.0), n)
         resampled = (degenerate or self.ess_threshold is None
                      or ess < self.ess_threshold * self.n_particles)
         copies = self._no_copies
         if resampled:
-            offspring = self._scheme(weights, n, self._rng)
-            particles, copies = particles[offspring], kernels.copies(offspring, n)
+            offspring, copies = np.empty((n, 2)), np.empty(n, dtype=bool)
+            kernels.gather(particles, self._scheme(weights, n, self._rng), offspring, copies)
+            particles = offspring
             if degenerate:
                 n_new = int(round(self.redraw_fraction * n))
                 particles[:n_new] = self.model.sample_prior(self._rng, n_new)

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from riskmpc.agents.estimation.kernels import eti_box
+from riskmpc.agents.estimation.kernels import cloud_mass, eti_box
 
 REGION_KINDS = ("eti", "hpd")
 
@@ -148,6 +148,13 @@ class BoxRegion(CredibleRegion):
 
     def covers(self, lows: NDArray[np.float64], highs: NDArray[np.float64]) -> NDArray[np.bool_]:
         return np.all((lows >= self.low) & (highs <= self.high), axis=-1)
+
+    def is_subset_of(self, other: CredibleRegion) -> bool:
+        if isinstance(other, BoxRegion):  # the common case, without array overhead
+            (a0, a1), (b0, b1) = self.low.tolist(), self.high.tolist()
+            (c0, c1), (d0, d1) = other.low.tolist(), other.high.tolist()
+            return a0 >= c0 and a1 >= c1 and b0 <= d0 and b1 <= d1
+        return super().is_subset_of(other)
 
     def restricted_to(self, other: CredibleRegion) -> BoxRegion | None:
         if not isinstance(other, BoxRegion):
@@ -326,13 +333,17 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
         raise ValueError(f"particles must have shape (N, 2) with N >= 1, got {pts.shape}")
     if w.shape != pts.shape[:1]:
         raise ValueError(f"weights must have shape ({pts.shape[0]},), got {w.shape}")
-    if not (np.isfinite(pts).all() and np.isfinite(w).all() and (w >= 0).all() and w.sum() > 0):
+    total = cloud_mass(pts, w)
+    if not total > 0:
         raise ValueError("particles must be finite and weights finite, >= 0, with a positive sum")
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must lie in (0, 1), got {level!r}")
-    w = w / w.sum()
+    if abs(total - 1.0) > 1e-9:
+        w = w / total
     if kind == "eti":
-        return BoxRegion(*eti_box(pts, w, float(level)), level=level)
+        box = np.empty((2, 2))
+        eti_box(pts, w, float(level), box)
+        return BoxRegion(box[0], box[1], level=level)
     if kind == "hpd":
         if int(bins) != bins or bins < 2:
             raise ValueError(f"bins must be an integer >= 2, got {bins!r}")

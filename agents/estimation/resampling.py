@@ -3,9 +3,9 @@
 Each scheme has the signature ``indices = scheme(weights, n, rng)``: ``weights (N,)``
 normalised (non-negative, summing to 1), ``n`` the number of offspring, ``rng`` an explicit
 ``numpy.random.Generator``; it returns ``indices (n,)`` into ``0 .. N-1`` whose expected
-counts are ``n * weights`` (unbiased). Cumulative sums are computed with the last value
-forced to 1 and indices clipped to ``N - 1``, so floating-point round-off can never index
-out of range. :func:`resample` validates its input and dispatches by name.
+counts are ``n * weights`` (unbiased). Cumulative sums are computed with a walk that
+stops at the last particle (as if the last cumulative weight were 1), so floating-point
+round-off can never index out of range. :func:`resample` validates its input and dispatches by name.
 """
 
 from __future__ import annotations
@@ -15,7 +15,14 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskmpc.agents.estimation.kernels import invert_cdf
+from riskmpc.agents.estimation import kernels
+
+
+def invert_cdf(weights: NDArray[np.float64], positions: NDArray[np.float64]) -> NDArray[np.intp]:
+    """Particle index of each sorted position in ``[0, 1)`` (see :func:`.kernels.invert_cdf`)."""
+    out = np.empty(positions.shape[0], dtype=np.intp)
+    kernels.invert_cdf(weights, positions, out)
+    return out
 
 Scheme = Callable[[NDArray[np.float64], int, np.random.Generator], NDArray[np.intp]]
 
@@ -31,8 +38,9 @@ def stratified(weights: NDArray[np.float64], n: int, rng: np.random.Generator) -
 
 
 def multinomial(weights: NDArray[np.float64], n: int, rng: np.random.Generator) -> NDArray[np.intp]:
-    """``n`` independent draws from the categorical distribution ``weights``."""
-    return invert_cdf(weights, rng.random(n))
+    """``n`` independent draws from the categorical distribution ``weights`` (in sorted
+    order: the sorted uniforms are inverted in one walk)."""
+    return invert_cdf(weights, np.sort(rng.random(n)))
 
 
 def residual(weights: NDArray[np.float64], n: int, rng: np.random.Generator) -> NDArray[np.intp]:
