@@ -71,6 +71,26 @@ def test_hpd_of_two_modes_leaves_out_the_gap_the_eti_box_covers():
     assert hpd.contains([0.15, 0.4]) and hpd.contains([0.4, 0.8])
 
 
+def test_hpd_region_stays_within_the_support_or_the_particles():
+    """Near the edge of the prior (m >= 0.05) the KDE spills over; the region does not."""
+    pts, _, _ = gaussian_cloud(2000, seed=15, mean=(0.06, 0.6), std=(0.02, 0.05))
+    pts = pts[MODEL.in_support(pts)]
+    w = np.full(len(pts), 1 / len(pts))
+    low, high = credible_region(pts, w, 0.95, "hpd").bounding_box()
+    assert np.all(low >= pts.min(0)) and np.all(high <= pts.max(0))
+    low, _ = credible_region(pts, w, 0.95, "hpd", support=SUPPORT).bounding_box()
+    assert np.all(low >= MODEL.prior_low) and low[0] < pts[:, 0].min() + 0.01
+
+
+@pytest.mark.parametrize("kind", ["eti", "hpd"])
+def test_a_collapsed_cloud_gives_a_point_like_region(kind):
+    pts, w = np.tile([0.2, 0.5], (100, 1)), np.full(100, 0.01)
+    region = credible_region(pts, w, 0.9, kind)
+    assert region.contains([0.2, 0.5]) and region.is_subset_of(region)
+    assert region.diameter < 1e-5 and len(region.scenarios(9)) >= 1
+    assert region.contains(region.scenarios(9)).all()
+
+
 def test_box_geometry():
     box = BoxRegion([0.1, 0.3], [0.4, 0.7], level=0.9)
     assert box.diameter == pytest.approx(0.5) and box.radius == pytest.approx(0.25)

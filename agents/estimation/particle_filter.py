@@ -12,8 +12,9 @@ Per update ``(x_{k-1}, u_{k-1}, x_k)``:
    covariance, so the static theta's posterior is not widened (a fixed ``e`` of
    ``1e-3`` of the width already makes the posterior ~2x too wide after 100 steps), and
    moving only the copies leaves a cloud that learned nothing (a blind region) at the
-   prior. Defaults ``a = 0.95``, ``s = 1e-4`` match the exact grid posterior (mean within
-   one posterior std, std within 35 %; ``tests/test_estimation_posterior.py``).
+   prior. Defaults ``a = 0.95``, ``s = 1e-4`` match the exact grid posterior (measured on
+   4 trajectories x 8 seeds, 30-100 steps: mean error <= 0.64 posterior std, std ratio
+   0.84-1.31; tested to 1 std and 35 % in ``tests/test_estimation_posterior.py``).
    ``jitter_shrinkage = 1`` turns the kernel step off. Moves are reflected at the prior
    box and clipped into it, so particles always stay in the support.
 2. **Weight** (line 7) by ``log N(x_k; f(x_{k-1}, u_{k-1}, theta^-), sigma_w^2 I_4)``, in

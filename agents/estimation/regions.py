@@ -217,14 +217,15 @@ class HPDRegion(CredibleRegion):
         return lows, lows + self.cell
 
     def covers(self, lows: NDArray[np.float64], highs: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """Exact: a box is covered iff it lies in the grid and every grid cell it overlaps
-        (with positive area, up to 1e-9 of a cell) is a member."""
+        """Exact up to round-off: a box is covered iff it lies in the grid and every grid
+        cell it overlaps by more than 1e-6 of a cell is a member."""
+        tol = 1e-6
         shape = np.array(self.members.shape)
         a = (lows - self.origin) / self.cell
         b = (highs - self.origin) / self.cell
-        in_grid = np.all((a >= -1e-9) & (b <= shape + 1e-9), axis=-1)
-        i0 = np.clip(np.floor(a + 1e-9).astype(np.intp), 0, shape)
-        i1 = np.clip(np.ceil(b - 1e-9).astype(np.intp), 0, shape)
+        in_grid = np.all((a >= -tol) & (b <= shape + tol), axis=-1)
+        i0 = np.clip(np.floor(a + tol).astype(np.intp), 0, shape)
+        i1 = np.clip(np.ceil(b - tol).astype(np.intp), 0, shape)
         i1 = np.maximum(i1, np.minimum(i0 + 1, shape))  # a degenerate box still needs its cell
         sat = self._sat
         count = (sat[i1[:, 0], i1[:, 1]] - sat[i0[:, 0], i1[:, 1]]
@@ -290,18 +291,22 @@ def _hpd_region(particles: NDArray[np.float64], weights: NDArray[np.float64], le
                 support: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
                 bins: int) -> HPDRegion:
     """Binned weighted Gaussian KDE (Scott's bandwidth on the effective sample size) on a
-    ``bins x bins`` grid over the cloud padded by 3 bandwidths (cut to ``support``)."""
+    ``bins x bins`` grid over the cloud padded by 3 bandwidths, cut to ``support`` (default:
+    the particles' bounding box, so the region stays where the particles are)."""
     live = weights > 0
     pts, w = particles[live], weights[live]
     n_eff = 1.0 / np.sum(w * w)
     mean = w @ pts
     std = np.sqrt(w @ (pts - mean) ** 2)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    scale = np.maximum(np.maximum(hi - lo, std), 1e-9 * np.maximum(np.abs(mean), 1.0))
+    scale = np.maximum(np.maximum(hi - lo, std), 1e-6 * np.maximum(np.abs(mean), 1.0))
     bandwidth = np.maximum(std, 0.1 * scale) * n_eff ** (-1.0 / 6.0)
-    lo, hi = lo - 3.0 * bandwidth, hi + 3.0 * bandwidth
-    if support is not None:
-        lo, hi = np.maximum(lo, support[0]), np.minimum(hi, support[1])
+    pad_lo, pad_hi = lo - 3.0 * bandwidth, hi + 3.0 * bandwidth
+    if support is None:  # the particles' range: the region cannot leave their support
+        support = (lo, hi)
+    lo, hi = np.maximum(pad_lo, support[0]), np.minimum(pad_hi, support[1])
+    flat = hi <= lo  # an axis on which every particle sits at one value
+    lo, hi = np.where(flat, pad_lo, lo), np.where(flat, pad_hi, hi)
     cell = (hi - lo) / bins
     idx = np.clip(np.floor((pts - lo) / cell).astype(np.intp), 0, bins - 1)
     hist = np.bincount(idx[:, 0] * bins + idx[:, 1], weights=w, minlength=bins * bins)
@@ -324,7 +329,8 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
         particles: ``(N, 2)`` [kg, m]. weights: ``(N,)`` non-negative (normalised here).
         level: credible level ``l`` in ``(0, 1)``; the region's joint particle mass is ``>= l``.
         kind: ``"eti"`` (a :class:`BoxRegion`) or ``"hpd"`` (an :class:`HPDRegion`).
-        support: ``(low (2,), high (2,))`` the prior box; the HPD grid is cut to it.
+        support: ``(low (2,), high (2,))`` the prior box; the HPD grid is cut to it
+            (default: to the particles' bounding box).
         bins: HPD grid cells per axis.
     """
     pts = np.asarray(particles, dtype=float)
