@@ -89,11 +89,12 @@ def plot(rows: list[dict[str, float]], path: Path) -> None:
 
     n = np.array([r["n"] for r in rows], dtype=float)
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key, label in (("full_us", "full update (filter + ETI ambiguity set)"),
+    for key, label in (("full_us", "full update (filter + ETI ambiguity set), wall"),
+                       ("full_cpu_us", "full update, thread CPU time"),
                        ("hpd_region_us", "HPD region"), ("numpy_step_us", "NumPy model.step")):
         ax.loglog(n, [r[key] for r in rows], "o-", label=label)
-    ref = rows[0]["full_us"] * n / n[0]
-    ax.loglog(n, ref, "k:", label="linear growth")
+    anchor = int(np.argmin(np.abs(n - 1000)))
+    ax.loglog(n, rows[anchor]["full_cpu_us"] * n / n[anchor], "k:", label="linear growth")
     ax.axhline(200, color="grey", lw=0.8, ls="--", label="200 us target (N = 1000)")
     ax.set_xlabel("particles N")
     ax.set_ylabel("median time per step [us]")

@@ -60,7 +60,7 @@ def move_params(model: CartPoleModel, shrink: float, floor: NDArray[np.float64])
                      1.0 / model.noise_std ** 2])
 
 
-@numba.njit(**_JIT)
+@numba.njit(fastmath={"contract", "afn", "reassoc", "arcp", "nsz"}, **_JIT)  # NaN-safe
 def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
     shrink, fv0, fv1, lo0, lo1, hi0, hi1, dt, cart_mass, gravity, inv_var = params
     x0, x1, x2, x3, u, y0, y1, y2, y3 = t
