@@ -80,7 +80,8 @@ def test_same_seed_gives_the_same_cloud():
 
 @pytest.mark.parametrize("threshold", [None, 0.5])
 def test_weights_and_ess_are_consistent(threshold):
-    pf = ParticleFilter(MODEL, 500, rng=np.random.default_rng(2), ess_threshold=threshold)
+    pf = ParticleFilter(MODEL, 500, rng=np.random.default_rng(2), ess_threshold=threshold,
+                        tempering_ess=None)  # tempering would keep the ESS above N / 2
     seen = set()
     for transition in rollout((0.3, 0.7), 30, 1):
         step = pf.update(*transition)
@@ -94,6 +95,21 @@ def test_weights_and_ess_are_consistent(threshold):
             assert step.resampled == (step.ess < threshold * 500)
         assert np.allclose(pf.weights, 1 / 500) == step.resampled
     assert seen == ({True} if threshold is None else {True, False})
+
+
+def test_an_informative_observation_is_tempered_in_stages():
+    """The first push from rest: the likelihood is a ridge far narrower than the particle
+    spacing. Tempering keeps the ESS at N / 2 and spreads the cloud over the ridge."""
+    data = rollout((0.2, 0.5), 1, 8)
+    plain = ParticleFilter(MODEL, rng=np.random.default_rng(9), tempering_ess=None)
+    tempered = ParticleFilter(MODEL, rng=np.random.default_rng(9))
+    one, staged = plain.update(*data[0]), tempered.update(*data[0])
+    assert one.stages == 1 and one.ess < 500
+    assert staged.stages > 1 and staged.ess >= 500 and staged.tempering == 1.0
+    assert (tempered.diagnostics()["unique_particles"]
+            > 2 * plain.diagnostics()["unique_particles"])
+    # both estimate the same evidence log p(x_1 | x_0)
+    assert staged.log_evidence == pytest.approx(one.log_evidence, abs=0.5)
 
 
 def test_log_likelihoods_near_minus_1e4_normalise_to_finite_weights():
@@ -164,6 +180,8 @@ def test_bad_observation_or_action_raises_and_leaves_the_filter_untouched(args, 
     ({"resampling": "bogus"}, "unknown resampling"),
     ({"ess_threshold": 1.5}, "ess_threshold"),
     ({"redraw_fraction": 2.0}, "redraw_fraction"),
+    ({"tempering_ess": 1.0}, "tempering_ess"),
+    ({"max_stages": 0}, "max_stages"),
 ])
 def test_bad_configuration_raises_value_error(kwargs, match):
     args = {"model": MODEL, "n_particles": 100, "rng": np.random.default_rng(0)} | kwargs

@@ -3,7 +3,7 @@
 Per update ``(x_{k-1}, u_{k-1}, x_k)``:
 
 1. **Jitter** ``theta^- = theta^+ + e`` (line 6). Every particle moves by
-   ``e = s (high - low) z`` (``z`` standard normal, ``s = jitter_std``, default 1e-4 of
+   ``e = s (high - low) z`` (``z`` standard normal, ``s = jitter_std``, default 3e-5 of
    the prior width): a reflected random walk, which leaves the uniform prior invariant
    and keeps a collapsed cloud moving. The copies the last resampling made of a particle
    move further, by a Liu-West kernel step: with shrinkage ``a = jitter_shrinkage`` and
@@ -12,13 +12,21 @@ Per update ``(x_{k-1}, u_{k-1}, x_k)``:
    covariance, so the static theta's posterior is not widened (a fixed ``e`` of
    ``1e-3`` of the width already makes the posterior ~2x too wide after 100 steps), and
    moving only the copies leaves a cloud that learned nothing (a blind region) at the
-   prior. Defaults ``a = 0.95``, ``s = 1e-4`` match the exact grid posterior (measured on
-   4 trajectories x 8 seeds, 30-100 steps: mean error <= 0.64 posterior std, std ratio
-   0.84-1.31; tested to 1 std and 35 % in ``tests/test_estimation_posterior.py``).
+   prior. Defaults ``a = 0.95``, ``s = 3e-5`` match the exact grid posterior (measured on
+   5 trajectories x 8 seeds, 20-100 steps: mean error <= 0.49 posterior std, std ratio
+   0.85-1.22; a floor of 1e-4 widens 100-step posteriors by up to 39 %; tested to 1 std
+   and 35 % in ``tests/test_estimation_posterior.py``).
    ``jitter_shrinkage = 1`` turns the kernel step off. Moves are reflected at the prior
    box and clipped into it, so particles always stay in the support.
 2. **Weight** (line 7) by ``log N(x_k; f(x_{k-1}, u_{k-1}, theta^-), sigma_w^2 I_4)``, in
    log space, normalised by a log-sum-exp.
+   **Tempering.** An observation so informative that the ESS would drop below
+   ``tempering_ess * N`` (default N/2; typical of the first transitions from rest, whose
+   likelihood is a ridge far narrower than the particle spacing) is assimilated in stages
+   ``x^{b_1}, x^{b_2 - b_1}, ...`` of the likelihood, each the largest step that keeps the
+   ESS at ``tempering_ess * N``, with a resampling and a jitter move between stages (an SMC
+   sampler bridging prior and posterior). The cloud thus spreads over the ridge instead of
+   collapsing onto its few particles that happened to fall inside.
 3. **Resample** (line 8) every step (``ess_threshold=None``, the paper) or when the ESS
    drops below ``ess_threshold * N``, with a scheme of :mod:`.resampling`.
 
@@ -58,7 +66,9 @@ class FilterStep:
         resampled: whether the cloud was resampled.
         degenerate: no particle explained the observation (see the module docstring).
         log_evidence: ``log p(x_k | x_{0:k-1}, u_{0:k-1})`` under the jittered cloud, finite.
-        tempering: the exponent ``beta`` applied to the log-likelihoods (1 unless degenerate).
+        tempering: the exponent ``beta`` applied to the log-likelihoods in total (1 unless
+            degenerate or the tempering stages were capped).
+        stages: tempering stages of this update (1 when the ESS stayed high).
     """
 
     ess: float
@@ -66,6 +76,7 @@ class FilterStep:
     degenerate: bool
     log_evidence: float
     tempering: float = 1.0
+    stages: int = 1
 
 
 def _state(value: ArrayLike, name: str) -> list[float]:
@@ -98,12 +109,17 @@ class ParticleFilter:
         ess_threshold: None = resample every step (paper); else resample when
             ``ESS < ess_threshold * N``, ``ess_threshold`` in ``(0, 1]``.
         redraw_fraction: share of the cloud redrawn from the prior on a degenerate step.
+        tempering_ess: if one observation would drop the ESS below ``tempering_ess * N``,
+            it is assimilated in up to ``max_stages`` tempered stages (see the module
+            docstring); None = never.
+        max_stages: cap on the tempering stages of one update.
     """
 
     def __init__(self, model: CartPoleModel, n_particles: int = 1000, *,
-                 rng: np.random.Generator, jitter_std: float = 1e-4,
+                 rng: np.random.Generator, jitter_std: float = 3e-5,
                  jitter_shrinkage: float = 0.95, resampling: str = "systematic",
-                 ess_threshold: float | None = None, redraw_fraction: float = 0.05) -> None:
+                 ess_threshold: float | None = None, redraw_fraction: float = 0.05,
+                 tempering_ess: float | None = 0.5, max_stages: int = 20) -> None:
         if not isinstance(model, CartPoleModel):
             raise ValueError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
         if model.noise_std == 0.0:
@@ -121,6 +137,10 @@ class ParticleFilter:
             raise ValueError(f"ess_threshold must be None or in (0, 1], got {ess_threshold!r}")
         if not 0.0 <= redraw_fraction <= 1.0:
             raise ValueError(f"redraw_fraction must lie in [0, 1], got {redraw_fraction!r}")
+        if tempering_ess is not None and not 0.0 < tempering_ess < 1.0:
+            raise ValueError(f"tempering_ess must be None or in (0, 1), got {tempering_ess!r}")
+        if int(max_stages) != max_stages or max_stages < 1:
+            raise ValueError(f"max_stages must be a positive integer, got {max_stages!r}")
         self.model = model
         self.n_particles = int(n_particles)
         self.jitter_std = float(jitter_std)
@@ -129,6 +149,7 @@ class ParticleFilter:
         self._scheme = get_scheme(resampling)
         self.ess_threshold = ess_threshold
         self.redraw_fraction = float(redraw_fraction)
+        self.tempering_ess, self.max_stages = tempering_ess, int(max_stages)
         self._low, self._high = model.prior_low, model.prior_high
         self._log_norm = -2.0 * math.log(2.0 * math.pi * model.noise_std ** 2)
         self._move_params = kernels.move_params(model, self.jitter_shrinkage,
@@ -187,24 +208,38 @@ class ParticleFilter:
         x_prev, x = _state(x_prev, "x_prev"), _state(x, "x")
         u = _force(u_prev)
         n = self.n_particles
-        particles, d2, d2_min = kernels.jitter_and_residuals(
-            self._move_params, self._particles, self._weights, self._copies,
-            self._rng.standard_normal((n, 2)), x_prev, u, x)
+        particles, d2, d2_min = self._propose(self._particles, self._weights, self._copies,
+                                              x_prev, u, x)
+        log_prior_w = self._log_weights
         log_w, weights = np.empty(n), np.empty(n)
-        ess, log_sum = kernels.normalise(self._log_weights, d2, 1.0, log_w, weights)
-        log_evidence = self._log_norm + log_sum
         degenerate = d2_min > DEGENERACY_D2
         beta = DEGENERACY_D2 / d2_min if degenerate else 1.0
+        ess, log_sum = kernels.normalise(log_prior_w, d2, 1.0, log_w, weights)
+        log_evidence = self._log_norm + log_sum
+        stages = 1
         if degenerate:
-            ess, _ = kernels.normalise(self._log_weights, d2, beta, log_w, weights)
+            ess, _ = kernels.normalise(log_prior_w, d2, beta, log_w, weights)
+        elif self.tempering_ess is not None and ess < self.tempering_ess * n:
+            log_evidence = self._log_norm
+            remaining = 1.0
+            while True:  # bridge prior and posterior in steps of ESS = tempering_ess * N
+                step = self._tempering_step(log_prior_w, d2, remaining, log_w, weights)
+                ess, log_sum = kernels.normalise(log_prior_w, d2, step, log_w, weights)
+                log_evidence += log_sum
+                remaining -= step
+                if remaining <= 0.0 or stages == self.max_stages:
+                    break
+                particles, copies = self._resample(particles, weights)
+                particles, d2, _ = self._propose(particles, self._uniform_w, copies, x_prev, u, x)
+                log_prior_w = self._uniform_log_w
+                stages += 1
+            beta = 1.0 - max(remaining, 0.0)
         ess = min(max(ess, 1.0), n)
         resampled = (degenerate or self.ess_threshold is None
                      or ess < self.ess_threshold * self.n_particles)
         copies = self._no_copies
         if resampled:
-            offspring, copies = np.empty((n, 2)), np.empty(n, dtype=bool)
-            kernels.gather(particles, self._scheme(weights, n, self._rng), offspring, copies)
-            particles = offspring
+            particles, copies = self._resample(particles, weights)
             if degenerate:
                 n_new = int(round(self.redraw_fraction * n))
                 particles[:n_new] = self.model.sample_prior(self._rng, n_new)
@@ -216,8 +251,36 @@ class ParticleFilter:
         self._n_degenerate += int(degenerate)
         self._total_log_evidence += log_evidence
         self._last = FilterStep(ess=ess, resampled=bool(resampled), degenerate=bool(degenerate),
-                                log_evidence=log_evidence, tempering=beta)
+                                log_evidence=log_evidence, tempering=beta, stages=stages)
         return self._last
+
+    def _propose(self, particles, weights, copies, x_prev, u, x):
+        """Jittered cloud, its residuals ``d2 (N,)`` and their minimum (one kernel call)."""
+        z = self._rng.standard_normal((self.n_particles, 2))
+        return kernels.jitter_and_residuals(self._move_params, particles, weights, copies, z,
+                                            x_prev, u, x)
+
+    def _resample(self, particles, weights):
+        """Offspring ``(N, 2)`` by the filter's scheme and which of them are copies ``(N,)``."""
+        n = self.n_particles
+        offspring, copies = np.empty((n, 2)), np.empty(n, dtype=bool)
+        kernels.gather(particles, self._scheme(weights, n, self._rng), offspring, copies)
+        return offspring, copies
+
+    def _tempering_step(self, log_w, d2, remaining, out_log_w, out_w) -> float:
+        """The largest exponent step ``<= remaining`` whose weights keep
+        ``ESS >= tempering_ess * N`` (bisection, 12 halvings; at least ``remaining / 4096``)."""
+        target = self.tempering_ess * self.n_particles
+        if kernels.normalise(log_w, d2, remaining, out_log_w, out_w)[0] >= target:
+            return remaining
+        low, high = 0.0, remaining
+        for _ in range(12):
+            mid = 0.5 * (low + high)
+            if kernels.normalise(log_w, d2, mid, out_log_w, out_w)[0] >= target:
+                low = mid
+            else:
+                high = mid
+        return max(low, remaining / 4096.0)
 
     # --- posterior summaries -----------------------------------------------------------
     def mean(self) -> NDArray[np.float64]:

@@ -106,9 +106,8 @@ def _box_grid(low: NDArray[np.float64], high: NDArray[np.float64], n: int) -> ND
     if n < 4:
         return centre[None, :]
     k = int(np.floor(np.sqrt(n)))
-    t = np.linspace(0.0, 1.0, k)
-    a, b = np.meshgrid(low[0] + t * (high[0] - low[0]), low[1] + t * (high[1] - low[1]),
-                       indexing="ij")
+    a, b = np.meshgrid(np.linspace(low[0], high[0], k), np.linspace(low[1], high[1], k),
+                       indexing="ij")  # linspace hits both ends exactly: corners are inside
     points = np.stack([a.ravel(), b.ravel()], axis=-1)
     if k % 2 == 0 and n > k * k:
         points = np.vstack([points, centre])
