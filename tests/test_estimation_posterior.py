@@ -90,7 +90,7 @@ def test_consistency_under_exciting_input():
     level-0.9 region's radius falls below 5 % of the prior width (its diagonal) and the
     mean comes within 5 % of theta*. The ambiguity set A_k does not always follow: eq. (14)
     stalls once C_k sticks out of A_{k-1}, for good if A_{k-1} missed theta* (measured
-    over 40 such episodes: eps_100 < 5 % in 32 with rule="paper", 37 with "intersect");
+    over 40 such episodes: eps_100 < 5 % in 31 with rule="paper", 39 with "intersect");
     here it must in at least 3 of the 5 episodes for each rule."""
     prior_width = float(np.hypot(*(CartPoleModel().prior_high - CartPoleModel().prior_low)))
     shrunk = {"paper": 0, "intersect": 0}
