@@ -106,8 +106,8 @@ def test_an_informative_observation_is_tempered_in_stages():
     one, staged = plain.update(*data[0]), tempered.update(*data[0])
     assert one.stages == 1 and one.ess < 500
     assert staged.stages > 1 and staged.ess >= 500 and staged.tempering == 1.0
-    assert (tempered.diagnostics()["unique_particles"]
-            > 2 * plain.diagnostics()["unique_particles"])
+    assert (tempered.diagnostics()["survivors"]
+            > 2 * plain.diagnostics()["survivors"])
     # both estimate the same evidence log p(x_1 | x_0)
     assert staged.log_evidence == pytest.approx(one.log_evidence, abs=0.5)
 
@@ -209,7 +209,7 @@ def test_summaries_and_sampling():
     assert (draws[:, None, :] == pf.particles[None]).all(-1).any(-1).all()
     diag = pf.diagnostics()
     assert {"ess", "resampled", "degenerate", "n_degenerate", "n_updates", "log_evidence",
-            "unique_particles", "mean", "std"} <= set(diag)
+            "survivors", "mean", "std"} <= set(diag)
 
 
 def test_reset_draws_a_fresh_prior_cloud():

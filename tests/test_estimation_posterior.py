@@ -124,7 +124,7 @@ def test_hanging_pole_at_rest_is_a_blind_region():
     assert np.all(np.abs(pf.mean() - 0.5 * (model.prior_low + model.prior_high)) < 0.03 * width)
     std = np.sqrt(np.diag(pf.covariance()))
     assert np.all(np.abs(std / (width / np.sqrt(12.0)) - 1.0) < 0.05)
-    assert pf.diagnostics()["unique_particles"] == model_n
+    assert pf.diagnostics()["survivors"] == model_n
     assert np.all(fi.matrix == 0.0) and np.all(np.isinf(fi.crlb_std))
 
 

@@ -313,11 +313,12 @@ class ParticleFilter:
     def diagnostics(self) -> dict[str, Any]:
         """Last step's ``ess``, ``resampled``, ``degenerate``, ``log_evidence``,
         ``tempering``; totals ``n_updates``, ``n_degenerate``, ``total_log_evidence``;
-        ``unique_particles`` and the posterior ``mean`` / ``std``."""
+        ``survivors`` (distinct particles kept by the last resampling: N minus its copies,
+        a measure of impoverishment) and the posterior ``mean`` / ``std``."""
         last = self._last or FilterStep(float(self.n_particles), False, False, 0.0)
         return {"ess": last.ess, "resampled": last.resampled, "degenerate": last.degenerate,
                 "log_evidence": last.log_evidence, "tempering": last.tempering,
                 "n_updates": self._n_updates, "n_degenerate": self._n_degenerate,
                 "total_log_evidence": self._total_log_evidence,
-                "unique_particles": int(len(np.unique(self._particles, axis=0))),
+                "survivors": self.n_particles - int(np.count_nonzero(self._copies)),
                 "mean": self.mean(), "std": np.sqrt(np.diag(self.covariance()))}
