@@ -123,17 +123,17 @@ class BoxRegion(CredibleRegion):
     """
 
     def __init__(self, low: ArrayLike, high: ArrayLike, level: float | None = None) -> None:
-        low = np.array(low, dtype=float)
-        high = np.array(high, dtype=float)
-        if low.shape != (2,) or high.shape != (2,):
-            raise ValueError(f"low and high must have shape (2,), got {low.shape}, {high.shape}")
-        (l0, l1), (h0, h1) = low.tolist(), high.tolist()
-        if not all(math.isfinite(v) for v in (l0, l1, h0, h1)):
+        corners = np.array([low, high], dtype=float)
+        if corners.shape != (2, 2):
+            raise ValueError(f"low and high must have shape (2,), got {np.shape(low)}, "
+                             f"{np.shape(high)}")
+        (l0, l1), (h0, h1) = corners.tolist()
+        if not math.isfinite(l0 + l1 + h0 + h1):
             raise ValueError(f"box corners must be finite, got low={low}, high={high}")
         if l0 > h0 or l1 > h1:
             raise ValueError(f"box is inverted: need low <= high per axis, got {low}, {high}")
-        low.flags.writeable = high.flags.writeable = False
-        self.low, self.high, self.level = low, high, level
+        corners.flags.writeable = False
+        self.low, self.high, self.level = corners[0], corners[1], level
 
     def __repr__(self) -> str:
         return f"BoxRegion(low={self.low.tolist()}, high={self.high.tolist()}, level={self.level})"
@@ -170,7 +170,8 @@ class BoxRegion(CredibleRegion):
 
     @property
     def diameter(self) -> float:
-        return float(np.hypot(*(self.high - self.low)))
+        (l0, l1), (h0, h1) = self.low.tolist(), self.high.tolist()
+        return math.hypot(h0 - l0, h1 - l1)
 
 
 class HPDRegion(CredibleRegion):
@@ -348,7 +349,7 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
     if kind == "eti":
         box = np.empty((2, 2))
         eti_box(pts, w, float(level), box)
-        return BoxRegion(box[0], box[1], level=level)
+        return BoxRegion(*box, level=level)
     if kind == "hpd":
         if int(bins) != bins or bins < 2:
             raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
