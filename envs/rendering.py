@@ -10,10 +10,10 @@ from numpy.typing import NDArray
 
 
 class CartPoleRenderer:
-    """Draws ``x = [p, p_dot, q, q_dot]`` (q = 0 down) in a 600x400 frame; track +-4.8 m shown."""
+    """Draws ``x = [p, p_dot, q, q_dot]`` (q = 0 down) in a 600x400 frame; track +-2.4 m shown."""
 
     width, height = 600, 400
-    world_width = 9.6  # m across the frame
+    world_width = 4.8  # m across the frame (as Gymnasium's CartPole)
 
     def __init__(self, render_mode: str, fps: int) -> None:
         try:
@@ -24,7 +24,6 @@ class CartPoleRenderer:
                 'pip install "riskmpc[render]"') from exc
         self._pg = pygame
         self.render_mode, self.fps = render_mode, fps
-        pygame.init()
         if render_mode == "human":
             pygame.display.init()
             self.screen = pygame.display.set_mode((self.width, self.height))
@@ -50,7 +49,7 @@ class CartPoleRenderer:
         q = state[2]
         pole_len = length * scale
         tip = (cx + pole_len * math.sin(q), track_y - pole_len * math.cos(q))
-        pg.draw.line(surf, (202, 152, 101), (cx, track_y), tip, 6)
+        pg.draw.line(surf, (202, 152, 101), (cx, track_y), tip, 8)
         gfxdraw.aacircle(surf, int(tip[0]), int(tip[1]), 8, (129, 132, 203))
         gfxdraw.filled_circle(surf, int(tip[0]), int(tip[1]), 8, (129, 132, 203))
         gfxdraw.aacircle(surf, int(cx), track_y, 4, (129, 132, 203))
@@ -68,4 +67,3 @@ class CartPoleRenderer:
     def close(self) -> None:
         if self.render_mode == "human":
             self._pg.display.quit()
-        self._pg.quit()
