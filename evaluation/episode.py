@@ -1,0 +1,126 @@
+"""One (agent, episode) pair, run in whatever process the backend chose.
+
+:func:`run_task` is the unit of work of every backend. It depends only on its
+:class:`Task` (seeds come from the root seed and the episode index), never raises for a
+failing agent (the error is returned as the result) and builds a fresh agent per episode,
+so no state leaks from one episode to the next; numba-compiled code is compiled once per
+worker process because the pools keep their processes.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import riskmpc.envs  # noqa: F401  (registers the environment in this process)
+from riskmpc.agents.registry import load_agent_class
+from riskmpc.envs import ENV_ID
+from riskmpc.evaluation.metrics import episode_metrics
+from riskmpc.evaluation.presets import EnvSpec, RunConfig
+from riskmpc.evaluation.seeding import draw_theta, episode_seeds
+from riskmpc.evaluation.trajectory import Trajectory, TrajectoryRecorder
+
+
+@dataclass(frozen=True)
+class Task:
+    """Everything one episode needs; picklable, small."""
+
+    agent: str
+    episode: int
+    seed: int
+    max_steps: int
+    env: EnvSpec
+    agent_config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return self.agent, self.episode
+
+
+@dataclass
+class Outcome:
+    """The result of a task: a JSON-able ``record`` and, if it ran, its trajectory."""
+
+    record: dict[str, Any]
+    trajectory: Trajectory | None
+
+
+def tasks_for(config: RunConfig, keys: list[tuple[str, int]]) -> list[Task]:
+    """Tasks of the ``(agent, episode)`` pairs ``keys`` of ``config``."""
+    return [Task(agent=a, episode=e, seed=config.seed, max_steps=config.max_steps,
+                 env=config.env, agent_config=dict(config.agent_configs.get(a, {})))
+            for a, e in keys]
+
+
+@functools.lru_cache(maxsize=4)
+def _make_env(env: EnvSpec, max_steps: int) -> gym.Env:
+    # reset(seed=...) restarts every random stream, so one env per process is reused
+    return gym.make(ENV_ID, model=env.model(), max_episode_steps=max_steps,
+                    disable_env_checker=True)
+
+
+@functools.lru_cache(maxsize=None)
+def _agent_class(name: str) -> Any:
+    # the registry scans every installed distribution: once per process is enough
+    return load_agent_class(name)
+
+
+def run_task(task: Task) -> Outcome:
+    """Run one episode; an exception of the agent becomes an error record."""
+    seeds = episode_seeds(task.seed, task.episode)
+    record: dict[str, Any] = {"agent": task.agent, "episode": task.episode,
+                              "seeds": {"env": seeds.env, "theta": seeds.theta,
+                                        "agent": seeds.agent}, "oracle": False}
+    start = time.perf_counter()
+    env = _make_env(task.env, task.max_steps)
+    model = env.unwrapped.model
+    theta = task.env.params if task.env.params is not None else draw_theta(seeds, model)
+    obs, _ = env.reset(seed=seeds.env, options={"params": theta,
+                                                "initial_state": task.env.initial_state})
+    theta_true = env.unwrapped.hidden_params.as_array()
+    record["theta_true"] = theta_true.tolist()
+    try:
+        cls = _agent_class(task.agent)
+        oracle = bool(getattr(cls, "requires_true_params", False))
+        record["oracle"] = oracle
+        kwargs = dict(task.agent_config)
+        if oracle:
+            kwargs["params"] = tuple(theta_true.tolist())
+        traj = _rollout(cls(model, **kwargs), env, obs, theta_true, seeds.agent)
+    except Exception as exc:  # the agent fails alone; its error is the result
+        record.update(status="error", error=f"{type(exc).__name__}: {exc}",
+                      traceback=traceback.format_exc(limit=-8), metrics=None,
+                      wall_time=time.perf_counter() - start)
+        return Outcome(record, None)
+    record.update(status="ok", error=None, steps=len(traj.actions),
+                  metrics=episode_metrics(traj, model.dt),
+                  wall_time=time.perf_counter() - start)
+    return Outcome(record, traj)
+
+
+def _rollout(agent: Any, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
+             agent_seed: int) -> Trajectory:
+    recorder = TrajectoryRecorder(obs, theta_true)
+    agent.reset(obs, seed=agent_seed)
+    diagnostics: dict[str, Any] = {}
+    clock = time.perf_counter
+    while True:
+        t0 = clock()
+        action = agent.act(obs)
+        t1 = clock()
+        obs, _, terminated, truncated, info = env.step(action)
+        t2 = clock()
+        diagnostics = agent.diagnostics() or {}
+        recorder.add(state=obs, info=info, diagnostics=diagnostics, act_time=t1 - t0,
+                     step_time=t2 - t1)
+        if terminated or truncated:
+            break
+    region = diagnostics.get("credible_region")
+    covered = None if region is None else bool(region.contains(theta_true))
+    return recorder.finish(covered)

@@ -1,0 +1,114 @@
+"""Per-episode metrics (paper Section 7 and ours), each defined once, here.
+
+Conventions for an episode of T steps (T = 100 in the paper), states x_0 .. x_T,
+forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
+
+- ``total_cost`` = sum_{k<T} c(x_k, u_k), the env's ``info["stage_cost"]`` (paper's c).
+- ``tracking_error`` = mean_{k=1..T} (q_k - pi)^2 [rad^2], over the post-step states.
+- ``violations`` = #{k = 1..T : |q_k| > pi} (the env's ``info["constraint_violation"]``).
+- ``success`` = 1 if |q_k - pi| < 0.2 rad for the last 20 post-step states, else 0.
+- ``time_to_upright`` [s] = dt * k_up, where k_up is the smallest k in 1..T such that
+  |q_j - pi| < 0.2 rad for every j = k .. T (the pole comes up at step k_up and stays);
+  null if |q_T - pi| >= 0.2.
+- ``estimation_error`` [-] = ||theta_hat_T - theta*||_2 (final, theta in (kg, m) units);
+  ``estimation_error_mean`` = its mean over steps 1..T; ``rel_error_mass`` /
+  ``rel_error_length`` = |theta_hat_T - theta*| / theta* per component.
+- ``coverage`` = 1 if the final credible region contains theta*, 0 if not.
+- ``final_radius`` = eps_T, the last ambiguity radius.
+- ``act_time_median/p95/max`` [s]: wall time of ``agent.act`` per step.
+- ``regret`` = total_cost / the oracle's total_cost on the same episode (see the report).
+
+Agent diagnostics that are missing give NaN here and null in the results file.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from riskmpc.evaluation.trajectory import Trajectory
+
+UPRIGHT_TOLERANCE = 0.2   # rad
+SUCCESS_WINDOW = 20       # last post-step states that must be upright
+
+
+@dataclass(frozen=True)
+class MetricInfo:
+    """How a metric is labelled in tables and plots."""
+
+    label: str
+    unit: str
+    timing: bool = False  # wall-clock: varies between runs, excluded from exact comparisons
+
+
+METRICS: dict[str, MetricInfo] = {
+    "total_cost": MetricInfo("total cost", ""),
+    "tracking_error": MetricInfo("tracking error", "rad^2"),
+    "estimation_error": MetricInfo("estimation error (final)", ""),
+    "violations": MetricInfo("angle violations", "steps"),
+    "success": MetricInfo("swing-up success", "fraction"),
+    "time_to_upright": MetricInfo("time to upright", "s"),
+    "estimation_error_mean": MetricInfo("estimation error (mean over time)", ""),
+    "rel_error_mass": MetricInfo("relative error of m (final)", ""),
+    "rel_error_length": MetricInfo("relative error of l (final)", ""),
+    "coverage": MetricInfo("credible region covers theta*", "fraction"),
+    "final_radius": MetricInfo("final ambiguity radius", ""),
+    "solver_failures": MetricInfo("solver failures", "steps"),
+    "act_time_median": MetricInfo("act time median", "s", timing=True),
+    "act_time_p95": MetricInfo("act time p95", "s", timing=True),
+    "act_time_max": MetricInfo("act time max", "s", timing=True),
+}
+#: Derived across agents in the report, not per episode.
+REGRET = MetricInfo("regret (cost / oracle cost)", "")
+
+
+def upright(q: np.ndarray) -> np.ndarray:
+    """Whether each angle ``q`` [rad] is within :data:`UPRIGHT_TOLERANCE` of pi."""
+    return np.abs(np.asarray(q) - math.pi) < UPRIGHT_TOLERANCE
+
+
+def estimation_errors(traj: Trajectory) -> np.ndarray:
+    """``||theta_hat_k - theta*||_2`` for k = 1..T, shape ``(T,)`` (NaN without estimates)."""
+    return np.linalg.norm(traj.estimate - traj.theta_true, axis=-1)
+
+
+def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
+    """All per-episode metrics of :data:`METRICS` (NaN where undefined); ``dt`` [s]."""
+    q = traj.states[1:, 2]
+    up = upright(q)
+    # k_up: one past the last step that is not upright (1-based step index)
+    not_up = np.flatnonzero(~up)
+    k_up = (int(not_up[-1]) + 2) if not_up.size else 1
+    errors = estimation_errors(traj)
+    final_est = traj.estimate[-1] if len(traj.estimate) else np.full(2, np.nan)
+    rel = np.abs(final_est - traj.theta_true) / traj.theta_true
+    act = traj.act_time
+    return {
+        "total_cost": float(np.sum(traj.stage_costs)),
+        "tracking_error": float(np.mean((q - math.pi) ** 2)),
+        "estimation_error": float(errors[-1]) if errors.size else math.nan,
+        "violations": float(np.sum(traj.violations)),
+        "success": float(len(up) >= SUCCESS_WINDOW and bool(np.all(up[-SUCCESS_WINDOW:]))),
+        "time_to_upright": dt * k_up if k_up <= len(q) else math.nan,
+        "estimation_error_mean": _nanmean(errors),
+        "rel_error_mass": float(rel[0]),
+        "rel_error_length": float(rel[1]),
+        "coverage": float(traj.covered),
+        "final_radius": float(traj.radius[-1]) if traj.radius.size else math.nan,
+        "solver_failures": _last_finite(traj.solver_failures),
+        "act_time_median": float(np.median(act)),
+        "act_time_p95": float(np.percentile(act, 95)),
+        "act_time_max": float(np.max(act)),
+    }
+
+
+def _nanmean(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else math.nan
+
+
+def _last_finite(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(finite[-1]) if finite.size else math.nan

@@ -1,0 +1,280 @@
+"""Run configurations: the shipped presets (``paper``, ``default``) and users' TOML files.
+
+A preset is a TOML file; every key is optional and defaults to the paper's setting::
+
+    description = "free text"
+    episodes = 50                 # Monte Carlo episodes per agent
+    seed = 0                      # root seed (see riskmpc.evaluation.seeding)
+    max_steps = 100               # steps per episode
+    agents = "all"                # or a list of installed agent names
+    [env]
+    params = [0.2, 0.5]           # true theta = (m [kg], l [m]), or "prior" (drawn per episode)
+    noise_std = 0.01              # sigma_w
+    mass_bounds = [0.05, 0.5]     # prior support of m [kg]
+    length_bounds = [0.25, 1.0]   # prior support of l [m]
+    initial_state = [0, 0, 0, 0]  # x0 [m, m/s, rad, rad/s]
+    [agent.risk-averse]           # keyword config of one agent (its Config fields)
+    horizon = 5
+
+Everything is checked before anything runs; errors are :class:`PresetError` with a
+message that says what is wrong and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from riskmpc.agents.base import ConfigError
+from riskmpc.agents.registry import AgentLoadError, DuplicateAgentError, list_agents, load_agent_class
+from riskmpc.envs.model import CartPoleModel
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+PAPER_THETA = (0.2, 0.5)
+_TOP_KEYS = {"description", "episodes", "seed", "max_steps", "agents", "env", "agent"}
+_ENV_KEYS = {"params", "noise_std", "mass_bounds", "length_bounds", "initial_state"}
+
+
+class PresetError(ValueError):
+    """A preset or its overrides are invalid; the message says what is allowed."""
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """The plant of a run.
+
+    Attributes:
+        params: fixed true theta ``(m [kg], l [m])``, or None to draw it from the prior
+            per episode.
+        noise_std: sigma_w of the process noise.
+        mass_bounds, length_bounds: prior support of m [kg] and l [m].
+        initial_state: x0 ``(4,)`` [m, m/s, rad, rad/s].
+    """
+
+    params: tuple[float, float] | None = PAPER_THETA
+    noise_std: float = 0.01
+    mass_bounds: tuple[float, float] = (0.05, 0.5)
+    length_bounds: tuple[float, float] = (0.25, 1.0)
+    initial_state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    def model(self) -> CartPoleModel:
+        """The public :class:`CartPoleModel` every agent of the run is built from."""
+        return CartPoleModel(noise_std=self.noise_std, mass_bounds=self.mass_bounds,
+                             length_bounds=self.length_bounds)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A fully resolved run: what to run, how often, on which plant, with which seeds.
+
+    Attributes:
+        name: preset name or file stem (names the default output folder).
+        episodes: episodes per agent; episode indices are ``0 .. episodes-1``.
+        seed: root seed.
+        max_steps: steps per episode.
+        env: the plant.
+        agents: agent names to run, in report order.
+        agent_configs: keyword config per agent in ``agents`` (missing = agent defaults).
+    """
+
+    name: str
+    episodes: int = 50
+    seed: int = 0
+    max_steps: int = 100
+    env: EnvSpec = field(default_factory=EnvSpec)
+    agents: tuple[str, ...] = ()
+    agent_configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-JSON form, stored with the results and compared on ``--resume``."""
+        out = asdict(self)
+        out["env"]["params"] = None if self.env.params is None else list(self.env.params)
+        return _jsonable(out)
+
+
+def preset_names() -> list[str]:
+    """Presets shipped with the package."""
+    folder = resources.files("riskmpc.evaluation") / "presets"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def read_preset(source: str) -> tuple[str, dict[str, Any]]:
+    """``(name, raw TOML table)`` of a shipped preset name or a path to a TOML file."""
+    path = Path(source)
+    if source.endswith(".toml") or path.exists():
+        if not path.is_file():
+            raise PresetError(f"preset file {source!r} does not exist; give a TOML file or one "
+                              f"of the presets {preset_names()}")
+        text, name = path.read_text(encoding="utf-8"), path.stem
+    elif source in preset_names():
+        text = (resources.files("riskmpc.evaluation") / "presets" / f"{source}.toml").read_text(
+            encoding="utf-8")
+        name = source
+    else:
+        raise PresetError(f"unknown preset {source!r}; give one of {preset_names()} or a path "
+                          "to a .toml file")
+    try:
+        return name, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise PresetError(f"preset {source!r} is not valid TOML: {exc}") from None
+
+
+def load_run_config(source: str = "default", *, agents: list[str] | None = None,
+                    episodes: int | None = None, seed: int | None = None
+                    ) -> tuple[RunConfig, list[str]]:
+    """Resolve a preset (name or file) with command-line overrides.
+
+    Returns the config and a list of warnings (e.g. a config table for an agent that is
+    not installed and not selected). Raises :class:`PresetError` on any invalid input.
+    """
+    name, raw = read_preset(source)
+    if agents is not None:
+        raw["agents"] = agents[0] if agents == ["all"] else list(agents)
+    if episodes is not None:
+        raw["episodes"] = episodes
+    if seed is not None:
+        raw["seed"] = seed
+    return parse_run_config(name, raw)
+
+
+def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[str]]:
+    """Validate a raw TOML table (see the module docstring) into a :class:`RunConfig`."""
+    _check_keys("the preset", raw, _TOP_KEYS)
+    if not isinstance(raw.get("description", ""), str):
+        raise PresetError("'description' must be a string")
+    episodes = _integer(raw, "episodes", 50, minimum=1)
+    seed = _integer(raw, "seed", 0, minimum=0)
+    max_steps = _integer(raw, "max_steps", 100, minimum=1)
+    env = _parse_env(raw.get("env", {}))
+    installed = sorted(list_agents())
+    selected = _parse_agent_names(raw.get("agents", "all"), installed)
+    tables = raw.get("agent", {})
+    if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
+        raise PresetError("'agent' must hold one table per agent, e.g. [agent.nominal] with "
+                          "horizon = 5")
+    warnings = [f"[agent.{a}] ignored: agent {a!r} is not installed (installed: {installed})"
+                for a in tables if a not in installed]
+    configs = {a: _tuples(tables[a]) for a in selected if a in tables}
+    return RunConfig(name=name, episodes=episodes, seed=seed, max_steps=max_steps, env=env,
+                     agents=tuple(selected), agent_configs=configs), warnings
+
+
+def check_agents(config: RunConfig) -> dict[str, str]:
+    """Build every selected agent once to check its config before anything runs.
+
+    Returns ``{agent: error}`` for agents that cannot be loaded (a broken plug-in or a
+    name registered twice): they fail alone, their episodes are recorded with this error.
+    Raises :class:`PresetError` for an invalid agent config (unknown key or bad value).
+    """
+    model = config.env.model()
+    broken: dict[str, str] = {}
+    for name in config.agents:
+        try:
+            cls = load_agent_class(name)
+        except (AgentLoadError, DuplicateAgentError) as exc:
+            broken[name] = str(exc)
+            continue
+        kwargs = dict(config.agent_configs.get(name, {}))
+        if getattr(cls, "requires_true_params", False):
+            kwargs["params"] = tuple((model.prior_low + model.prior_high) / 2)
+        try:
+            cls(model, **kwargs)
+        except ConfigError as exc:
+            raise PresetError(f"[agent.{name}]: {exc}") from None
+        except Exception as exc:  # a plug-in whose constructor crashes fails alone too
+            broken[name] = f"agent {name!r} could not be built: {type(exc).__name__}: {exc}"
+    return broken
+
+
+# --- helpers -----------------------------------------------------------------------------
+def _check_keys(where: str, table: Any, allowed: set[str]) -> None:
+    if not isinstance(table, dict):
+        raise PresetError(f"{where} must be a table with keys {sorted(allowed)}")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise PresetError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+
+
+def _integer(table: dict[str, Any], key: str, default: int, minimum: int) -> int:
+    value = table.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise PresetError(f"{key!r} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _numbers(value: Any, key: str, n: int) -> tuple[float, ...]:
+    if (not isinstance(value, (list, tuple)) or len(value) != n
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+            or not all(math.isfinite(v) for v in value)):
+        raise PresetError(f"env.{key} must be a list of {n} finite numbers, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _parse_env(table: Any) -> EnvSpec:
+    _check_keys("[env]", table, _ENV_KEYS)
+    defaults = EnvSpec()
+    params = table.get("params", list(PAPER_THETA))
+    if params == "prior":
+        theta = None
+    elif isinstance(params, str):
+        raise PresetError(f"env.params must be \"prior\" or [mass, length], got {params!r}")
+    else:
+        theta = _numbers(params, "params", 2)
+        if min(theta) <= 0:
+            raise PresetError(f"env.params must be positive [mass kg, length m], got {params!r}")
+    noise = table.get("noise_std", defaults.noise_std)
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)):
+        raise PresetError(f"env.noise_std must be a number >= 0, got {noise!r}")
+    spec = EnvSpec(params=theta, noise_std=float(noise),
+                   mass_bounds=_numbers(table.get("mass_bounds", defaults.mass_bounds),
+                                        "mass_bounds", 2),
+                   length_bounds=_numbers(table.get("length_bounds", defaults.length_bounds),
+                                          "length_bounds", 2),
+                   initial_state=_numbers(table.get("initial_state", defaults.initial_state),
+                                          "initial_state", 4))
+    try:
+        spec.model()
+    except ValueError as exc:
+        raise PresetError(f"[env]: {exc}") from None
+    return spec
+
+
+def _parse_agent_names(value: Any, installed: list[str]) -> list[str]:
+    if value == "all":
+        return installed
+    if (not isinstance(value, list) or not value
+            or not all(isinstance(v, str) for v in value)):
+        raise PresetError(f"'agents' must be \"all\" or a non-empty list of agent names, got "
+                          f"{value!r}; installed: {installed}")
+    unknown = [v for v in value if v not in installed]
+    if unknown:
+        raise PresetError(f"unknown agent(s) {unknown}; installed: {installed} (see `riskmpc "
+                          "agents`)")
+    if len(set(value)) != len(value):
+        raise PresetError(f"'agents' lists an agent twice: {value}")
+    return list(value)
+
+
+def _tuples(value: Any) -> Any:
+    """TOML arrays as tuples (agent configs are frozen dataclasses)."""
+    if isinstance(value, list):
+        return tuple(_tuples(v) for v in value)
+    if isinstance(value, dict):
+        return {k: _tuples(v) for k, v in value.items()}
+    return value
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    return value

@@ -1,0 +1,81 @@
+"""The paired Monte Carlo run: plan the missing (agent, episode) pairs, run, store."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from riskmpc.evaluation.backends import run_tasks
+from riskmpc.evaluation.episode import tasks_for
+from riskmpc.evaluation.presets import RunConfig, check_agents
+from riskmpc.evaluation.store import ResultsStore
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a call of :func:`evaluate` did.
+
+    Attributes:
+        out: the results folder.
+        ran: episodes run now (ok + failed).
+        failed: episodes that failed now.
+        skipped: pairs already in the folder (``resume``).
+        failed_total: failed records in the folder after the run.
+        notes: what the store noticed (a truncated line, duplicates) and broken agents.
+    """
+
+    out: Path
+    ran: int
+    failed: int
+    skipped: int
+    failed_total: int
+    notes: tuple[str, ...]
+
+
+def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
+             workers: int | None = None, scheduler: str | None = None, resume: bool = False,
+             progress: bool = True, log: Callable[[str], None] | None = None) -> RunResult:
+    """Run every (agent, episode) pair of ``config`` that ``out`` does not hold yet.
+
+    Agent configs are checked first (an invalid one raises
+    :class:`~riskmpc.evaluation.presets.PresetError` before anything runs); an agent
+    that cannot be loaded fails its own episodes. With ``resume``, ``out`` must exist
+    and hold a run of the same config; without it, ``out`` must not hold a run.
+    """
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    broken = check_agents(config)
+    notes = [f"agent {name!r} cannot run; its episodes fail: {msg}" for name, msg in broken.items()]
+    store = (ResultsStore.open(out, config.to_json()) if resume
+             else ResultsStore.create(out, config.to_json()))
+    notes = store.notes + notes
+    for note in notes:
+        log(note)
+    done = store.done()
+    keys = [(a, e) for e in range(config.episodes) for a in config.agents if (a, e) not in done]
+    ran = failed = 0
+    bar = _progress(len(keys), progress)
+    try:
+        for outcome in run_tasks(tasks_for(config, keys), backend, workers=workers,
+                                 scheduler=scheduler):
+            if not store.add(outcome.record, outcome.trajectory):
+                continue
+            ran += 1
+            if outcome.record["status"] != "ok":
+                failed += 1
+                bar.write(f"{outcome.record['agent']} episode {outcome.record['episode']} "
+                          f"failed: {outcome.record['error']}", file=sys.stderr)
+            bar.update(1)
+    finally:
+        bar.close()
+    failed_total = sum(r["status"] != "ok" for r in store.records())
+    return RunResult(out=Path(out), ran=ran, failed=failed, skipped=len(done),
+                     failed_total=failed_total, notes=tuple(notes))
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr, disable=not enabled,
+                dynamic_ncols=True)

@@ -1,0 +1,116 @@
+"""The per-step record of one episode, as kept for the metrics and the plots."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: Diagnostics keys copied per step from ``agent.diagnostics()`` (NaN when missing).
+VECTOR_DIAGNOSTICS = ("estimate", "estimate_low", "estimate_high")
+SCALAR_DIAGNOSTICS = ("radius", "solve_time", "iterations", "solver_failures", "ess", "degenerate")
+
+
+@dataclass
+class Trajectory:
+    """One episode of T steps. Missing agent diagnostics are NaN.
+
+    Attributes:
+        states: ``(T+1, 4)`` x_0 .. x_T [m, m/s, rad, rad/s] (x_k+1 after the k-th action).
+        actions: ``(T,)`` applied force u_k [N] (after the env's clipping).
+        stage_costs: ``(T,)`` c(x_k, u_k) from the env's ``info["stage_cost"]``.
+        violations: ``(T,)`` 1.0 where ``|q_{k+1}| > pi`` (``info["constraint_violation"]``).
+        estimate, estimate_low, estimate_high: ``(T, 2)`` theta estimate [kg, m] after
+            step k and the bounding box of its credible region.
+        radius: ``(T,)`` ambiguity radius eps_k. solve_time: ``(T,)`` [s], agent-reported.
+        iterations, solver_failures, ess, degenerate: ``(T,)`` agent-reported.
+        act_time, step_time: ``(T,)`` wall time of ``agent.act`` and ``env.step`` [s].
+        theta_true: ``(2,)`` the episode's true (m [kg], l [m]).
+        covered: ``()`` 1.0 / 0.0 whether the final credible region contains theta_true,
+            NaN if the agent has none.
+    """
+
+    states: NDArray[np.float64]
+    actions: NDArray[np.float64]
+    stage_costs: NDArray[np.float64]
+    violations: NDArray[np.float64]
+    estimate: NDArray[np.float64]
+    estimate_low: NDArray[np.float64]
+    estimate_high: NDArray[np.float64]
+    radius: NDArray[np.float64]
+    solve_time: NDArray[np.float64]
+    iterations: NDArray[np.float64]
+    solver_failures: NDArray[np.float64]
+    ess: NDArray[np.float64]
+    degenerate: NDArray[np.float64]
+    act_time: NDArray[np.float64]
+    step_time: NDArray[np.float64]
+    theta_true: NDArray[np.float64]
+    covered: NDArray[np.float64]
+
+    #: Arrays that hold wall-clock times: they differ between runs, nothing else may.
+    TIMING = ("solve_time", "act_time", "step_time")
+
+    def to_arrays(self) -> dict[str, NDArray[np.float64]]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: Any) -> "Trajectory":
+        return cls(**{f.name: np.asarray(arrays[f.name]) for f in fields(cls)})
+
+
+class TrajectoryRecorder:
+    """Collects one episode step by step; :meth:`finish` returns the :class:`Trajectory`."""
+
+    def __init__(self, x0: NDArray[np.float64], theta_true: NDArray[np.float64]) -> None:
+        self._states = [np.asarray(x0, dtype=float)]
+        self._theta = np.asarray(theta_true, dtype=float)
+        self._rows: dict[str, list[Any]] = {k: [] for k in (
+            "actions", "stage_costs", "violations", "act_time", "step_time",
+            *VECTOR_DIAGNOSTICS, *SCALAR_DIAGNOSTICS)}
+
+    def add(self, *, state: NDArray[np.float64], info: dict[str, Any],
+            diagnostics: dict[str, Any], act_time: float, step_time: float) -> None:
+        """Record step k: the new state x_{k+1}, the env's info and the agent's diagnostics."""
+        self._states.append(np.asarray(state, dtype=float))
+        rows = self._rows
+        rows["actions"].append(float(info["applied_force"]))
+        rows["stage_costs"].append(float(info["stage_cost"]))
+        rows["violations"].append(float(bool(info["constraint_violation"])))
+        rows["act_time"].append(act_time)
+        rows["step_time"].append(step_time)
+        for key in VECTOR_DIAGNOSTICS:
+            rows[key].append(_vector(diagnostics.get(key)))
+        for key in SCALAR_DIAGNOSTICS:
+            rows[key].append(_scalar(diagnostics.get(key)))
+
+    def finish(self, covered: bool | None) -> Trajectory:
+        arrays = {k: np.array(v, dtype=float) for k, v in self._rows.items()}
+        for key in VECTOR_DIAGNOSTICS:
+            arrays[key] = arrays[key].reshape(-1, 2)
+        return Trajectory(states=np.array(self._states), theta_true=self._theta,
+                          covered=np.array(np.nan if covered is None else float(covered)),
+                          **arrays)
+
+
+def _vector(value: Any) -> NDArray[np.float64]:
+    if value is None:
+        return np.full(2, np.nan)
+    try:
+        arr = np.asarray(value, dtype=float).reshape(2)
+    except (TypeError, ValueError):
+        return np.full(2, np.nan)
+    return arr
+
+
+def _scalar(value: Any) -> float:
+    if value is None:
+        return math.nan
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return math.nan
+    return out
