@@ -60,7 +60,8 @@ def plot_metrics(summary: dict[str, dict[str, Stat]], path: Path, n_episodes: in
                 ax.text(xi, 0, "n/a", ha="center", va="bottom", fontsize=8)
         info = METRICS[metric]
         ax.set_title(info.label)
-        ax.set_ylabel(info.unit or "value")
+        if info.unit:
+            ax.set_ylabel(info.unit)
         ax.set_xticks(x, agents, rotation=35, ha="right")
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)

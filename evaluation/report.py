@@ -40,7 +40,7 @@ def _label(metric: str) -> str:
 def _fmt(x: float | None) -> str:
     if x is None or not math.isfinite(x):
         return "n/a"
-    return f"{x:.4g}"
+    return f"{x:.0f}" if 1e3 <= abs(x) < 1e7 else f"{x:.4g}"
 
 
 def _rows(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...]) -> list[list[str]]:

@@ -54,7 +54,8 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
         log(note)
     done = store.done()
     keys = [(a, e) for e in range(config.episodes) for a in config.agents if (a, e) not in done]
-    ran = failed = 0
+    ran = 0
+    failed_agents: dict[str, int] = {}
     bar = _progress(len(keys), progress)
     try:
         for outcome in run_tasks(tasks_for(config, keys), backend, workers=workers,
@@ -62,20 +63,24 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
             if not store.add(outcome.record, outcome.trajectory):
                 continue
             ran += 1
-            if outcome.record["status"] != "ok":
-                failed += 1
-                bar.write(f"{outcome.record['agent']} episode {outcome.record['episode']} "
-                          f"failed: {outcome.record['error']}", file=sys.stderr)
+            rec = outcome.record
+            if rec["status"] != "ok":
+                failed_agents[rec["agent"]] = failed_agents.get(rec["agent"], 0) + 1
+                if failed_agents[rec["agent"]] == 1:  # the first error of an agent, not all
+                    bar.write(f"{rec['agent']} episode {rec['episode']} failed: {rec['error']}",
+                              file=sys.stderr)
             bar.update(1)
     finally:
         bar.close()
+    for agent, count in failed_agents.items():
+        log(f"{agent}: {count} episode(s) failed")
     failed_total = sum(r["status"] != "ok" for r in store.records())
-    return RunResult(out=Path(out), ran=ran, failed=failed, skipped=len(done),
+    return RunResult(out=Path(out), ran=ran, failed=sum(failed_agents.values()), skipped=len(done),
                      failed_total=failed_total, notes=tuple(notes))
 
 
 def _progress(total: int, enabled: bool):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr, disable=not enabled,
-                dynamic_ncols=True)
+    return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr,
+                disable=not enabled or total == 0, dynamic_ncols=True)

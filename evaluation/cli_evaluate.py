@@ -1,0 +1,84 @@
+"""``riskmpc evaluate``: the paired Monte Carlo comparison, with its report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from riskmpc.evaluation.backends import BACKENDS
+from riskmpc.evaluation.presets import PresetError, load_run_config, preset_names
+from riskmpc.evaluation.store import StoreError
+
+EXIT_FAILED_EPISODES = 1
+EXIT_BAD_INPUT = 2
+
+
+def _agent_list(text: str) -> list[str]:
+    return [a for a in text.replace(",", " ").split() if a]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="run the paired Monte Carlo comparison and write its report",
+        description="Run every agent of a preset on the same episodes (same true theta, same "
+                    "noise), write one JSON line and one trajectory file per episode as it "
+                    "finishes, then the report (summary table, paired tests, figures).",
+        epilog="exit codes: 0 all episodes ran, 1 some episode failed (see report.md), "
+               "2 invalid input or results folder")
+    p.add_argument("preset", nargs="?", default="default", metavar="PRESET|FILE",
+                   help=f"a shipped preset {preset_names()} or a TOML file (default: default)")
+    p.add_argument("--agents", type=_agent_list, default=None, metavar="A,B,...",
+                   help="agents to run instead of the preset's ('all' = every installed agent)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per agent")
+    p.add_argument("--seed", type=int, default=None, help="root seed (>= 0)")
+    p.add_argument("--backend", choices=BACKENDS, default="process",
+                   help="where episodes run (default: process, a local pool)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes for process/dask (default: number of cores)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="address of a running Dask scheduler (with --backend dask); without "
+                        "it a local Dask cluster is started")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="results folder (default: runs/<preset>-<UTC timestamp>)")
+    p.add_argument("--resume", action="store_true",
+                   help="complete the run in --out: run exactly the missing (agent, episode) "
+                        "pairs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from riskmpc.evaluation.report import write_report
+    from riskmpc.evaluation.runner import evaluate
+
+    try:
+        config, warnings = load_run_config(args.preset, agents=args.agents,
+                                           episodes=args.episodes, seed=args.seed)
+    except PresetError as exc:
+        print(f"riskmpc evaluate: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    if args.resume and args.out is None:
+        print("riskmpc evaluate: error: --resume needs --out DIR (the run to complete)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = args.out or Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    try:
+        result = evaluate(config, out, backend=args.backend, workers=args.workers,
+                          scheduler=args.scheduler, resume=args.resume,
+                          progress=not args.no_progress)
+    except (PresetError, StoreError, ValueError) as exc:
+        print(f"riskmpc evaluate: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(write_report(out, figures=not args.no_figures))
+    print(f"\n{result.ran} episode(s) run, {result.skipped} already done; results and report "
+          f"in {out}/ (report.md)")
+    if result.failed_total:
+        print(f"riskmpc evaluate: {result.failed_total} episode(s) failed; see "
+              f"{out}/report.md and {out}/results.jsonl", file=sys.stderr)
+        return EXIT_FAILED_EPISODES
+    return 0

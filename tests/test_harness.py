@@ -1,0 +1,457 @@
+"""The evaluation harness: seeds, metrics, results store, resume, backends, presets, report."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from riskmpc.envs.model import CartPoleModel
+from riskmpc.evaluation import metrics as M
+from riskmpc.evaluation.episode import run_task, tasks_for
+from riskmpc.evaluation.presets import (PresetError, check_agents, load_run_config,
+                                        parse_run_config, read_preset)
+from riskmpc.evaluation.report import write_report
+from riskmpc.evaluation.runner import evaluate
+from riskmpc.evaluation.seeding import episode_seeds
+from riskmpc.evaluation.store import ResultsStore, StoreError, strict_json
+from riskmpc.evaluation.summary import describe, metric_values, paired_tests, summarise
+from riskmpc.evaluation.trajectory import Trajectory, TrajectoryRecorder
+
+TESTS = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def plugins(tmp_path_factory):
+    """The test agents of ``test_harness_agents`` installed as a plug-in, here and in
+    every child process."""
+    mp = pytest.MonkeyPatch()
+    root = tmp_path_factory.mktemp("plugins")
+    path = os.pathsep.join([str(root), str(TESTS)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
+    mp.setenv("PYTHONPATH", path)
+    mp.syspath_prepend(str(TESTS))
+    mp.syspath_prepend(str(root))
+    helper = importlib.import_module("test_harness_agents")
+    helper.install_distribution(root, "harness-test-agents", helper.TEST_AGENTS)
+    importlib.invalidate_caches()
+    yield root
+    mp.undo()
+
+
+def config_of(agents, episodes=3, params=(0.2, 0.5), **extra):
+    raw = {"episodes": episodes, "agents": list(agents),
+           "env": {"params": "prior" if params is None else list(params)}, **extra}
+    config, _ = parse_run_config("test", raw)
+    return config
+
+
+def comparable(store):
+    """Records and trajectories without wall-clock fields: what must be bit-identical."""
+    out = {}
+    for rec in store.records():
+        rec = {k: v for k, v in rec.items() if k not in ("wall_time", "traceback")}
+        if rec["metrics"]:
+            rec["metrics"] = {k: v for k, v in rec["metrics"].items() if not M.METRICS[k].timing}
+        arrays = {}
+        if rec["status"] == "ok":
+            arrays = {k: v for k, v in store.trajectory(rec).to_arrays().items()
+                      if k not in Trajectory.TIMING}
+        out[(rec["agent"], rec["episode"])] = (rec, arrays)
+    return out
+
+
+def assert_identical(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key][0] == b[key][0], key
+        for name, arr in a[key][1].items():
+            np.testing.assert_array_equal(arr, b[key][1][name], err_msg=f"{key} {name}")
+
+
+# --- seeds -------------------------------------------------------------------------------
+def test_seeds_depend_only_on_root_and_episode():
+    forward = [episode_seeds(7, e) for e in range(5)]
+    backward = [episode_seeds(7, e) for e in reversed(range(5))][::-1]
+    assert forward == backward
+    assert len({s.env for s in forward}) == 5
+    for s in forward:
+        assert len({s.env, s.theta, s.agent}) == 3
+    assert episode_seeds(8, 0) != episode_seeds(7, 0)
+    with pytest.raises(ValueError, match=">= 0"):
+        episode_seeds(-1, 0)
+
+
+def test_episode_result_does_not_depend_on_order_or_batch(plugins):
+    config = config_of(["swingup"], episodes=4, params=None)
+    tasks = tasks_for(config, [("swingup", e) for e in range(4)])
+    in_order = [run_task(t) for t in tasks]
+    alone = run_task(tasks_for(config, [("swingup", 2)])[0])
+    for name in ("states", "estimate", "actions"):
+        np.testing.assert_array_equal(getattr(in_order[2].trajectory, name),
+                                      getattr(alone.trajectory, name))
+    assert in_order[2].record["metrics"]["total_cost"] == alone.record["metrics"]["total_cost"]
+
+
+def test_every_agent_meets_the_same_truth_and_noise(plugins, tmp_path):
+    config = config_of(["swingup", "random"], episodes=3, params=None)
+    evaluate(config, tmp_path / "run", backend="serial", progress=False)
+    store = ResultsStore.open(tmp_path / "run")
+    model = config.env.model()
+    by_episode = {}
+    for rec in store.records():
+        traj = store.trajectory(rec)
+        theta = np.array(rec["theta_true"])
+        assert model.in_support(theta)
+        noise = traj.states[1:] - model.step(traj.states[:-1], traj.actions, theta)
+        by_episode.setdefault(rec["episode"], []).append((theta, noise, rec["seeds"]))
+    thetas = [runs[0][0] for runs in by_episode.values()]
+    assert len({tuple(t) for t in thetas}) == 3  # drawn per episode
+    for runs in by_episode.values():
+        (t0, w0, s0), (t1, w1, s1) = runs
+        np.testing.assert_array_equal(t0, t1)
+        np.testing.assert_allclose(w0, w1, atol=1e-12)  # same noise despite different forces
+        assert s0 == s1
+        assert 0.005 < np.std(w0) < 0.02  # sigma_w = 0.01: the noise really is there
+
+
+# --- metrics -----------------------------------------------------------------------------
+def synthetic(q_post, estimate=None, covered=None):
+    """A trajectory with the given post-step angles (T,), at rest at p = 0, u = 0."""
+    model = CartPoleModel()
+    theta = np.array([0.2, 0.5])
+    rec = TrajectoryRecorder(np.zeros(4), theta)
+    prev = np.zeros(4)
+    for q in q_post:
+        state = np.array([0.0, 0.0, q, 0.0])
+        cost = float(model.stage_cost(prev, 0.0))
+        diag = {} if estimate is None else {"estimate": estimate, "radius": 0.1}
+        rec.add(state=state, info={"applied_force": 0.0, "stage_cost": cost,
+                                   "constraint_violation": abs(q) > math.pi},
+                diagnostics=diag, act_time=1e-3, step_time=1e-4)
+        prev = state
+    return rec.finish(covered)
+
+
+def test_metrics_of_a_known_trajectory():
+    q = np.r_[np.zeros(59), np.full(41, math.pi + 0.1)]
+    traj = synthetic(q, estimate=[0.25, 0.5], covered=True)
+    m = M.episode_metrics(traj, dt=0.05)
+    assert m["tracking_error"] == pytest.approx((59 * math.pi ** 2 + 41 * 0.01) / 100)
+    assert m["violations"] == 41
+    assert m["success"] == 1.0
+    assert m["time_to_upright"] == pytest.approx(60 * 0.05)
+    assert m["estimation_error"] == pytest.approx(0.05)
+    assert m["rel_error_mass"] == pytest.approx(0.25) and m["rel_error_length"] == 0.0
+    assert m["coverage"] == 1.0 and m["final_radius"] == 0.1
+    # total cost: 1 step at the start state x0 = 0 and 99 more at the post-step states
+    model = CartPoleModel()
+    expected = float(model.stage_cost(np.zeros(4), 0.0)) * 60 + 40 * float(
+        model.stage_cost(np.array([0, 0, math.pi + 0.1, 0]), 0.0))
+    assert m["total_cost"] == pytest.approx(expected)
+    assert m["act_time_median"] == pytest.approx(1e-3)
+
+
+def test_success_and_time_to_upright_edge_cases():
+    late = np.r_[np.zeros(85), np.full(15, math.pi)]  # up for the last 15 steps only
+    m = M.episode_metrics(synthetic(late), dt=0.05)
+    assert m["success"] == 0.0 and m["time_to_upright"] == pytest.approx(86 * 0.05)
+    fell = np.r_[np.full(99, math.pi), [0.0]]
+    m = M.episode_metrics(synthetic(fell), dt=0.05)
+    assert m["success"] == 0.0 and math.isnan(m["time_to_upright"])
+    up = np.full(100, math.pi - 0.19)
+    m = M.episode_metrics(synthetic(up), dt=0.05)
+    assert m["success"] == 1.0 and m["time_to_upright"] == pytest.approx(0.05)
+
+
+def test_missing_diagnostics_give_nan_and_null():
+    m = M.episode_metrics(synthetic(np.zeros(100)), dt=0.05)
+    for key in ("estimation_error", "estimation_error_mean", "coverage", "final_radius",
+                "rel_error_mass", "solver_failures"):
+        assert math.isnan(m[key]), key
+    line = strict_json({"metrics": m})
+    assert json.loads(line)["metrics"]["estimation_error"] is None
+
+
+def test_total_cost_is_the_paper_cost_of_the_real_trajectory(plugins):
+    config = config_of(["swingup"], episodes=1)
+    out = run_task(tasks_for(config, [("swingup", 0)])[0])
+    traj, model = out.trajectory, config.env.model()
+    paper = model.stage_cost(traj.states[:-1], traj.actions).sum()
+    assert out.record["metrics"]["total_cost"] == pytest.approx(paper, rel=1e-12)
+    assert out.record["metrics"]["violations"] == np.sum(np.abs(traj.states[1:, 2]) > math.pi)
+    assert out.record["metrics"]["coverage"] in (0.0, 1.0)
+
+
+# --- results store -----------------------------------------------------------------------
+def _never(name):
+    raise AssertionError(f"non-strict JSON constant {name}")
+
+
+def test_results_are_strict_json_with_nulls(plugins, tmp_path):
+    evaluate(config_of(["random", "swingup"], episodes=2), tmp_path, backend="serial",
+             progress=False)
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    records = [json.loads(line, parse_constant=_never) for line in lines]
+    rnd = next(r for r in records if r["agent"] == "random")
+    assert rnd["metrics"]["estimation_error"] is None
+    assert rnd["status"] == "ok" and Path(tmp_path / rnd["trajectory"]).is_file()
+
+
+def test_store_refuses_to_mix_runs(plugins, tmp_path):
+    config = config_of(["random"], episodes=2)
+    evaluate(config, tmp_path, backend="serial", progress=False)
+    with pytest.raises(StoreError, match="--resume"):
+        evaluate(config, tmp_path, backend="serial", progress=False)
+    with pytest.raises(StoreError, match=r"different config \(differs in \['seed'\]\)"):
+        evaluate(config_of(["random"], episodes=2, seed=5), tmp_path, backend="serial",
+                 resume=True, progress=False)
+    with pytest.raises(StoreError, match="not a riskmpc results folder"):
+        evaluate(config, tmp_path / "missing", backend="serial", resume=True, progress=False)
+
+
+def test_truncated_last_line_is_dropped_reported_and_rerun(plugins, tmp_path):
+    config = config_of(["random"], episodes=3)
+    evaluate(config, tmp_path / "ref", backend="serial", progress=False)
+    evaluate(config, tmp_path / "cut", backend="serial", progress=False)
+    path = tmp_path / "cut" / "results.jsonl"
+    lines = path.read_bytes().splitlines(keepends=True)
+    path.write_bytes(b"".join(lines[:2]) + lines[2][:40])  # killed while writing line 3
+    result = evaluate(config, tmp_path / "cut", backend="serial", resume=True, progress=False)
+    assert result.ran == 1 and result.skipped == 2
+    assert any("truncated last line" in n for n in result.notes)
+    assert_identical(comparable(ResultsStore.open(tmp_path / "ref")),
+                     comparable(ResultsStore.open(tmp_path / "cut")))
+    path.write_bytes(b"{not json\n" + path.read_bytes())
+    with pytest.raises(StoreError, match="line 1 is not valid JSON"):
+        ResultsStore.open(tmp_path / "cut")
+
+
+def test_duplicate_results_are_ignored(plugins, tmp_path):
+    config = config_of(["random"], episodes=1)
+    store = ResultsStore.create(tmp_path, config.to_json())
+    outcome = run_task(tasks_for(config, [("random", 0)])[0])
+    assert store.add(outcome.record, outcome.trajectory)
+    assert not store.add(outcome.record, outcome.trajectory)  # a Dask task that ran twice
+    assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 1
+
+
+def test_kill_and_resume_equals_an_uninterrupted_run(plugins, tmp_path):
+    preset = tmp_path / "slow.toml"
+    preset.write_text('episodes = 6\nagents = ["swingup", "random"]\n[env]\nparams = "prior"\n'
+                      '[agent.swingup]\ndelay = 0.004\n')
+    config, _ = load_run_config(str(preset))
+    evaluate(config, tmp_path / "ref", backend="serial", progress=False)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
+                             str(preset), "--out", str(out), "--workers", "2", "--no-progress"],
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    results = out / "results.jsonl"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if results.exists() and len(results.read_bytes().splitlines()) >= 3:
+            break
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = len(results.read_bytes().splitlines())
+    assert 3 <= done_before < 12, "the run must be killed in the middle"
+    with open(results, "ab") as fh:
+        fh.write(b'{"agent": "swingup", "epis')  # and a line cut in half
+    result = evaluate(config, out, backend="process", workers=2, resume=True, progress=False)
+    assert result.ran == 12 - done_before and result.failed_total == 0
+    keys = [(json.loads(l)["agent"], json.loads(l)["episode"])
+            for l in results.read_text().splitlines()]
+    assert len(keys) == len(set(keys)) == 12  # nothing twice
+    assert_identical(comparable(ResultsStore.open(tmp_path / "ref")),
+                     comparable(ResultsStore.open(out)))
+
+
+# --- backends ----------------------------------------------------------------------------
+def _run_on(backend, tmp_path, plugins, **kwargs):
+    config = config_of(["swingup", "random", "truth"], episodes=4, params=None)
+    out = tmp_path / backend
+    evaluate(config, out, backend=backend, progress=False, **kwargs)
+    return comparable(ResultsStore.open(out))
+
+
+def test_serial_and_process_backends_are_bit_identical(plugins, tmp_path):
+    assert_identical(_run_on("serial", tmp_path, plugins),
+                     _run_on("process", tmp_path, plugins, workers=2))
+
+
+def test_dask_backend_is_bit_identical(plugins, tmp_path):
+    pytest.importorskip("dask.distributed")
+    assert_identical(_run_on("serial", tmp_path, plugins),
+                     _run_on("dask", tmp_path, plugins, workers=2))
+
+
+def test_backend_arguments_are_checked():
+    from riskmpc.evaluation.backends import run_tasks
+
+    with pytest.raises(ValueError, match="choose one of"):
+        run_tasks([], "threads")
+    with pytest.raises(ValueError, match="--scheduler needs --backend dask"):
+        run_tasks([], "process", scheduler="tcp://127.0.0.1:8786")
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        run_tasks([], "process", workers=0)
+
+
+# --- failures ----------------------------------------------------------------------------
+def test_a_failing_agent_fails_alone(plugins, tmp_path):
+    result = evaluate(config_of(["swingup", "failing"], episodes=3), tmp_path,
+                      backend="process", workers=2, progress=False)
+    assert result.failed == result.failed_total == 3
+    records = ResultsStore.open(tmp_path).records()
+    for rec in records:
+        if rec["agent"] == "failing":
+            assert rec["status"] == "error" and rec["error"] == "RuntimeError: boom at step 5"
+            assert "test_harness_agents.py" in rec["traceback"] and rec["trajectory"] is None
+        else:
+            assert rec["status"] == "ok"
+    write_report(tmp_path, figures=False)
+    assert "`failing`: 3 episode(s) failed; first error: RuntimeError: boom at step 5" in (
+        tmp_path / "report.md").read_text()
+
+
+# --- presets -----------------------------------------------------------------------------
+@pytest.mark.parametrize("raw, message", [
+    ({"episode": 5}, r"unknown key\(s\) \['episode'\] in the preset; allowed: \['agent', "),
+    ({"episodes": "ten"}, "'episodes' must be an integer >= 1, got 'ten'"),
+    ({"episodes": 0}, "'episodes' must be an integer >= 1"),
+    ({"episodes": True}, "'episodes' must be an integer"),
+    ({"seed": -3}, "'seed' must be an integer >= 0"),
+    ({"max_steps": 2.5}, "'max_steps' must be an integer"),
+    ({"description": 3}, "'description' must be a string"),
+    ({"env": {"noise": 0.1}}, r"unknown key\(s\) \['noise'\] in \[env\]; allowed: "),
+    ({"env": 3}, "must be a table"),
+    ({"env": {"params": "posterior"}}, "env.params must be \"prior\" or \\[mass, length\\]"),
+    ({"env": {"params": [0.2]}}, "env.params must be a list of 2 finite numbers"),
+    ({"env": {"params": [0.2, -0.5]}}, "env.params must be positive"),
+    ({"env": {"noise_std": "big"}}, "env.noise_std must be a number >= 0"),
+    ({"env": {"noise_std": -0.1}}, r"\[env\]: noise_std must be finite and >= 0"),
+    ({"env": {"mass_bounds": [0.5, 0.1]}}, r"\[env\]: mass_bounds is empty or inverted"),
+    ({"env": {"initial_state": [0, 0, 0]}}, "env.initial_state must be a list of 4"),
+    ({"agents": ["nope"]}, r"unknown agent\(s\) \['nope'\]; installed: \["),
+    ({"agents": []}, "'agents' must be \"all\" or a non-empty list"),
+    ({"agents": "random"}, "'agents' must be \"all\" or a non-empty list"),
+    ({"agents": ["random", "random"]}, "lists an agent twice"),
+    ({"agent": {"random": 3}}, "'agent' must hold one table per agent"),
+])
+def test_bad_presets_are_rejected_with_what_is_allowed(raw, message):
+    with pytest.raises(PresetError, match=message):
+        parse_run_config("bad", raw)
+
+
+@pytest.mark.parametrize("table, message", [
+    ({"gian": 2.0}, r"\[agent.swingup\]: unknown config key\(s\) \['gian'\] for agent "
+                    r"'swingup'; allowed: \['delay', 'gain'\]"),
+    ({"gain": -1.0}, r"\[agent.swingup\]: gain must be > 0"),
+])
+def test_bad_agent_configs_are_rejected_before_running(plugins, tmp_path, table, message):
+    config, _ = parse_run_config("bad", {"agents": ["swingup"], "agent": {"swingup": table}})
+    with pytest.raises(PresetError, match=message):
+        check_agents(config)
+    with pytest.raises(PresetError, match=message):
+        evaluate(config, tmp_path, backend="serial", progress=False)
+    assert not (tmp_path / "results.jsonl").exists()  # nothing ran
+
+
+def test_preset_sources(tmp_path):
+    with pytest.raises(PresetError, match=r"unknown preset 'papr'; give one of \['default', 'paper'\]"):
+        read_preset("papr")
+    with pytest.raises(PresetError, match="does not exist"):
+        read_preset(str(tmp_path / "none.toml"))
+    (tmp_path / "broken.toml").write_text("episodes = [")
+    with pytest.raises(PresetError, match="not valid TOML"):
+        read_preset(str(tmp_path / "broken.toml"))
+    (tmp_path / "mine.toml").write_text("episodes = 2\nagents = [\"random\"]\n[agent.absent]\nx = 1\n")
+    config, warnings = load_run_config(str(tmp_path / "mine.toml"), seed=4)
+    assert (config.name, config.episodes, config.seed, config.agents) == ("mine", 2, 4, ("random",))
+    assert warnings == ["[agent.absent] ignored: agent 'absent' is not installed (installed: "
+                        f"{sorted(__import__('riskmpc.agents').agents.list_agents())})"]
+
+
+def test_shipped_presets():
+    config, _ = load_run_config("default")
+    assert config.episodes == 50 and config.max_steps == 100 and config.agent_configs == {}
+    assert config.env.params == (0.2, 0.5) and config.env.noise_std == 0.01
+    _, paper = read_preset("paper")  # the paper's settings, exactly (Section 7)
+    assert paper["episodes"] == 50 and paper["max_steps"] == 100
+    assert paper["env"] == {"params": [0.2, 0.5], "noise_std": 0.01, "mass_bounds": [0.05, 0.5],
+                            "length_bounds": [0.25, 1.0], "initial_state": [0.0] * 4}
+    for name in ("nominal", "tube", "stochastic", "risk-averse"):
+        assert paper["agent"][name]["horizon"] == 5 and paper["agent"][name]["n_particles"] == 1000
+    assert paper["agent"]["risk-averse"]["level"] == 0.9
+    assert {"level"} & set().union(*(paper["agent"][a] for a in ("nominal", "tube", "stochastic"))) == set()
+
+
+# --- summary and report ------------------------------------------------------------------
+def test_summary_statistics_and_regret(plugins, tmp_path):
+    evaluate(config_of(["swingup", "truth"], episodes=4, params=None), tmp_path,
+             backend="serial", progress=False)
+    records = ResultsStore.open(tmp_path).records()
+    values = metric_values(records, ["swingup", "truth"])
+    cost = {(r["agent"], r["episode"]): r["metrics"]["total_cost"] for r in records}
+    for e in range(4):
+        assert values["swingup"]["regret"][e] == cost["swingup", e] / cost["truth", e]
+        assert values["truth"]["regret"][e] == 1.0
+    x = np.array(list(values["swingup"]["total_cost"].values()))
+    s = summarise(values)["swingup"]["total_cost"]
+    lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+    assert (s.n, s.mean, s.std) == (4, pytest.approx(x.mean()), pytest.approx(x.std(ddof=1)))
+    assert (s.ci_low, s.ci_high) == (pytest.approx(lo), pytest.approx(hi))
+    assert describe([1.0, None, math.nan]).n == 1
+    no_oracle = metric_values([r for r in records if r["agent"] == "swingup"], ["swingup"])
+    assert no_oracle["swingup"]["regret"] == {}
+
+
+def test_paired_wilcoxon_tests():
+    rng = np.random.default_rng(0)
+    base = rng.normal(100, 10, 12)
+    values = {"risk-averse": {m: dict(enumerate(base - 5 + rng.normal(0, 1, 12)))
+                              for m in ("total_cost", "tracking_error", "violations")},
+              "nominal": {m: dict(enumerate(base)) for m in ("total_cost", "tracking_error",
+                                                             "violations")},
+              "tube": {m: dict(enumerate(base[:4])) for m in ("total_cost", "tracking_error",
+                                                             "violations")}}
+    values["tube"]["violations"] = dict(values["risk-averse"]["violations"])
+    tests, note = paired_tests(values, ["risk-averse", "nominal", "tube"])
+    assert note is None and len(tests) == 6
+    first = tests[0]
+    d = np.array(list(values["risk-averse"]["total_cost"].values())) - base
+    assert first.baseline == "nominal" and first.metric == "total_cost" and first.n == 12
+    assert first.p_value == pytest.approx(stats.wilcoxon(d).pvalue)
+    assert first.median_difference == pytest.approx(np.median(d))
+    assert tests[3].p_value is None and "4 paired episodes" in tests[3].note
+    tests, note = paired_tests({"nominal": values["nominal"]}, ["nominal"])
+    assert tests == [] and "'risk-averse' is not in this run" in note
+
+
+def test_report_writes_tables_and_figures(plugins, tmp_path):
+    evaluate(config_of(["swingup", "random", "truth"], episodes=3, params=None), tmp_path,
+             backend="serial", progress=False)
+    table = write_report(tmp_path)
+    assert "total cost" in table and "swingup" in table
+    for name in ("summary.md", "summary.csv", "report.md", "metrics.png", "angle.png",
+                 "estimates.png", "estimation_error.png", "radius.png"):
+        data = (tmp_path / name).read_bytes()
+        assert data, name
+        if name.endswith(".png"):
+            assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (tmp_path / "report.md").read_text()
+    assert "Regret reference: `truth`." in report and "![" in report
+    csv_rows = (tmp_path / "summary.csv").read_text().splitlines()
+    assert csv_rows[0] == "agent,metric,n,mean,std,ci95_low,ci95_high"
+    assert any(r.startswith("random,estimation_error,0,,") for r in csv_rows)

@@ -1,0 +1,115 @@
+"""Test-only agents for the harness tests, and a writer of throw-away distributions.
+
+Not a test module: ``test_harness*.py`` and ``test_plugins.py`` put this folder on the
+path and install the agents below as a plug-in (a ``*.dist-info`` folder with an
+``entry_points.txt``), so the harness finds them through the ``riskmpc.agents``
+entry-point group in this process and in its worker processes alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from riskmpc.agents.base import BaseAgent, ConfigError
+
+TEST_AGENTS = {"swingup": "test_harness_agents:SwingUpAgent",
+               "failing": "test_harness_agents:FailingAgent",
+               "truth": "test_harness_agents:TruthAgent"}
+
+
+def install_distribution(root: Path, name: str, entry_points: dict[str, str],
+                         modules: dict[str, str] | None = None) -> Path:
+    """Write distribution ``name`` 0.0 into folder ``root`` (to be put on the path), with
+    ``entry_points`` (agent name -> ``module:attr``) and optional module sources."""
+    info = Path(root) / f"{name.replace('-', '_')}-0.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.0\n")
+    lines = ["[riskmpc.agents]"] + [f"{k} = {v}" for k, v in entry_points.items()]
+    (info / "entry_points.txt").write_text("\n".join(lines) + "\n")
+    for module, source in (modules or {}).items():
+        (Path(root) / f"{module}.py").write_text(source)
+    return info
+
+
+class Box:
+    """A credible region: the axis-aligned box [low, high] (2,)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low, self.high = np.asarray(low), np.asarray(high)
+
+    def contains(self, theta: np.ndarray) -> bool:
+        return bool(np.all((theta >= self.low) & (theta <= self.high)))
+
+
+class SwingUpAgent(BaseAgent):
+    """Energy pumping, then a PD catch near q = pi; reports seeded, shrinking fake
+    estimates (so the agent seed matters) and a box credible region."""
+
+    name = "swingup"
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        gain: float = 4.0
+        delay: float = 0.0  # seconds slept per act (for kill tests)
+
+        def __post_init__(self) -> None:
+            if not self.gain > 0:
+                raise ConfigError(f"gain must be > 0, got {self.gain}")
+
+    def _reset(self, observation: np.ndarray, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._k = 0
+        self._mid = (self.model.prior_low + self.model.prior_high) / 2
+
+    def _act(self, x: np.ndarray) -> float:
+        if self.config.delay:
+            time.sleep(self.config.delay)
+        self._k += 1
+        _, _, q, dq = x
+        err = q - math.pi
+        if abs(err) < 0.6:
+            return -40.0 * err - 8.0 * dq
+        m, l, g = 0.2, 0.5, 9.81
+        energy = 0.5 * m * l * l * dq * dq - m * g * l * math.cos(q)
+        return -10 * self.config.gain * (m * g * l - energy) * math.copysign(
+            1.0, dq * math.cos(q) + 1e-9)
+
+    def diagnostics(self) -> dict:
+        r = 0.2 * 0.95 ** self._k
+        est = self._mid + 0.3 * r * self._rng.standard_normal(2)
+        return {"estimate": est, "estimate_low": est - r, "estimate_high": est + r,
+                "radius": r, "credible_region": Box(est - r, est + r), "iterations": 3}
+
+
+class FailingAgent(BaseAgent):
+    """Raises at its 5th action."""
+
+    name = "failing"
+
+    def _reset(self, observation: np.ndarray, seed: int | None) -> None:
+        self._k = 0
+
+    def _act(self, x: np.ndarray) -> float:
+        self._k += 1
+        if self._k == 5:
+            raise RuntimeError("boom at step 5")
+        return 0.0
+
+
+class TruthAgent(SwingUpAgent):
+    """An oracle: built with the true theta, which it reports as its estimate."""
+
+    name = "truth"
+    requires_true_params = True
+
+    def __init__(self, model, *, params, **config) -> None:
+        super().__init__(model, **config)
+        self.params = np.asarray(params, dtype=float)
+
+    def diagnostics(self) -> dict:
+        return {"estimate": self.params}
