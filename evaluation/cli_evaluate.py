@@ -22,6 +22,7 @@ def _agent_list(text: str) -> list[str]:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "evaluate", help="run the paired Monte Carlo comparison and write its report",
+        allow_abbrev=False,
         description="Run every agent of a preset on the same episodes (same true theta, same "
                     "noise), write one JSON line and one trajectory file per episode as it "
                     "finishes, then the report (summary table, paired tests, figures).",

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy.special import stdtrit
 
 from riskmpc.evaluation.metrics import METRICS
 
@@ -57,7 +57,7 @@ def describe(values: list[float]) -> Stat:
     if n == 1:
         return Stat(1, mean, math.nan, math.nan, math.nan)
     std = float(x.std(ddof=1))
-    half = float(stats.t.ppf(0.975, n - 1)) * std / math.sqrt(n)
+    half = float(stdtrit(n - 1, 0.975)) * std / math.sqrt(n)  # Student-t quantile
     return Stat(n, mean, std, mean - half, mean + half)
 
 
@@ -120,6 +120,8 @@ def _signed_rank(baseline: str, metric: str, d: np.ndarray) -> PairedTest:
     if np.all(d == 0):
         return PairedTest(baseline, metric, int(d.size), median, None, None,
                           "skipped: identical on every episode")
+    from scipy import stats  # slow to import (~1 s): only when a test runs
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # ties and zeros: scipy falls back to the normal approx.
         res = stats.wilcoxon(d)

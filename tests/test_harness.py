@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import math
@@ -251,7 +252,8 @@ def test_kill_and_resume_equals_an_uninterrupted_run(plugins, tmp_path):
     preset.write_text('episodes = 6\nagents = ["swingup", "random"]\n[env]\nparams = "prior"\n'
                       '[agent.swingup]\ndelay = 0.004\n')
     config, _ = load_run_config(str(preset))
-    evaluate(config, tmp_path / "ref", backend="serial", progress=False)
+    fast = dataclasses.replace(config, agent_configs={})  # the delay only sleeps
+    evaluate(fast, tmp_path / "ref", backend="serial", progress=False)
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
                              str(preset), "--out", str(out), "--workers", "2", "--no-progress"],

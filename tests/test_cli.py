@@ -1,0 +1,85 @@
+"""The ``riskmpc`` command line end to end, in subprocesses, on tiny runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TINY = 'episodes = 2\nmax_steps = 20\nagents = ["random"]\n'
+
+
+def riskmpc(*args, cwd=None, env=None):
+    return subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", *args], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("command", [[], ["evaluate"], ["report"], ["agents"]])
+def test_help_everywhere(command):
+    res = riskmpc(*command, "--help")
+    assert res.returncode == 0 and "usage: riskmpc" in res.stdout
+
+
+def test_evaluate_then_report_end_to_end(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    res = riskmpc("evaluate", "tiny.toml", "--backend", "serial", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    runs = list((tmp_path / "runs").iterdir())
+    assert len(runs) == 1 and runs[0].name.startswith("tiny-")  # default --out
+    assert f"results and report in {Path('runs') / runs[0].name}/" in res.stdout
+    assert "total cost" in res.stdout and "episodes: 100%" in res.stderr  # table, progress
+    records = [json.loads(line) for line in (runs[0] / "results.jsonl").read_text().splitlines()]
+    assert [(r["agent"], r["episode"], r["steps"]) for r in records] == [("random", 0, 20),
+                                                                        ("random", 1, 20)]
+    (runs[0] / "summary.md").unlink()
+    res = riskmpc("report", str(runs[0]), "--no-figures")
+    assert res.returncode == 0 and "total cost" in res.stdout
+    assert (runs[0] / "summary.md").is_file()
+    # resume of a finished run runs nothing; --episodes changes the config: refused
+    res = riskmpc("evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--no-figures",
+                  cwd=tmp_path)
+    assert res.returncode == 0 and "0 episode(s) run, 2 already done" in res.stdout
+    res = riskmpc("evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--episodes", "3",
+                  cwd=tmp_path)
+    assert res.returncode == 2 and "different config (differs in ['episodes'])" in res.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["evaluate", "nopreset"], "unknown preset 'nopreset'; give one of ['default', 'paper']"),
+    (["evaluate", "--agents", "random,ghost"], "unknown agent(s) ['ghost']; installed: "),
+    (["evaluate", "--episodes", "0"], "'episodes' must be an integer >= 1"),
+    (["evaluate", "--resume"], "--resume needs --out DIR"),
+    (["evaluate", "--backend", "serial", "--scheduler", "tcp://127.0.0.1:1", "--out", "x"],
+     "--scheduler needs --backend dask"),
+    (["report", "nowhere"], "is not a riskmpc results folder"),
+])
+def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
+    res = riskmpc(*args, cwd=tmp_path)
+    assert res.returncode == 2 and message in res.stderr, res.stderr
+
+
+def test_unknown_option_is_a_usage_error(tmp_path):
+    res = riskmpc("evaluate", "--episode", "3", cwd=tmp_path)  # no abbreviations
+    assert res.returncode == 2 and "unrecognized arguments" in res.stderr
+
+
+def test_failed_episodes_exit_1(tmp_path):
+    tests = Path(__file__).parent
+    sys.path.insert(0, str(tests))
+    try:
+        import test_harness_agents as helper
+    finally:
+        sys.path.remove(str(tests))
+    helper.install_distribution(tmp_path, "cli-test-agents", {"failing": helper.TEST_AGENTS["failing"]})
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(tests)]))
+    (tmp_path / "tiny.toml").write_text(TINY.replace('["random"]', '["random", "failing"]'))
+    res = riskmpc("evaluate", "tiny.toml", "--out", "run", "--workers", "2", "--no-figures",
+                  cwd=tmp_path, env=env)
+    assert res.returncode == 1
+    assert "failing episode 0 failed: RuntimeError: boom at step 5" in res.stderr or \
+        "failing episode 1 failed: RuntimeError: boom at step 5" in res.stderr
+    assert "2 episode(s) failed" in res.stderr and "random" in res.stdout
