@@ -61,9 +61,13 @@ def _limit_threads() -> None:
 
 def _run_process(tasks: list[Task], workers: int) -> Iterator[Outcome]:
     _limit_threads()  # inherited by the workers, which import numpy afresh
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)),
-                               mp_context=multiprocessing.get_context(method))
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        # workers fork from a server that has imported the harness once (cheap start)
+        context.set_forkserver_preload(["riskmpc.evaluation.episode"])
+    else:  # pragma: no cover - not on Linux
+        context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=context)
     try:
         futures = [pool.submit(run_task, t) for t in tasks]
         for future in as_completed(futures):
