@@ -15,7 +15,11 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
   ``rel_error_length`` = |theta_hat_T - theta*| / theta* per component.
 - ``coverage`` = 1 if the final credible region contains theta*, 0 if not.
 - ``final_radius`` = eps_T, the last ambiguity radius.
-- ``act_time_median/p95/max`` [s]: wall time of ``agent.act`` per step.
+- ``solver_failures`` = the agent's last reported (cumulative) count of failed solves;
+  ``iterations_mean`` = mean reported solver iterations per step; ``degenerate_steps`` =
+  steps whose particle filter reported a degenerate weight set.
+- ``act_time_median/p95/max`` [s]: wall time of ``agent.act`` per step, measured by the
+  harness; ``solve_time_median`` [s]: the agent's own reported solve time per step.
 - ``regret`` = total_cost / the oracle's total_cost on the same episode (see the report).
 
 Agent diagnostics that are missing give NaN here and null in the results file.
@@ -56,9 +60,12 @@ METRICS: dict[str, MetricInfo] = {
     "coverage": MetricInfo("credible region covers theta*", "fraction"),
     "final_radius": MetricInfo("final ambiguity radius", ""),
     "solver_failures": MetricInfo("solver failures", "steps"),
+    "iterations_mean": MetricInfo("solver iterations per step", ""),
+    "degenerate_steps": MetricInfo("degenerate filter steps", "steps"),
     "act_time_median": MetricInfo("act time median", "s", timing=True),
     "act_time_p95": MetricInfo("act time p95", "s", timing=True),
     "act_time_max": MetricInfo("act time max", "s", timing=True),
+    "solve_time_median": MetricInfo("reported solve time median", "s", timing=True),
 }
 #: Derived across agents in the report, not per episode.
 REGRET = MetricInfo("regret (cost / oracle cost)", "")
@@ -98,15 +105,28 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
         "coverage": float(traj.covered),
         "final_radius": float(traj.radius[-1]) if traj.radius.size else math.nan,
         "solver_failures": _last_finite(traj.solver_failures),
+        "iterations_mean": _nanmean(traj.iterations),
+        "degenerate_steps": _nansum(traj.degenerate),
         "act_time_median": float(np.median(act)),
         "act_time_p95": float(np.percentile(act, 95)),
         "act_time_max": float(np.max(act)),
+        "solve_time_median": _nanmedian(traj.solve_time),
     }
 
 
 def _nanmean(values: np.ndarray) -> float:
     finite = values[np.isfinite(values)]
     return float(finite.mean()) if finite.size else math.nan
+
+
+def _nansum(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(finite.sum()) if finite.size else math.nan
+
+
+def _nanmedian(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(np.median(finite)) if finite.size else math.nan
 
 
 def _last_finite(values: np.ndarray) -> float:

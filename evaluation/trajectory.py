@@ -66,7 +66,7 @@ class TrajectoryRecorder:
     """Collects one episode step by step; :meth:`finish` returns the :class:`Trajectory`."""
 
     def __init__(self, x0: NDArray[np.float64], theta_true: NDArray[np.float64]) -> None:
-        self._states = [np.asarray(x0, dtype=float)]
+        self._states = [np.array(x0, dtype=float)]
         self._theta = np.asarray(theta_true, dtype=float)
         self._rows: dict[str, list[Any]] = {k: [] for k in (
             "actions", "stage_costs", "violations", "act_time", "step_time",
@@ -75,7 +75,7 @@ class TrajectoryRecorder:
     def add(self, *, state: NDArray[np.float64], info: dict[str, Any],
             diagnostics: dict[str, Any], act_time: float, step_time: float) -> None:
         """Record step k: the new state x_{k+1}, the env's info and the agent's diagnostics."""
-        self._states.append(np.asarray(state, dtype=float))
+        self._states.append(np.array(state, dtype=float))  # a copy: agents may reuse arrays
         rows = self._rows
         rows["actions"].append(float(info["applied_force"]))
         rows["stage_costs"].append(float(info["stage_cost"]))

@@ -135,7 +135,9 @@ def synthetic(q_post, estimate=None, covered=None):
     for q in q_post:
         state = np.array([0.0, 0.0, q, 0.0])
         cost = float(model.stage_cost(prev, 0.0))
-        diag = {} if estimate is None else {"estimate": estimate, "radius": 0.1}
+        diag = {} if estimate is None else {
+            "estimate": estimate, "radius": 0.1, "iterations": 3, "solve_time": 0.01,
+            "solver_failures": 2 if q > 3 else 0, "degenerate": q > 3 and prev[2] == 0.0}
         rec.add(state=state, info={"applied_force": 0.0, "stage_cost": cost,
                                    "constraint_violation": abs(q) > math.pi},
                 diagnostics=diag, act_time=1e-3, step_time=1e-4)
@@ -160,6 +162,8 @@ def test_metrics_of_a_known_trajectory():
         model.stage_cost(np.array([0, 0, math.pi + 0.1, 0]), 0.0))
     assert m["total_cost"] == pytest.approx(expected)
     assert m["act_time_median"] == pytest.approx(1e-3)
+    assert m["iterations_mean"] == 3.0 and m["degenerate_steps"] == 1.0
+    assert m["solver_failures"] == 2.0 and m["solve_time_median"] == pytest.approx(0.01)
 
 
 def test_success_and_time_to_upright_edge_cases():
@@ -177,7 +181,8 @@ def test_success_and_time_to_upright_edge_cases():
 def test_missing_diagnostics_give_nan_and_null():
     m = M.episode_metrics(synthetic(np.zeros(100)), dt=0.05)
     for key in ("estimation_error", "estimation_error_mean", "coverage", "final_radius",
-                "rel_error_mass", "solver_failures"):
+                "rel_error_mass", "solver_failures", "iterations_mean", "degenerate_steps",
+                "solve_time_median"):
         assert math.isnan(m[key]), key
     line = strict_json({"metrics": m})
     assert json.loads(line)["metrics"]["estimation_error"] is None
@@ -293,7 +298,18 @@ def test_serial_and_process_backends_are_bit_identical(plugins, tmp_path):
                      _run_on("process", tmp_path, plugins, workers=2))
 
 
-def test_dask_backend_is_bit_identical(plugins, tmp_path):
+def test_dask_cluster_is_bit_identical(plugins, tmp_path):
+    """``--scheduler ADDRESS``: join a running 2-worker cluster of processes."""
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        dask = _run_on("dask", tmp_path, plugins, scheduler=cluster.scheduler_address)
+    assert_identical(_run_on("serial", tmp_path, plugins), dask)
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_is_bit_identical(plugins, tmp_path):
+    """No address: the backend starts (and stops) its own local cluster."""
     pytest.importorskip("dask.distributed")
     assert_identical(_run_on("serial", tmp_path, plugins),
                      _run_on("dask", tmp_path, plugins, workers=2))
