@@ -30,6 +30,16 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def check_backend(backend: str, workers: int | None, scheduler: str | None) -> None:
+    """Raise ``ValueError`` (saying what is allowed) for an impossible backend choice."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {list(BACKENDS)}")
+    if scheduler is not None and backend != "dask":
+        raise ValueError("--scheduler needs --backend dask")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+
+
 def run_tasks(tasks: list[Task], backend: str = "process", *, workers: int | None = None,
               scheduler: str | None = None) -> Iterator[Outcome]:
     """Run ``tasks`` on ``backend``; yields each :class:`Outcome` as it finishes.
@@ -39,12 +49,7 @@ def run_tasks(tasks: list[Task], backend: str = "process", *, workers: int | Non
         scheduler: address of a running Dask scheduler (``tcp://host:8786``); only with
             ``dask``. Without it a local cluster of ``workers`` processes is started.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose one of {list(BACKENDS)}")
-    if scheduler is not None and backend != "dask":
-        raise ValueError("--scheduler needs --backend dask")
-    if workers is not None and workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    check_backend(backend, workers, scheduler)
     if not tasks:
         return iter(())
     if backend == "serial":

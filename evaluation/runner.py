@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from riskmpc.evaluation.backends import run_tasks
+from riskmpc.evaluation.backends import check_backend, run_tasks
 from riskmpc.evaluation.episode import tasks_for
 from riskmpc.evaluation.presets import RunConfig, check_agents
 from riskmpc.evaluation.store import ResultsStore
@@ -45,6 +45,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     and hold a run of the same config; without it, ``out`` must not hold a run.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
+    check_backend(backend, workers, scheduler)
     broken = check_agents(config)
     notes = [f"agent {name!r} cannot run; its episodes fail: {msg}" for name, msg in broken.items()]
     store = (ResultsStore.open(out, config.to_json()) if resume

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from riskmpc.evaluation.cli import main
+
 TINY = 'episodes = 2\nmax_steps = 20\nagents = ["random"]\n'
 
 
@@ -19,9 +21,18 @@ def riskmpc(*args, cwd=None, env=None):
 
 
 @pytest.mark.parametrize("command", [[], ["evaluate"], ["report"], ["agents"]])
-def test_help_everywhere(command):
-    res = riskmpc(*command, "--help")
-    assert res.returncode == 0 and "usage: riskmpc" in res.stdout
+def test_help_everywhere(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([*command, "--help"])
+    assert exit_.value.code == 0 and "usage: riskmpc" in capsys.readouterr().out
+
+
+def test_the_console_script_runs():
+    script = Path(sys.executable).with_name("riskmpc")
+    if not script.exists():
+        pytest.skip("the riskmpc console script is not installed next to this python")
+    res = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "evaluate" in res.stdout and "report" in res.stdout
 
 
 def test_evaluate_then_report_end_to_end(tmp_path):
@@ -57,14 +68,18 @@ def test_evaluate_then_report_end_to_end(tmp_path):
      "--scheduler needs --backend dask"),
     (["report", "nowhere"], "is not a riskmpc results folder"),
 ])
-def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
-    res = riskmpc(*args, cwd=tmp_path)
-    assert res.returncode == 2 and message in res.stderr, res.stderr
+def test_bad_input_exits_2_with_a_message(tmp_path, monkeypatch, capsys, args, message):
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # nothing was created
 
 
-def test_unknown_option_is_a_usage_error(tmp_path):
-    res = riskmpc("evaluate", "--episode", "3", cwd=tmp_path)  # no abbreviations
-    assert res.returncode == 2 and "unrecognized arguments" in res.stderr
+def test_unknown_option_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", "--episode", "3"])  # no abbreviations
+    assert exit_.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err
 
 
 def test_failed_episodes_exit_1(tmp_path):
