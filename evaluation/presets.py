@@ -109,15 +109,15 @@ def preset_names() -> list[str]:
 def read_preset(source: str) -> tuple[str, dict[str, Any]]:
     """``(name, raw TOML table)`` of a shipped preset name or a path to a TOML file."""
     path = Path(source)
-    if source.endswith(".toml") or path.exists():
-        if not path.is_file():
-            raise PresetError(f"preset file {source!r} does not exist; give a TOML file or one "
-                              f"of the presets {preset_names()}")
+    if path.is_file():
         text, name = path.read_text(encoding="utf-8"), path.stem
     elif source in preset_names():
         text = (resources.files("riskmpc.evaluation") / "presets" / f"{source}.toml").read_text(
             encoding="utf-8")
         name = source
+    elif source.endswith(".toml"):
+        raise PresetError(f"preset file {source!r} does not exist; give a TOML file or one "
+                          f"of the presets {preset_names()}")
     else:
         raise PresetError(f"unknown preset {source!r}; give one of {preset_names()} or a path "
                           "to a .toml file")

@@ -47,10 +47,19 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     log = log or (lambda msg: print(msg, file=sys.stderr))
     check_backend(backend, workers, scheduler)
     broken = check_agents(config)
-    notes = [f"agent {name!r} cannot run; its episodes fail: {msg}" for name, msg in broken.items()]
-    store = (ResultsStore.open(out, config.to_json()) if resume
+    store = (ResultsStore.open(out, config.to_json(), writer=True) if resume
              else ResultsStore.create(out, config.to_json()))
-    notes = store.notes + notes
+    notes = store.notes + [f"agent {name!r} cannot run; its episodes fail: {msg}"
+                           for name, msg in broken.items()]
+    try:
+        return _run(config, store, notes, backend, workers, scheduler, progress, log)
+    finally:
+        store.close()
+
+
+def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
+         workers: int | None, scheduler: str | None, progress: bool,
+         log: Callable[[str], None]) -> RunResult:
     for note in notes:
         log(note)
     done = store.done()
@@ -76,8 +85,8 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     for agent, count in failed_agents.items():
         log(f"{agent}: {count} episode(s) failed")
     failed_total = sum(r["status"] != "ok" for r in store.records())
-    return RunResult(out=Path(out), ran=ran, failed=sum(failed_agents.values()), skipped=len(done),
-                     failed_total=failed_total, notes=tuple(notes))
+    return RunResult(out=store.root, ran=ran, failed=sum(failed_agents.values()),
+                     skipped=len(done), failed_total=failed_total, notes=tuple(notes))
 
 
 def _progress(total: int, enabled: bool):

@@ -56,10 +56,11 @@ class ResultsStore:
     """Append-only store of episode results in ``root`` (see the module docstring)."""
 
     def __init__(self, root: Path, config: dict[str, Any], records: list[dict[str, Any]],
-                 notes: list[str]) -> None:
+                 notes: list[str], lock: Any = None) -> None:
         self.root = Path(root)
         self.config = config
         self.notes = notes
+        self._lock = lock  # held by the one writer; None for readers
         self._records: dict[tuple[str, int], dict[str, Any]] = {}
         for rec in records:
             self._records.setdefault((rec["agent"], rec["episode"]), rec)
@@ -73,16 +74,19 @@ class ResultsStore:
             raise StoreError(f"{root} already holds a run; pass --resume to complete it or "
                              "choose another --out")
         root.mkdir(parents=True, exist_ok=True)
+        lock = _lock(root)
         write_atomic(root / CONFIG, json.dumps(config, indent=2, sort_keys=True) + "\n")
         (root / RESULTS).touch()
-        return cls(root, config, [], [])
+        return cls(root, config, [], [], lock)
 
     @classmethod
-    def open(cls, root: Path, config: dict[str, Any] | None = None) -> "ResultsStore":
-        """Reopen ``root`` (for ``--resume`` or a report).
+    def open(cls, root: Path, config: dict[str, Any] | None = None, *,
+             writer: bool = False) -> "ResultsStore":
+        """Reopen ``root``: to read it (a report, also of a run in progress) or, with
+        ``writer``, to complete it (``--resume``; one writer at a time).
 
         With ``config``, refuses a folder made with another config. A truncated last
-        line is cut off the file and reported in :attr:`notes`.
+        line is skipped and reported in :attr:`notes`; a writer also cuts it off the file.
         """
         root = Path(root)
         if not (root / CONFIG).is_file():
@@ -93,8 +97,15 @@ class ResultsStore:
             diff = sorted(k for k in set(stored) | set(config) if stored.get(k) != config.get(k))
             raise StoreError(f"{root} was made with a different config (differs in {diff}); "
                              "resume with the same preset and options, or choose another --out")
-        records, notes = _read_results(root / RESULTS)
-        return cls(root, stored, records, notes)
+        lock = _lock(root) if writer else None
+        records, notes = _read_results(root / RESULTS, repair=writer)
+        return cls(root, stored, records, notes, lock)
+
+    def close(self) -> None:
+        """Release the writer's lock (also released if the process dies)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     # --- contents ----------------------------------------------------------------------
     def done(self) -> set[tuple[str, int]]:
@@ -112,6 +123,8 @@ class ResultsStore:
 
     def add(self, record: dict[str, Any], trajectory: Trajectory | None) -> bool:
         """Persist one finished episode; returns False (and writes nothing) for a duplicate."""
+        if self._lock is None:
+            raise StoreError("this store was opened for reading; open it with writer=True")
         key = (record["agent"], record["episode"])
         if key in self._records:
             return False
@@ -130,13 +143,32 @@ class ResultsStore:
         return True
 
 
-def _read_results(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
+def _lock(root: Path) -> Any:
+    """An exclusive lock on ``root/.lock``, or StoreError if another process holds it."""
+    fh = open(root / ".lock", "a+")
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on POSIX: no protection
+        return fh
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise StoreError(f"another riskmpc evaluate is writing to {root}; wait for it or "
+                         "choose another --out") from None
+    return fh
+
+
+def _read_results(path: Path, repair: bool) -> tuple[list[dict[str, Any]], list[str]]:
     data = path.read_bytes() if path.exists() else b""
     notes: list[str] = []
     body, sep, tail = data.rpartition(b"\n")
     if not sep:  # no complete line at all
         body, tail = b"", data
-    if tail.strip():
+    if tail.strip() and not repair:
+        notes.append(f"{path.name}: skipped an incomplete last line ({len(tail)} bytes: an "
+                     "episode being written, or cut off when a run stopped)")
+    elif tail.strip():
         notes.append(f"{path.name}: dropped a truncated last line ({len(tail)} bytes, an "
                      "episode in flight when the run stopped); it will run again on --resume")
         with open(path, "r+b") as fh:

@@ -37,7 +37,7 @@ def test_the_console_script_runs():
 
 def test_evaluate_then_report_end_to_end(tmp_path):
     (tmp_path / "tiny.toml").write_text(TINY)
-    res = riskmpc("evaluate", "tiny.toml", "--backend", "serial", cwd=tmp_path)
+    res = riskmpc("evaluate", "tiny.toml", "--backend", "serial", "--no-figures", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     runs = list((tmp_path / "runs").iterdir())
     assert len(runs) == 1 and runs[0].name.startswith("tiny-")  # default --out

@@ -233,6 +233,9 @@ def test_truncated_last_line_is_dropped_reported_and_rerun(plugins, tmp_path):
     path = tmp_path / "cut" / "results.jsonl"
     lines = path.read_bytes().splitlines(keepends=True)
     path.write_bytes(b"".join(lines[:2]) + lines[2][:40])  # killed while writing line 3
+    reader = ResultsStore.open(tmp_path / "cut")  # a report during a run: reads, never cuts
+    assert len(reader.records()) == 2 and "incomplete last line" in reader.notes[0]
+    assert path.read_bytes().endswith(lines[2][:40])
     result = evaluate(config, tmp_path / "cut", backend="serial", resume=True, progress=False)
     assert result.ran == 1 and result.skipped == 2
     assert any("truncated last line" in n for n in result.notes)
@@ -241,6 +244,18 @@ def test_truncated_last_line_is_dropped_reported_and_rerun(plugins, tmp_path):
     path.write_bytes(b"{not json\n" + path.read_bytes())
     with pytest.raises(StoreError, match="line 1 is not valid JSON"):
         ResultsStore.open(tmp_path / "cut")
+
+
+def test_one_writer_at_a_time(tmp_path):
+    config = config_of(["random"], episodes=1)
+    writer = ResultsStore.create(tmp_path, config.to_json())
+    with pytest.raises(StoreError, match="another riskmpc evaluate is writing"):
+        ResultsStore.open(tmp_path, config.to_json(), writer=True)
+    outcome = run_task(tasks_for(config, [("random", 0)])[0])
+    with pytest.raises(StoreError, match="opened for reading"):
+        ResultsStore.open(tmp_path).add(outcome.record, outcome.trajectory)
+    writer.close()
+    ResultsStore.open(tmp_path, config.to_json(), writer=True).close()
 
 
 def test_duplicate_results_are_ignored(plugins, tmp_path):
