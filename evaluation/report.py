@@ -1,4 +1,5 @@
-"""The report of a results folder: ``summary.md``, ``summary.csv``, figures, ``report.md``.
+"""The report of a results folder: ``summary.md``, ``summary.csv``, ``episodes.csv``,
+figures, ``report.md``.
 
 :func:`write_report` rebuilds everything from the saved results (``riskmpc report DIR``),
 so it works on a finished, an interrupted or a resumed run alike.
@@ -70,6 +71,15 @@ def _markdown(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+def _compact_markdown(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...]) -> str:
+    """Agents as rows, ``mean ± std`` per metric: the paper's figure as a table."""
+    def cell(s: Stat) -> str:
+        return f"{_fmt(s.mean)} ± {_fmt(s.std)}" if math.isfinite(s.std) else _fmt(s.mean)
+
+    rows = [[f"`{agent}`"] + [cell(per[m]) for m in metrics] for agent, per in summary.items()]
+    return _markdown(["agent"] + [_label(m) for m in metrics], rows)
+
+
 def _tests_markdown(tests: list[PairedTest], note: str | None) -> str:
     if note:
         return note + "."
@@ -92,6 +102,21 @@ def _csv(summary: dict[str, dict[str, Stat]]) -> str:
     return buf.getvalue()
 
 
+def _episodes_csv(records: list[dict[str, Any]], values: dict[str, dict[str, dict[int, float]]]
+                  ) -> str:
+    """One row per record: status, true theta, every metric and the regret."""
+    names = list(METRICS) + ["regret"]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["agent", "episode", "status", "true_mass", "true_length"] + names)
+    for rec in records:
+        per = values.get(rec["agent"], {})
+        row = [per.get(m, {}).get(rec["episode"], math.nan) for m in names]
+        writer.writerow([rec["agent"], rec["episode"], rec["status"], *rec["theta_true"]]
+                        + [("" if not math.isfinite(v) else repr(v)) for v in row])
+    return buf.getvalue()
+
+
 def write_report(out: Path, *, figures: bool = True) -> str:
     """Write the summary, the tests, the figures and ``report.md`` into ``out``.
 
@@ -110,6 +135,7 @@ def write_report(out: Path, *, figures: bool = True) -> str:
     failures = _failures(records)
     tests_md = _tests_markdown(tests, note)
     write_atomic(Path(out) / "summary.csv", _csv(summary))
+    write_atomic(Path(out) / "episodes.csv", _episodes_csv(records, values))
     write_atomic(Path(out) / "summary.md", "# Summary\n\n" + _markdown(
         HEADER, _rows(summary, all_metrics)) + "\n\n## Paired Wilcoxon signed-rank tests\n\n"
         + tests_md + "\n")
@@ -173,8 +199,12 @@ def _report_md(config: dict[str, Any], summary: dict[str, dict[str, Stat]], test
              "numbers).", "",
              "Regret reference: " + (f"`{oracle}`." if oracle else "none (no oracle in the run: "
                                      "regret is n/a)."), "",
-             "## Summary", "", _markdown(HEADER, _rows(summary, MAIN_METRICS)), "",
-             "All metrics: [summary.md](summary.md), [summary.csv](summary.csv).", "",
+             "## Summary", "", "Mean ± one standard deviation over the finished episodes:", "",
+             _compact_markdown(summary, MAIN_METRICS), "",
+             "With the 95% t-interval of the mean:", "",
+             _markdown(HEADER, _rows(summary, MAIN_METRICS)), "",
+             "All metrics: [summary.md](summary.md), [summary.csv](summary.csv); per episode: "
+             "[episodes.csv](episodes.csv).", "",
              f"## Paired tests: `{REFERENCE_AGENT}` against each baseline", "", tests_md, ""]
     if failures or notes:
         parts += ["## Problems", ""]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import importlib
 import json
@@ -488,3 +489,9 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
     csv_rows = (tmp_path / "summary.csv").read_text().splitlines()
     assert csv_rows[0] == "agent,metric,n,mean,std,ci95_low,ci95_high"
     assert any(r.startswith("random,estimation_error,0,,") for r in csv_rows)
+    episodes = list(csv.DictReader((tmp_path / "episodes.csv").open()))
+    assert len(episodes) == 9
+    row = next(r for r in episodes if r["agent"] == "swingup" and r["episode"] == "1")
+    truth = next(r for r in episodes if r["agent"] == "truth" and r["episode"] == "1")
+    assert float(row["regret"]) == pytest.approx(float(row["total_cost"]) / float(truth["total_cost"]))
+    assert row["true_mass"] == truth["true_mass"] and float(truth["regret"]) == 1.0
