@@ -89,7 +89,7 @@ def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float)
     cols = min(3, len(agents))
     rows = math.ceil(len(agents) / cols)
     fig, subplots = _figure(figsize=(4.2 * cols, 3.0 * rows))
-    axes = np.atleast_1d(subplots(rows, cols, sharex=True, sharey=True, squeeze=False)).ravel()
+    axes = subplots(rows, cols, sharey=True, squeeze=False).ravel()
     for ax, agent in zip(axes, agents):
         q = _stack(trajectories[agent], lambda t: t.states[:, 2])
         med, lo, hi = _band(q)
@@ -111,30 +111,34 @@ def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float)
 def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
                    episode: int) -> None:
     """Estimates of m and l over time with the credible box, against the truth, for one
-    episode of each agent that reports an estimate."""
-    agents = [a for a, t in trajectories.items() if np.isfinite(t.estimate).any()]
-    fig, subplots = _figure(figsize=(9, 6.0))
-    axes = subplots(2, 1, sharex=True)
+    episode: one row per agent that reports an estimate, columns m and l."""
     colors = _colors(list(trajectories))
-    for row, (ax, name, unit) in enumerate(zip(axes, ("pole mass m", "pole length l"),
-                                                ("kg", "m"))):
-        for agent in agents:
-            traj = trajectories[agent]
-            t = dt * np.arange(1, len(traj.estimate) + 1)
-            ax.plot(t, traj.estimate[:, row], color=colors[agent], label=agent)
-            if np.isfinite(traj.estimate_low[:, row]).any():
-                ax.fill_between(t, traj.estimate_low[:, row], traj.estimate_high[:, row],
-                                color=colors[agent], alpha=0.15)
-        truth = next(iter(trajectories.values())).theta_true[row]
-        ax.axhline(truth, color="k", ls="--", lw=1.0, label="true")
-        ax.set_ylabel(f"{name} [{unit}]")
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
+    agents = [a for a, t in trajectories.items() if np.isfinite(t.estimate).any()]
+    rows = max(1, len(agents))
+    fig, subplots = _figure(figsize=(9, 1.9 * rows + 0.8))
+    axes = subplots(rows, 2, sharex=True, squeeze=False)
     if not agents:
-        axes[0].text(0.5, 0.5, "no agent reports an estimate", transform=axes[0].transAxes,
-                     ha="center")
-    axes[0].legend(fontsize=8, ncol=3)
-    axes[0].set_title(f"estimate and credible box (shaded), episode {episode}")
+        axes[0, 0].text(0.5, 0.5, "no agent reports an estimate", ha="center",
+                        transform=axes[0, 0].transAxes)
+    for i, agent in enumerate(agents):
+        traj = trajectories[agent]
+        t = dt * np.arange(1, len(traj.estimate) + 1)
+        for col, (name, unit) in enumerate((("m", "kg"), ("l", "m"))):
+            ax = axes[i, col]
+            if np.isfinite(traj.estimate_low[:, col]).any():
+                ax.fill_between(t, traj.estimate_low[:, col], traj.estimate_high[:, col],
+                                color=colors[agent], alpha=0.25, label="credible box")
+            ax.plot(t, traj.estimate[:, col], color=colors[agent], label="estimate")
+            ax.axhline(traj.theta_true[col], color="k", ls="--", lw=1.0, label="true")
+            ax.set_ylabel(f"{agent}\n{name} [{unit}]")
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    axes[0, 0].set_title("pole mass m")
+    axes[0, 1].set_title("pole length l")
+    if agents:
+        axes[0, 1].legend(fontsize=8, loc="upper right")
+    fig.suptitle(f"parameter estimates and credible box, episode {episode}")
     _save(fig, path)
 
 
