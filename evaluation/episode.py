@@ -38,10 +38,6 @@ class Task:
     env: EnvSpec
     agent_config: dict[str, Any] = field(default_factory=dict)
 
-    @property
-    def key(self) -> tuple[str, int]:
-        return self.agent, self.episode
-
 
 @dataclass
 class Outcome:

@@ -55,10 +55,12 @@ class Trajectory:
     TIMING = ("solve_time", "act_time", "step_time")
 
     def to_arrays(self) -> dict[str, NDArray[np.float64]]:
+        """The fields by name (what the ``.npz`` file holds)."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
     def from_arrays(cls, arrays: Any) -> "Trajectory":
+        """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``)."""
         return cls(**{f.name: np.asarray(arrays[f.name]) for f in fields(cls)})
 
 

@@ -495,3 +495,12 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
     truth = next(r for r in episodes if r["agent"] == "truth" and r["episode"] == "1")
     assert float(row["regret"]) == pytest.approx(float(row["total_cost"]) / float(truth["total_cost"]))
     assert row["true_mass"] == truth["true_mass"] and float(truth["regret"]) == 1.0
+
+
+def test_package_exports_the_harness_lazily():
+    import riskmpc.evaluation as evaluation
+    from riskmpc.evaluation import runner
+
+    assert evaluation.evaluate is runner.evaluate and "write_report" in evaluation.__all__
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        evaluation.nope
