@@ -12,7 +12,8 @@ import sys
 from collections.abc import Sequence
 from importlib import metadata
 
-SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents", "riskmpc.evaluation.cli_evaluate",
+SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
+                                     "riskmpc.evaluation.cli_evaluate",
                                      "riskmpc.evaluation.cli_report")
 
 

@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         print("riskmpc evaluate: error: --resume needs --out DIR (the run to complete)",
               file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = args.out or Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    out = args.out or Path("runs") / f"{config.name}-{stamp}"
     try:
         result = evaluate(config, out, backend=args.backend, workers=args.workers,
                           scheduler=args.scheduler, resume=args.resume,

@@ -30,7 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import AgentLoadError, DuplicateAgentError, list_agents, load_agent_class
+from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, list_agents,
+                                     load_agent_class)
 from riskmpc.envs.model import CartPoleModel
 
 if sys.version_info >= (3, 11):

@@ -43,6 +43,6 @@ def episode_seeds(root: int, episode: int) -> EpisodeSeeds:
 
 
 def draw_theta(seeds: EpisodeSeeds, model: CartPoleModel) -> tuple[float, float]:
-    """True ``theta = (m [kg], l [m])`` drawn from ``model``'s prior with the episode's theta seed."""
+    """True ``theta = (m [kg], l [m])`` drawn from ``model``'s prior with the theta seed."""
     m, l = model.sample_prior(np.random.default_rng(seeds.theta))
     return float(m), float(l)

@@ -90,6 +90,8 @@ class TrajectoryRecorder:
             rows[key].append(_scalar(diagnostics.get(key)))
 
     def finish(self, covered: bool | None) -> Trajectory:
+        """The recorded episode; ``covered``: whether the final credible region holds
+        theta* (None: the agent has no region)."""
         arrays = {k: np.array(v, dtype=float) for k, v in self._rows.items()}
         for key in VECTOR_DIAGNOSTICS:
             arrays[key] = arrays[key].reshape(-1, 2)
@@ -102,17 +104,15 @@ def _vector(value: Any) -> NDArray[np.float64]:
     if value is None:
         return np.full(2, np.nan)
     try:
-        arr = np.asarray(value, dtype=float).reshape(2)
+        return np.array(value, dtype=float).reshape(2)  # a copy: agents may reuse arrays
     except (TypeError, ValueError):
         return np.full(2, np.nan)
-    return arr
 
 
 def _scalar(value: Any) -> float:
     if value is None:
         return math.nan
     try:
-        out = float(value)
+        return float(value)
     except (TypeError, ValueError):
         return math.nan
-    return out

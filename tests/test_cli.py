@@ -89,7 +89,8 @@ def test_failed_episodes_exit_1(tmp_path):
         import test_harness_agents as helper
     finally:
         sys.path.remove(str(tests))
-    helper.install_distribution(tmp_path, "cli-test-agents", {"failing": helper.TEST_AGENTS["failing"]})
+    helper.install_distribution(tmp_path, "cli-test-agents",
+                                {"failing": helper.TEST_AGENTS["failing"]})
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(tests)]))
     (tmp_path / "tiny.toml").write_text(TINY.replace('["random"]', '["random", "failing"]'))
     res = riskmpc("evaluate", "tiny.toml", "--out", "run", "--workers", "2", "--no-figures",

@@ -39,7 +39,7 @@ def plugins(tmp_path_factory):
     every child process."""
     mp = pytest.MonkeyPatch()
     root = tmp_path_factory.mktemp("plugins")
-    path = os.pathsep.join([str(root), str(TESTS)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
+    path = os.pathsep.join(p for p in (str(root), str(TESTS), os.environ.get("PYTHONPATH")) if p)
     mp.setenv("PYTHONPATH", path)
     mp.syspath_prepend(str(TESTS))
     mp.syspath_prepend(str(root))
@@ -403,14 +403,16 @@ def test_bad_agent_configs_are_rejected_before_running(plugins, tmp_path, table,
 
 
 def test_preset_sources(tmp_path):
-    with pytest.raises(PresetError, match=r"unknown preset 'papr'; give one of \['default', 'paper'\]"):
+    with pytest.raises(PresetError,
+                       match=r"unknown preset 'papr'; give one of \['default', 'paper'\]"):
         read_preset("papr")
     with pytest.raises(PresetError, match="does not exist"):
         read_preset(str(tmp_path / "none.toml"))
     (tmp_path / "broken.toml").write_text("episodes = [")
     with pytest.raises(PresetError, match="not valid TOML"):
         read_preset(str(tmp_path / "broken.toml"))
-    (tmp_path / "mine.toml").write_text("episodes = 2\nagents = [\"random\"]\n[agent.absent]\nx = 1\n")
+    (tmp_path / "mine.toml").write_text('episodes = 2\nagents = ["random"]\n'
+                                        '[agent.absent]\nx = 1\n')
     config, warnings = load_run_config(str(tmp_path / "mine.toml"), seed=4)
     assert (config.name, config.episodes, config.seed, config.agents) == ("mine", 2, 4, ("random",))
     assert warnings == ["[agent.absent] ignored: agent 'absent' is not installed (installed: "
@@ -428,7 +430,8 @@ def test_shipped_presets():
     for name in ("nominal", "tube", "stochastic", "risk-averse"):
         assert paper["agent"][name]["horizon"] == 5 and paper["agent"][name]["n_particles"] == 1000
     assert paper["agent"]["risk-averse"]["level"] == 0.9
-    assert {"level"} & set().union(*(paper["agent"][a] for a in ("nominal", "tube", "stochastic"))) == set()
+    for name in ("nominal", "tube", "stochastic"):
+        assert "level" not in paper["agent"][name]  # the level is the risk-averse agent's
 
 
 # --- summary and report ------------------------------------------------------------------
@@ -493,7 +496,8 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
     assert len(episodes) == 9
     row = next(r for r in episodes if r["agent"] == "swingup" and r["episode"] == "1")
     truth = next(r for r in episodes if r["agent"] == "truth" and r["episode"] == "1")
-    assert float(row["regret"]) == pytest.approx(float(row["total_cost"]) / float(truth["total_cost"]))
+    regret = float(row["total_cost"]) / float(truth["total_cost"])
+    assert float(row["regret"]) == pytest.approx(regret)
     assert row["true_mass"] == truth["true_mass"] and float(truth["regret"]) == 1.0
 
 

@@ -59,7 +59,8 @@ def test_agents_lists_plugins_and_reports_problems(site):
     assert res.returncode == 1  # a broken plug-in and a duplicate name are problems
     lines = {line.split()[0]: line for line in res.stdout.splitlines()[1:]}
     assert "riskmpc-zero 0.0" in lines["zero"] and lines["zero"].endswith("ok")
-    assert "BROKEN" in lines["broken"] and "needs a package that is not installed" in lines["broken"]
+    assert "BROKEN" in lines["broken"]
+    assert "needs a package that is not installed" in lines["broken"]
     twins = [line for line in res.stdout.splitlines() if line.startswith("twin")]
     assert len(twins) == 2 and all("DUPLICATE NAME" in t for t in twins)
     assert lines["random"].endswith("ok")
