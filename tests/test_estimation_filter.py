@@ -67,6 +67,14 @@ def test_kernel_jitter_is_the_documented_liu_west_move():
     np.testing.assert_allclose(moved, expected, rtol=1e-12, atol=1e-15)
 
 
+def test_without_jitter_the_cloud_only_resamples():
+    pf = ParticleFilter(MODEL, 300, rng=np.random.default_rng(3), jitter_std=0.0,
+                        jitter_shrinkage=1.0)
+    start = {tuple(p) for p in pf.particles}
+    run(pf, rollout((0.2, 0.5), 10, 3))
+    assert {tuple(p) for p in pf.particles} <= start and np.all(np.isfinite(pf.particles))
+
+
 def test_same_seed_gives_the_same_cloud():
     data = rollout((0.2, 0.5), 20, 0)
     a = ParticleFilter(MODEL, rng=np.random.default_rng(5))

@@ -78,7 +78,7 @@ def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
         s11 += weights[i] * c1 * c1
     h2 = 1.0 - shrink * shrink  # jitter covariance h2 * cov + diag(floor^2), Cholesky:
     k00 = math.sqrt(h2 * s00 + fv0)
-    k10 = h2 * s01 / k00
+    k10 = h2 * s01 / k00 if k00 > 0.0 else 0.0  # no jitter at all: nothing moves
     k11 = math.sqrt(max(h2 * s11 + fv1 - k10 * k10, 0.0))
     f0, f1 = math.sqrt(fv0), math.sqrt(fv1)
     d2_min = np.inf
