@@ -1,0 +1,218 @@
+"""Compiled planning kernels: scenario costs of a force plan and their exact gradients.
+
+For a plan ``u (N,)`` [N] from the state ``x0 (4,)`` and parameter scenarios
+``thetas (S, 2)`` [kg, m], :func:`plan_costs` rolls the paper's RK4 cart-pole forward
+once per scenario (noise-free: the expectation over w is approximated by certainty
+equivalence, w = 0) and returns the planning cost of every scenario,
+
+    J_s(u) = sum_{i<N} l(x_i, u_i) + V_f(x_N; theta_s),                      (paper eq. 2)
+
+and, by reverse-mode differentiation (the discrete adjoint) through every RK4 stage,
+the exact gradients ``dJ_s/du (S, N)``. The accelerations are
+:func:`riskmpc.envs.dynamics._accelerations` itself, compiled by numba; only their
+partial derivatives are written here (tested against finite differences).
+
+The planning stage cost ``l`` is the paper's ``(x - x_ref)^T Q (x - x_ref) + R u^2`` plus a
+soft angle-constraint penalty ``w_lim * max(0, |q| - q_lim)^2``; the terminal cost is
+
+    V_f(x) = w_ts * (x - x_ref)^T Q (x - x_ref) + w_e * (e(x) - 1)^2
+             + (x - x_ref)^T P_s (x - x_ref) + w_lim * max(0, |q| - q_lim)^2,
+
+with ``e = l q_dot^2 / (2 g) - cos q`` the pole's energy normalised by ``m g l`` (1 upright
+at rest) and ``P_s (S, 4, 4)`` an optional per-scenario quadratic (an LQR cost-to-go).
+All weights travel in one array ``weights`` laid out as the ``W_*`` indices below.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from riskmpc.envs import dynamics
+
+W_Q = 0          # 4 entries: diagonal of Q
+W_R = 4          # R
+W_REF = 5        # 4 entries: x_ref of the planning cost
+W_QLIM = 9       # q_lim [rad]: the soft angle constraint starts here
+W_LIM = 10       # w_lim: penalty weight of |q| beyond q_lim
+W_ENERGY = 11    # w_e: terminal energy-shaping weight
+W_TSTAGE = 12    # w_ts: terminal multiple of the state part of the stage cost
+W_CART = 13      # M [kg]
+W_GRAV = 14      # g [m/s^2]
+W_DT = 15        # dt [s]
+N_WEIGHTS = 16
+
+_acc = numba.njit(cache=True, inline="always")(dynamics._accelerations)
+
+
+@numba.njit(cache=True, inline="always")
+def _acc_partials(u, s, c, qd, m, l, M, g):
+    """Accelerations and their partials w.r.t. ``(q, q_dot, u)``."""
+    den = M + m * s * s
+    a = (u + m * s * (l * qd * qd + g * c)) / den
+    b = (-u * c - m * l * qd * qd * c * s - (M + m) * g * s) / (l * den)
+    dden = 2.0 * m * s * c
+    a_q = (m * (c * l * qd * qd + g * (c * c - s * s)) - a * dden) / den
+    a_qd = 2.0 * m * s * l * qd / den
+    a_u = 1.0 / den
+    dnb = u * s - m * l * qd * qd * (c * c - s * s) - (M + m) * g * c
+    b_q = (dnb / l - b * dden) / den
+    b_qd = -2.0 * m * qd * c * s / den
+    b_u = -c / (l * den)
+    return a_q, a_qd, a_u, b_q, b_qd, b_u
+
+
+@numba.njit(cache=True)
+def _rk4_forward(x, u, m, l, M, g, dt, stages, k, out):
+    """One RK4 step from ``x (4,)``; keeps the four stage states in ``stages (4, 6)``
+    (columns 4, 5: sin q, cos q of the stage, reused by the adjoint).
+
+    ``k (4, 4)`` is scratch for the stage rates; the next state goes to ``out (4,)``.
+    """
+    h = 0.5 * dt
+    for j in range(4):
+        if j == 0:
+            for n in range(4):
+                stages[0, n] = x[n]
+        else:
+            step = dt if j == 3 else h
+            for n in range(4):
+                stages[j, n] = x[n] + step * k[j - 1, n]
+        sq = math.sin(stages[j, 2])
+        cq = math.cos(stages[j, 2])
+        stages[j, 4] = sq
+        stages[j, 5] = cq
+        qd = stages[j, 3]
+        pdd, qdd = _acc(u, sq, cq, qd, m, l, M, g)
+        k[j, 0] = stages[j, 1]
+        k[j, 1] = pdd
+        k[j, 2] = qd
+        k[j, 3] = qdd
+    for n in range(4):
+        out[n] = x[n] + dt / 6.0 * (k[0, n] + 2.0 * k[1, n] + 2.0 * k[2, n] + k[3, n])
+
+
+@numba.njit(cache=True)
+def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
+    """Adjoint of :func:`_rk4_forward`: ``xbar (4,)`` in = dJ/dx_next, out = dJ/dx; returns dJ/du.
+
+    ``kbar (4, 4)`` is scratch for the adjoints of the stage rates.
+    """
+    h = 0.5 * dt
+    coef = (dt / 6.0, dt / 3.0, dt / 3.0, dt / 6.0)
+    for j in range(4):
+        for n in range(4):
+            kbar[j, n] = coef[j] * xbar[n]
+    ubar = 0.0
+    for j in range(3, -1, -1):
+        a_q, a_qd, a_u, b_q, b_qd, b_u = _acc_partials(u, stages[j, 4], stages[j, 5],
+                                                       stages[j, 3], m, l, M, g)
+        v0, v1, v2, v3 = kbar[j, 0], kbar[j, 1], kbar[j, 2], kbar[j, 3]
+        ybar1 = v0
+        ybar2 = v1 * a_q + v3 * b_q
+        ybar3 = v2 + v1 * a_qd + v3 * b_qd
+        ubar += v1 * a_u + v3 * b_u
+        xbar[1] += ybar1
+        xbar[2] += ybar2
+        xbar[3] += ybar3
+        if j > 0:
+            step = dt if j == 3 else h
+            kbar[j - 1, 1] += step * ybar1
+            kbar[j - 1, 2] += step * ybar2
+            kbar[j - 1, 3] += step * ybar3
+    return ubar
+
+
+@numba.njit(cache=True, inline="always")
+def _state_cost(x, w, xbar, scale):
+    """``scale * [(x - x_ref)^T Q (x - x_ref) + soft limit]``; adds its gradient to ``xbar``."""
+    cost = 0.0
+    for n in range(4):
+        d = x[n] - w[W_REF + n]
+        cost += scale * w[W_Q + n] * d * d
+        xbar[n] += 2.0 * scale * w[W_Q + n] * d
+    over = abs(x[2]) - w[W_QLIM]
+    if over > 0.0:
+        cost += w[W_LIM] * over * over
+        xbar[2] += 2.0 * w[W_LIM] * over * (1.0 if x[2] > 0.0 else -1.0)
+    return cost
+
+
+@numba.njit(cache=True)
+def plan_costs(x0, u, thetas, weights, terminal_p, grad):
+    """Planning cost ``J_s`` of plan ``u (N,)`` from ``x0 (4,)`` for each ``thetas[s]``.
+
+    Args:
+        x0: (4,) [m, m/s, rad, rad/s]. u: (N,) [N]. thetas: (S, 2) [kg, m].
+        weights: (N_WEIGHTS,) laid out as the module's ``W_*`` indices.
+        terminal_p: (S, 4, 4) terminal quadratic per scenario (zeros: none).
+        grad: (S, N) output, ``dJ_s/du_i``; or shape (0, 0) to skip the gradient.
+
+    Returns:
+        (S,) costs.
+    """
+    n_steps = u.shape[0]
+    n_scen = thetas.shape[0]
+    want_grad = grad.shape[0] > 0
+    M, g, dt = weights[W_CART], weights[W_GRAV], weights[W_DT]
+    costs = np.empty(n_scen)
+    xs = np.empty((n_steps + 1, 4))
+    stages = np.empty((n_steps, 4, 6))
+    xbar = np.zeros(4)
+    scratch = np.zeros(4)
+    k = np.empty((4, 4))
+    for s in range(n_scen):
+        m, l = thetas[s, 0], thetas[s, 1]
+        for n in range(4):
+            xs[0, n] = x0[n]
+        total = 0.0
+        for i in range(n_steps):
+            total += _state_cost(xs[i], weights, scratch, 1.0) + weights[W_R] * u[i] * u[i]
+            _rk4_forward(xs[i], u[i], m, l, M, g, dt, stages[i], k, xs[i + 1])
+        # terminal cost and its gradient dV_f/dx_N
+        for n in range(4):
+            xbar[n] = 0.0
+        xn = xs[n_steps]
+        total += _state_cost(xn, weights, xbar, weights[W_TSTAGE])
+        w_e = weights[W_ENERGY]
+        if w_e > 0.0:
+            e = l * xn[3] * xn[3] / (2.0 * g) - math.cos(xn[2])
+            total += w_e * (e - 1.0) ** 2
+            xbar[2] += 2.0 * w_e * (e - 1.0) * math.sin(xn[2])
+            xbar[3] += 2.0 * w_e * (e - 1.0) * l * xn[3] / g
+        for a in range(4):
+            da = xn[a] - weights[W_REF + a]
+            for b in range(4):
+                pab = terminal_p[s, a, b]
+                if pab != 0.0:
+                    total += pab * da * (xn[b] - weights[W_REF + b])
+                    xbar[a] += pab * (xn[b] - weights[W_REF + b])
+                    xbar[b] += pab * da
+        costs[s] = total
+        if not want_grad:
+            continue
+        for i in range(n_steps - 1, -1, -1):
+            ubar = _rk4_backward(xbar, u[i], m, l, M, g, dt, stages[i], k)
+            for n in range(4):
+                scratch[n] = 0.0
+            _state_cost(xs[i], weights, scratch, 1.0)
+            for n in range(4):
+                xbar[n] += scratch[n]
+            grad[s, i] = ubar + 2.0 * weights[W_R] * u[i]
+    return costs
+
+
+@numba.njit(cache=True)
+def rollout(x0, u, theta, weights):
+    """Predicted states ``(N + 1, 4)`` of plan ``u (N,)`` for one ``theta (2,)`` (w = 0)."""
+    n_steps = u.shape[0]
+    xs = np.empty((n_steps + 1, 4))
+    stages = np.empty((4, 6))
+    k = np.empty((4, 4))
+    xs[0] = x0
+    for i in range(n_steps):
+        _rk4_forward(xs[i], u[i], theta[0], theta[1], weights[W_CART], weights[W_GRAV],
+                     weights[W_DT], stages, k, xs[i + 1])
+    return xs
