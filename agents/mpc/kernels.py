@@ -15,7 +15,7 @@ partial derivatives are written here (tested against finite differences).
 The planning stage cost ``l`` is the paper's ``(x - x_ref)^T Q (x - x_ref) + R u^2`` plus a
 soft angle-constraint penalty ``w_lim * max(0, |q| - q_lim)^2``; the terminal cost is
 
-    V_f(x) = w_ts * (x - x_ref)^T Q (x - x_ref) + w_e * (e(x) - 1)^2
+    V_f(x) = (x - x_ref)^T Q_f (x - x_ref) + w_e * (e(x) - 1)^2
              + (x - x_ref)^T P_s (x - x_ref) + w_lim * max(0, |q| - q_lim)^2,
 
 with ``e = l q_dot^2 / (2 g) - cos q`` the pole's energy normalised by ``m g l`` (1 upright
@@ -38,11 +38,11 @@ W_REF = 5        # 4 entries: x_ref of the planning cost
 W_QLIM = 9       # q_lim [rad]: the soft angle constraint starts here
 W_LIM = 10       # w_lim: penalty weight of |q| beyond q_lim
 W_ENERGY = 11    # w_e: terminal energy-shaping weight
-W_TSTAGE = 12    # w_ts: terminal multiple of the state part of the stage cost
-W_CART = 13      # M [kg]
-W_GRAV = 14      # g [m/s^2]
-W_DT = 15        # dt [s]
-N_WEIGHTS = 16
+W_CART = 12      # M [kg]
+W_GRAV = 13      # g [m/s^2]
+W_DT = 14        # dt [s]
+W_QF = 15        # 4 entries: diagonal of the terminal state weight Q_f
+N_WEIGHTS = 19
 
 _acc = numba.njit(cache=True, inline="always")(dynamics._accelerations)
 
@@ -126,13 +126,13 @@ def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
 
 
 @numba.njit(cache=True, inline="always")
-def _state_cost(x, w, xbar, scale):
-    """``scale * [(x - x_ref)^T Q (x - x_ref) + soft limit]``; adds its gradient to ``xbar``."""
+def _state_cost(x, w, xbar, diag):
+    """``(x - x_ref)^T diag(w[diag:diag+4]) (x - x_ref) + soft limit``; adds its gradient to ``xbar``."""
     cost = 0.0
     for n in range(4):
         d = x[n] - w[W_REF + n]
-        cost += scale * w[W_Q + n] * d * d
-        xbar[n] += 2.0 * scale * w[W_Q + n] * d
+        cost += w[diag + n] * d * d
+        xbar[n] += 2.0 * w[diag + n] * d
     over = abs(x[2]) - w[W_QLIM]
     if over > 0.0:
         cost += w[W_LIM] * over * over
@@ -169,13 +169,13 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
             xs[0, n] = x0[n]
         total = 0.0
         for i in range(n_steps):
-            total += _state_cost(xs[i], weights, scratch, 1.0) + weights[W_R] * u[i] * u[i]
+            total += _state_cost(xs[i], weights, scratch, W_Q) + weights[W_R] * u[i] * u[i]
             _rk4_forward(xs[i], u[i], m, l, M, g, dt, stages[i], k, xs[i + 1])
         # terminal cost and its gradient dV_f/dx_N
         for n in range(4):
             xbar[n] = 0.0
         xn = xs[n_steps]
-        total += _state_cost(xn, weights, xbar, weights[W_TSTAGE])
+        total += _state_cost(xn, weights, xbar, W_QF)
         w_e = weights[W_ENERGY]
         if w_e > 0.0:
             e = l * xn[3] * xn[3] / (2.0 * g) - math.cos(xn[2])
@@ -197,7 +197,7 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
             ubar = _rk4_backward(xbar, u[i], m, l, M, g, dt, stages[i], k)
             for n in range(4):
                 scratch[n] = 0.0
-            _state_cost(xs[i], weights, scratch, 1.0)
+            _state_cost(xs[i], weights, scratch, W_Q)
             for n in range(4):
                 xbar[n] += scratch[n]
             grad[s, i] = ubar + 2.0 * weights[W_R] * u[i]

@@ -1,0 +1,227 @@
+"""The MPC agents' shared machinery: config, estimator, warm start, mode switch, fallback.
+
+Every MPC agent is one :class:`MPCAgent` subclass that only says which parameter
+scenarios it plans over and how their costs are aggregated
+(:meth:`MPCAgent._scenarios`); the solver, horizon, iteration budget, planning cost and
+scenario count are the same for all of them (a fair comparison).
+
+One control step (paper Algorithm 1, lines 5-12): update the particle filter with the last
+transition, build the scenarios (and the ambiguity set), shift the previous plan and append
+a terminal control (eq. 15), improve it with L-BFGS-B (eq. 16) and apply its first force.
+Disturbances w are treated risk-neutrally by certainty equivalence: predictions use w = 0.
+
+Planning cost (``terminal_cost``): "stage" is the paper's (V_f = the stage cost's state
+part); "energy" adds pole-energy shaping; "lqr" the Riccati cost-to-go at the upright;
+"hybrid" (default) plans with "energy" while the measured pole is more than
+``catch_angle`` from upright and with "lqr" inside (the mode is fixed within one solve).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from riskmpc.agents.base import BaseAgent
+from riskmpc.agents.mpc import kernels
+from riskmpc.agents.mpc.aggregation import Aggregator
+from riskmpc.agents.mpc.lqr import LqrTable
+from riskmpc.agents.mpc.solver import POLICIES, PlanningCost, PlanSolver
+from riskmpc.envs.model import CartPoleModel
+
+TERMINAL_COSTS = ("stage", "energy", "lqr", "hybrid")
+REGIONS = ("eti", "hpd")
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+class MPCAgent(BaseAgent):
+    """Base of the MPC family; subclasses implement :meth:`_scenarios`."""
+
+    name = "mpc"
+    uses_filter: ClassVar[bool] = True
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        """Config keys of every MPC agent (defaults = the ``default`` preset).
+
+        Attributes:
+            horizon: N, steps of the plan (paper: 5).
+            policy: "optimal" (L-BFGS-B to tolerance, at most ``max_iterations``) or
+                "suboptimal" (exactly ``max_iterations`` iterations from the warm start).
+            max_iterations: L-BFGS-B iteration cap per step.
+            time_budget: wall-clock budget per solve [s], or None (anytime mode).
+            terminal_cost: "stage" (paper), "energy", "lqr" or "hybrid" (see module doc).
+            energy_weight: w_e of the energy terminal term.
+            cart_weight: energy terminal: factor on the p and p_dot terminal weights.
+            catch_angle: "hybrid": use the LQR terminal when ``|q - pi| <`` this [rad].
+            angle_backoff: plan towards ``q = pi - angle_backoff`` [rad] (the reported
+                cost stays the paper's).
+            angle_margin: the soft ``|q| <= pi`` penalty starts at ``pi - angle_margin``.
+            limit_weight: weight of that soft penalty (0: off).
+            restarts: in swing-up mode also try the constant plans +-u_max as starts.
+            n_particles: particle-filter size (paper: 1000).
+            level: credible level of the regions (paper: 0.9).
+            region: "eti" or "hpd" credible regions.
+            n_scenarios: parameter scenarios per solve (ambiguity-set points, tube points,
+                posterior draws for stochastic and cvar).
+            alpha: CVaR tail fraction in (0, 1] (cvar agent).
+            smoothing: relative temperature of the smooth max / smooth CVaR.
+        """
+
+        horizon: int = 15
+        policy: str = "optimal"
+        max_iterations: int = 50
+        time_budget: float | None = None
+        terminal_cost: str = "hybrid"
+        energy_weight: float = 3000.0
+        cart_weight: float = 300.0
+        catch_angle: float = 0.6
+        angle_backoff: float = 0.0
+        angle_margin: float = 0.0
+        limit_weight: float = 0.0
+        restarts: bool = True
+        n_particles: int = 1000
+        level: float = 0.9
+        region: str = "eti"
+        n_scenarios: int = 9
+        alpha: float = 0.2
+        smoothing: float = 0.01
+
+        def __post_init__(self) -> None:
+            for key in ("horizon", "max_iterations", "n_particles", "n_scenarios"):
+                value = getattr(self, key)
+                _check(isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+                       and value >= 1, f"{key} must be an integer >= 1, got {value!r}")
+            _check(self.n_particles >= 2, f"n_particles must be >= 2, got {self.n_particles}")
+            _check(self.policy in POLICIES, f"policy must be one of {POLICIES}, got {self.policy!r}")
+            _check(self.terminal_cost in TERMINAL_COSTS,
+                   f"terminal_cost must be one of {TERMINAL_COSTS}, got {self.terminal_cost!r}")
+            _check(self.region in REGIONS, f"region must be one of {REGIONS}, got {self.region!r}")
+            _check(self.time_budget is None or (isinstance(self.time_budget, (int, float))
+                                                and 0 < self.time_budget < math.inf),
+                   f"time_budget must be None or a positive number of seconds, got {self.time_budget!r}")
+            _check(0.0 < self.level < 1.0, f"level must lie in (0, 1), got {self.level!r}")
+            _check(0.0 < self.alpha <= 1.0, f"alpha must lie in (0, 1], got {self.alpha!r}")
+            _check(0.0 < self.catch_angle <= math.pi,
+                   f"catch_angle must lie in (0, pi], got {self.catch_angle!r}")
+            _check(isinstance(self.restarts, bool), f"restarts must be True or False, got {self.restarts!r}")
+            for key in ("energy_weight", "cart_weight", "angle_backoff", "angle_margin",
+                        "limit_weight", "smoothing"):
+                value = getattr(self, key)
+                _check(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
+                       f"{key} must be a finite number >= 0, got {value!r}")
+            _check(self.smoothing > 0, f"smoothing must be > 0, got {self.smoothing!r}")
+
+    def __init__(self, model: CartPoleModel, **config: Any) -> None:
+        super().__init__(model, **config)
+        c = self.config
+        limits = dict(angle_backoff=c.angle_backoff, angle_margin=c.angle_margin,
+                      limit_weight=c.limit_weight)
+        swing = PlanningCost("energy", c.energy_weight, cart_weight=c.cart_weight, **limits)
+        modes = {"hybrid": (swing, PlanningCost("lqr", **limits)),
+                 "energy": (swing, swing)}
+        far, near = modes.get(c.terminal_cost, (PlanningCost(c.terminal_cost, **limits),) * 2)
+        solver = dict(horizon=c.horizon, policy=c.policy, max_iterations=c.max_iterations,
+                      time_budget=c.time_budget)
+        self._far = PlanSolver(self.model, cost=far, **solver)
+        self._near = self._far if near is far else PlanSolver(self.model, cost=near, **solver)
+        self._lqr = LqrTable(self.model) if "lqr" in (far.terminal, near.terminal) else None
+
+    # --- strategy -------------------------------------------------------------------------
+    def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
+        """Parameter scenarios ``(S, 2)`` and their aggregator for this step."""
+        raise NotImplementedError
+
+    def _lqr_terms(self, thetas: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(P (S, 4, 4), K (S, 4))`` for the scenarios (table lookup)."""
+        return self._lqr.lookup(thetas)
+
+    def _region_diagnostics(self) -> dict[str, Any]:
+        region = self.filter.credible_region(self.config.level, self.config.region)
+        return {"credible_region": region, "radius": float(region.radius)}
+
+    # --- BaseAgent ---------------------------------------------------------------------------
+    def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+        if self.uses_filter:
+            from riskmpc.agents.estimation import ParticleFilter
+
+            self.filter = ParticleFilter(self.model, self.config.n_particles, rng=self.rng)
+        self._plan = np.zeros(self.config.horizon)
+        self._previous: tuple[NDArray[np.float64], float] | None = None
+        self._failures = 0
+        self._filter_step = None
+        self._diag: dict[str, Any] = {}
+
+    def _act(self, observation: NDArray[np.float64]) -> float:
+        start = time.perf_counter()
+        if self.uses_filter and self._previous is not None:
+            self._filter_step = self.filter.update(self._previous[0], self._previous[1], observation)
+        thetas, aggregator = self._scenarios()
+        near = abs(observation[2] - self.model.target[2]) < self.config.catch_angle
+        solver = self._near if near else self._far
+        if solver.cost.terminal == "lqr":
+            p, k = self._lqr_terms(thetas)
+        else:
+            p, k = np.zeros((len(thetas), 4, 4)), None
+        bound = self.model.force_bound
+        guesses = ()
+        if self.config.restarts and not near:
+            guesses = (np.full(self.config.horizon, bound), np.full(self.config.horizon, -bound))
+        result = solver.solve(observation, thetas, aggregator, self._plan, p, guesses)
+        plan = result.plan
+        if result.failed or not np.all(np.isfinite(plan)):
+            self._failures += 1
+            plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
+        self._plan = self._warm_start(observation, plan, thetas, solver, k)
+        self._previous = (observation, float(plan[0]))
+        self._diag = {"solve_time": result.solve_time, "iterations": result.iterations,
+                      "evaluations": result.evaluations, "solver_failures": self._failures,
+                      "plan_value": result.value, "warm_value": result.warm_value,
+                      "mode": "catch" if solver is self._near and self._near is not self._far
+                      else "swing", "n_scenarios": len(thetas),
+                      "step_time": time.perf_counter() - start}
+        return float(plan[0])
+
+    def _warm_start(self, x: NDArray[np.float64], plan: NDArray[np.float64],
+                    thetas: NDArray[np.float64], solver: PlanSolver,
+                    gains: NDArray[np.float64] | None) -> NDArray[np.float64]:
+        """Paper eq. 15: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
+        predicted terminal state (mean scenario) when planning with the LQR terminal cost,
+        else 0."""
+        v_f = 0.0
+        if gains is not None:
+            theta = thetas.mean(axis=0)
+            x_n = kernels.rollout(x, plan, theta, solver.weights)[-1]
+            ref = solver.weights[kernels.W_REF:kernels.W_REF + 4]
+            v_f = float(-gains.mean(axis=0) @ (x_n - ref))
+            bound = self.model.force_bound
+            v_f = min(max(v_f, -bound), bound) if math.isfinite(v_f) else 0.0
+        return np.append(plan[1:], v_f)
+
+    def diagnostics(self) -> dict[str, Any]:
+        """After each ``act``: solve_time [s], step_time [s] (filter + scenarios + solve),
+        iterations, evaluations, solver_failures (cumulative), plan_value, warm_value
+        (eq. 16: plan_value <= warm_value), mode ("swing"/"catch"), n_scenarios; for the
+        learning agents also estimate (2,) posterior mean, estimate_low/high (2,) the
+        bounding box of the level-``level`` credible region, credible_region (object with
+        ``.contains``), radius (eps of the set the planner used, see the subclass), ess,
+        degenerate."""
+        out = dict(self._diag)
+        if self.uses_filter and self._started:
+            out["estimate"] = self.filter.mean()
+            out.update(self._region_diagnostics())
+            low, high = out["credible_region"].bounding_box()
+            out["estimate_low"], out["estimate_high"] = np.asarray(low), np.asarray(high)
+            if self._filter_step is not None:
+                out["ess"] = float(self._filter_step.ess)
+                out["degenerate"] = bool(self._filter_step.degenerate)
+        return out

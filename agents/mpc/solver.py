@@ -1,0 +1,187 @@
+"""The one MPC solver core: a force plan over N steps, L-BFGS-B with exact gradients.
+
+Decision variables are the planned forces ``u (N,)`` [N] (the paper's parameterised
+policy with ``mu(x, v_i) = v_i``), bounded by the model's force bound, plus the extra
+variables of the risk measure (``t`` for CVaR). The objective aggregates the scenario
+costs of :func:`riskmpc.agents.mpc.kernels.plan_costs` with an
+:class:`~riskmpc.agents.mpc.aggregation.Aggregator`. The solve starts from the best of
+the warm start (paper eq. 15, built by the agent) and any extra initial guesses, and
+returns the best point it evaluated, so the returned plan is never worse than the warm
+start (paper eq. 16) under either policy, also when stopped by the time budget.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+
+from riskmpc.agents.mpc import kernels
+from riskmpc.agents.mpc.aggregation import Aggregator
+from riskmpc.envs.model import CartPoleModel
+
+POLICIES = ("optimal", "suboptimal")
+
+
+@dataclass(frozen=True)
+class PlanningCost:
+    """The cost the planner minimises (the REPORTED cost is always the paper's).
+
+    Attributes:
+        terminal: "stage" (paper: V_f = state part of the stage cost), "energy"
+            (stage + ``energy_weight * (e - 1)^2``, e the pole energy normalised by m g l,
+            with the cart terms scaled by ``cart_weight``) or "lqr" (stage + ``x^T P_s x``;
+            the solver is then given ``P_s`` per scenario, see :mod:`.lqr`).
+        energy_weight: w_e of the energy-shaping term ("energy" only).
+        angle_backoff: the planner tracks ``q_ref = pi - angle_backoff`` [rad].
+        angle_margin: the soft constraint ``|q| <= pi`` starts at ``pi - angle_margin`` [rad].
+        limit_weight: weight of the squared excess of ``|q|`` over that start.
+        cart_weight: "energy" only: the terminal weights of p and p_dot are the stage
+            cost's times this factor (keeps the cart from running away while pumping).
+    """
+
+    terminal: str = "energy"
+    energy_weight: float = 20.0
+    angle_backoff: float = 0.0
+    angle_margin: float = 0.0
+    limit_weight: float = 0.0
+    cart_weight: float = 1.0
+
+    def weights(self, model: CartPoleModel) -> NDArray[np.float64]:
+        """The kernel's weight vector ``(kernels.N_WEIGHTS,)`` for ``model``."""
+        w = np.zeros(kernels.N_WEIGHTS)
+        w[kernels.W_Q:kernels.W_Q + 4] = model.state_weights
+        w[kernels.W_R] = model.control_weight
+        w[kernels.W_REF:kernels.W_REF + 4] = model.target
+        w[kernels.W_REF + 2] -= self.angle_backoff
+        w[kernels.W_QLIM] = math.pi - self.angle_margin
+        w[kernels.W_LIM] = self.limit_weight
+        w[kernels.W_ENERGY] = self.energy_weight if self.terminal == "energy" else 0.0
+        qf = np.array(model.state_weights)
+        if self.terminal == "energy":
+            qf[:2] *= self.cart_weight
+        w[kernels.W_QF:kernels.W_QF + 4] = qf
+        w[kernels.W_CART], w[kernels.W_GRAV], w[kernels.W_DT] = (model.cart_mass, model.gravity,
+                                                                 model.dt)
+        return w
+
+
+@dataclass
+class PlanResult:
+    """Outcome of one solve.
+
+    Attributes:
+        plan: (N,) forces [N]. extra: the risk measure's extra variables at the optimum.
+        value: objective of ``plan``; warm_value: objective of the warm start (eq. 16:
+        value <= warm_value). iterations: L-BFGS-B iterations. evaluations: objective
+        evaluations. failed: the solver raised or produced non-finite numbers (the plan
+        is then the warm start). solve_time [s].
+    """
+
+    plan: NDArray[np.float64]
+    extra: NDArray[np.float64]
+    value: float
+    warm_value: float
+    iterations: int
+    evaluations: int
+    failed: bool
+    solve_time: float
+
+
+class _Budget(Exception):
+    """The anytime budget ran out inside the objective."""
+
+
+class PlanSolver:
+    """L-BFGS-B over the force plan for one planning cost, horizon and policy.
+
+    Args:
+        model: the public model (bounds, dt, weights).
+        horizon: N >= 1 steps.
+        cost: the planning cost.
+        policy: "optimal" (iterate to tolerance, at most ``max_iterations``) or
+            "suboptimal" (exactly ``max_iterations`` iterations from the warm start).
+        max_iterations: L-BFGS-B iteration cap.
+        time_budget: wall-clock budget per solve [s] or None (anytime mode).
+    """
+
+    def __init__(self, model: CartPoleModel, horizon: int, cost: PlanningCost,
+                 policy: str, max_iterations: int, time_budget: float | None) -> None:
+        self.model = model
+        self.horizon = int(horizon)
+        self.cost = cost
+        self.weights = cost.weights(model)
+        self.policy = policy
+        self.max_iterations = int(max_iterations)
+        self.time_budget = time_budget
+        self._no_grad = np.zeros((0, 0))
+
+    def scenario_costs(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
+                       thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Planning costs ``(S,)`` of ``plan (N,)`` from ``x0 (4,)`` for ``thetas (S, 2)``."""
+        return kernels.plan_costs(x0, plan, thetas, self.weights, terminal_p, self._no_grad)
+
+    def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
+              warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
+              guesses: tuple[NDArray[np.float64], ...] = ()) -> PlanResult:
+        """Minimise the aggregated cost from ``x0 (4,)`` over ``thetas (S, 2)``.
+
+        ``warm (N,)`` is the warm start; ``guesses`` are further initial plans (restarts):
+        the solve starts from the best of them all. ``terminal_p (S, 4, 4)``.
+        """
+        start = time.perf_counter()
+        n, bound = self.horizon, self.model.force_bound
+        grads = np.empty((len(thetas), n))
+        best: list = [math.inf, None]
+        evaluations = 0
+
+        def objective(z: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+            nonlocal evaluations
+            if self.time_budget is not None and evaluations and (
+                    time.perf_counter() - start > self.time_budget):
+                raise _Budget
+            evaluations += 1
+            costs = kernels.plan_costs(x0, z[:n], thetas, self.weights, terminal_p, grads)
+            value, grad = aggregator(costs, grads, z[n:])
+            if math.isfinite(value) and value < best[0]:
+                best[0], best[1] = value, z.copy()
+            return value, grad
+
+        candidates = [np.clip(warm, -bound, bound)] + [np.clip(g, -bound, bound) for g in guesses]
+        aggregator = aggregator.calibrated(self.scenario_costs(x0, candidates[0], thetas,
+                                                               terminal_p))
+        starts = []
+        for plan in candidates:
+            extra = aggregator.initial_extra(self.scenario_costs(x0, plan, thetas, terminal_p))
+            z = np.concatenate([plan, extra])
+            starts.append((objective(z)[0], z))
+        warm_value = starts[0][0]
+        z0 = min(starts, key=lambda item: item[0])[1]
+        iterations, failed = [0], not math.isfinite(warm_value)
+
+        def count(*_: object) -> None:
+            iterations[0] += 1
+
+        try:
+            options = {"maxiter": self.max_iterations, "maxfun": 4 * self.max_iterations + 10}
+            if self.policy == "suboptimal":
+                options.update(ftol=0.0, gtol=0.0)
+            bounds = [(-bound, bound)] * n + [(None, None)] * aggregator.n_extra
+            minimize(objective, z0, jac=True, method="L-BFGS-B", bounds=bounds,
+                     options=options, callback=count)
+        except _Budget:
+            pass
+        except (ValueError, FloatingPointError, ArithmeticError):
+            failed = True
+        if best[1] is None:
+            failed = True
+            best = [warm_value, starts[0][1]]
+        z = best[1]
+        return PlanResult(plan=z[:n].copy(), extra=z[n:].copy(), value=float(best[0]),
+                          warm_value=float(warm_value), iterations=iterations[0],
+                          evaluations=evaluations, failed=failed,
+                          solve_time=time.perf_counter() - start)
