@@ -14,6 +14,11 @@ success rate (|q - pi| < 0.2 rad over the last 20 steps), the cost ratio to the 
 
 from __future__ import annotations
 
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy: threaded BLAS slows L-BFGS-B ~40x here
+
 import argparse
 import ast
 import math

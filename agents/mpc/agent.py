@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
-from riskmpc.agents.mpc.lqr import LqrTable
+from riskmpc.agents.mpc.lqr import lqr_table
 from riskmpc.agents.mpc.solver import POLICIES, PlanningCost, PlanSolver
 from riskmpc.envs.model import CartPoleModel
 
@@ -133,7 +133,7 @@ class MPCAgent(BaseAgent):
                       time_budget=c.time_budget)
         self._far = PlanSolver(self.model, cost=far, **solver)
         self._near = self._far if near is far else PlanSolver(self.model, cost=near, **solver)
-        self._lqr = LqrTable(self.model) if "lqr" in (far.terminal, near.terminal) else None
+        self._lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
 
     # --- strategy -------------------------------------------------------------------------
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:

@@ -18,11 +18,16 @@ during the solve, and the sub-optimal comparison of paper eq. 16 is exact):
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import expit, logsumexp
+from scipy.special import expit
+
+_KINDS = {"mean": 0, "max": 1, "cvar": 2}
 
 
 @dataclass(frozen=True)
@@ -56,18 +61,8 @@ class Aggregator:
     def __call__(self, costs: NDArray[np.float64], grads: NDArray[np.float64],
                  extra: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
         """Objective and its gradient w.r.t. ``[u (N,), extra]``; ``grads: (S, N)``."""
-        if self.kind == "mean":
-            return float(self.weights @ costs), self.weights @ grads
-        if self.kind == "max":
-            z = costs / self.tau
-            value = self.tau * logsumexp(z)
-            return float(value), np.exp(z - value / self.tau) @ grads
-        t = float(extra[0])
-        z = (costs - t) / self.tau
-        soft = self.tau * np.logaddexp(0.0, z)
-        sig = self.weights * expit(z) / self.alpha
-        value = t + float(self.weights @ soft) / self.alpha
-        return value, np.append(sig @ grads, 1.0 - sig.sum())
+        t = float(extra[0]) if self.kind == "cvar" else 0.0
+        return _aggregate(_KINDS[self.kind], costs, grads, self.weights, self.tau, self.alpha, t)
 
     def initial_extra(self, costs: NDArray[np.float64]) -> NDArray[np.float64]:
         """The extra variables that minimise the objective for fixed ``costs (S,)``."""
@@ -82,3 +77,40 @@ class Aggregator:
             else:
                 hi = mid
         return np.array([0.5 * (lo + hi)])
+
+
+@numba.njit(cache=True)
+def _aggregate(kind, costs, grads, weights, tau, alpha, t):
+    """Compiled :meth:`Aggregator.__call__`: value and gradient ``(N + n_extra,)``."""
+    n_scen, n = grads.shape
+    grad = np.zeros(n + (1 if kind == 2 else 0))
+    coef = np.empty(n_scen)
+    if kind == 0:
+        value = 0.0
+        for s in range(n_scen):
+            value += weights[s] * costs[s]
+            coef[s] = weights[s]
+    elif kind == 1:
+        top = costs.max()
+        total = 0.0
+        for s in range(n_scen):
+            coef[s] = math.exp((costs[s] - top) / tau)
+            total += coef[s]
+        value = top + tau * math.log(total)
+        for s in range(n_scen):
+            coef[s] /= total
+    else:
+        value = t
+        dt = 1.0
+        for s in range(n_scen):
+            z = (costs[s] - t) / tau
+            soft = z + math.log1p(math.exp(-z)) if z > 0 else math.log1p(math.exp(z))
+            sig = 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+            value += weights[s] * tau * soft / alpha
+            coef[s] = weights[s] * sig / alpha
+            dt -= coef[s]
+        grad[n] = dt
+    for s in range(n_scen):
+        for i in range(n):
+            grad[i] += coef[s] * grads[s, i]
+    return value, grad

@@ -9,6 +9,8 @@ interpolation, clamped to the box) instead of solving one Riccati equation per s
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import expm, solve_discrete_are
@@ -32,6 +34,12 @@ def discrete_lqr(model: CartPoleModel, theta: ArrayLike) -> tuple[NDArray[np.flo
     p = solve_discrete_are(ad, bd, q, r)
     k = np.linalg.solve(r + bd.T @ p @ bd, bd.T @ p @ ad)[0]
     return p, k
+
+
+@functools.lru_cache(maxsize=8)
+def lqr_table(model: CartPoleModel, grid: int = 9) -> LqrTable:
+    """The (cached) :class:`LqrTable` of ``model``: built once per model and grid."""
+    return LqrTable(model, grid)
 
 
 class LqrTable:
