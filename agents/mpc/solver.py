@@ -170,6 +170,8 @@ class PlanSolver:
             options = {"maxiter": self.max_iterations, "maxfun": 4 * self.max_iterations + 10}
             if self.policy == "suboptimal":
                 options.update(ftol=0.0, gtol=0.0)
+            else:
+                options.update(ftol=1e-12, gtol=1e-8)
             bounds = [(-bound, bound)] * n + [(None, None)] * aggregator.n_extra
             minimize(objective, z0, jac=True, method="L-BFGS-B", bounds=bounds,
                      options=options, callback=count)

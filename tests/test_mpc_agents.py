@@ -1,0 +1,141 @@
+"""The six MPC agents: registration, config validation, isolation from the hidden
+parameters, bounded finite actions with the fallback, diagnostics and swing-up."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import riskmpc.envs  # noqa: F401  (registers the environment)
+from riskmpc.agents import ConfigError, load_agent_class, make_agent
+from riskmpc.envs.cartpole import HiddenCartPoleEnv
+from riskmpc.envs.model import CartPoleModel, CartPoleParams
+
+LEARNERS = ("nominal", "tube", "stochastic", "risk-averse", "cvar")
+ALL = LEARNERS + ("oracle",)
+MODEL = CartPoleModel()
+FAST = {"n_particles": 200, "max_iterations": 5, "n_scenarios": 4}
+CLASSES = {name: load_agent_class(name) for name in ALL}  # the registry scan, once
+
+
+def build(name, **config):
+    extra = {"params": (0.2, 0.5)} if name == "oracle" else {}
+    return CLASSES[name](MODEL, **{**FAST, **config, **extra})
+
+
+def run(agent, theta=(0.2, 0.5), steps=100, seed=0):
+    env = gym.make("riskmpc/HiddenCartPole-v0")
+    obs, _ = env.reset(seed=seed, options={"params": theta})
+    agent.reset(obs, seed=seed)
+    qs, actions, diags = [], [], []
+    for _ in range(steps):
+        action = agent.act(obs)
+        actions.append(action)
+        diags.append(agent.diagnostics())
+        obs, *_ = env.step(action)
+        qs.append(obs[2])
+    return np.array(qs), np.array(actions), diags
+
+
+@pytest.mark.parametrize("config", [{"horizon": 0}, {"horizon": 2.5}, {"level": 1.0},
+                                    {"level": 0.0}, {"policy": "greedy"}, {"alpha": 0.0},
+                                    {"terminal_cost": "quartic"}, {"region": "box"},
+                                    {"n_scenarios": 0}, {"time_budget": -1.0},
+                                    {"n_particles": 1}, {"energy_weight": -1.0},
+                                    {"no_such_key": 1}])
+@pytest.mark.parametrize("name", ALL)
+def test_bad_config_raises_before_any_episode(name, config):
+    with pytest.raises(ConfigError) as info:
+        build(name, **config)
+    assert isinstance(info.value, ValueError)
+
+
+def test_oracle_requires_its_parameters():
+    with pytest.raises(ValueError, match="params"):
+        make_agent("oracle", MODEL)
+    assert make_agent("oracle", MODEL, params=(0.3, 0.6)).requires_true_params
+    assert not any(CLASSES[n].requires_true_params for n in LEARNERS)
+
+
+def _reachable(obj, depth=0, seen=None):
+    seen = set() if seen is None else seen
+    if id(obj) in seen or depth > 6:
+        return
+    seen.add(id(obj))
+    yield obj
+    children = []
+    if isinstance(obj, dict):
+        children = list(obj.values())
+    elif isinstance(obj, (list, tuple, set)):
+        children = list(obj)
+    elif hasattr(obj, "__dict__"):
+        children = list(vars(obj).values())
+    for child in children:
+        if not isinstance(child, (np.ndarray, str, bytes, int, float)):
+            yield from _reachable(child, depth + 1, seen)
+
+
+@pytest.mark.parametrize("name", LEARNERS)
+def test_learning_agents_cannot_reach_the_hidden_parameters(name):
+    agent = build(name)
+    run(agent, theta=(0.37, 0.81), steps=3)
+    for obj in _reachable(agent):
+        assert not isinstance(obj, (HiddenCartPoleEnv, CartPoleParams, gym.Env))
+    # and the estimate is from the data, not the truth
+    assert not np.allclose(agent.diagnostics()["estimate"], (0.37, 0.81), atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_actions_are_finite_bounded_and_diagnostics_complete(name):
+    qs, actions, diags = run(build(name), steps=8)
+    assert actions.shape == (8, 1) and np.all(np.isfinite(actions))
+    assert np.all(np.abs(actions) <= MODEL.force_bound)
+    d = diags[-1]
+    for key in ("solve_time", "iterations", "solver_failures", "plan_value", "warm_value"):
+        assert key in d
+    assert all(x["plan_value"] <= x["warm_value"] for x in diags)
+    if name != "oracle":
+        low, high = d["estimate_low"], d["estimate_high"]
+        assert low.shape == high.shape == d["estimate"].shape == (2,)
+        assert np.all(low <= high) and d["radius"] >= 0
+        assert bool(d["credible_region"].contains(d["estimate"])) in (True, False)
+        assert 0 < d["ess"] <= FAST["n_particles"]
+
+
+def test_radius_of_the_risk_averse_ambiguity_set_never_grows():
+    _, _, diags = run(build("risk-averse"), steps=30)
+    radii = np.array([d["radius"] for d in diags])
+    assert np.all(np.diff(radii) <= 1e-12) and radii[-1] < radii[0]
+
+
+def test_tube_plans_over_the_fixed_prior_box():
+    _, _, diags = run(build("tube"), steps=5)
+    box_radius = 0.5 * np.hypot(*(MODEL.prior_high - MODEL.prior_low))
+    assert all(d["radius"] == pytest.approx(box_radius) for d in diags)
+
+
+@pytest.mark.parametrize("name", ["risk-averse", "oracle"])
+def test_failed_solves_fall_back_and_are_counted(name):
+    agent = build(name)
+    for solver in (agent._far, agent._near):
+        solver.weights[0] = math.nan
+    _, actions, diags = run(agent, steps=4)
+    assert np.all(np.isfinite(actions)) and np.all(np.abs(actions) <= MODEL.force_bound)
+    assert diags[-1]["solver_failures"] == 4
+
+
+def test_oracle_swings_up_and_holds():
+    qs, _, diags = run(CLASSES["oracle"](MODEL, params=(0.2, 0.5)))
+    assert np.all(np.abs(qs[-20:] - math.pi) < 0.2)
+    assert diags[-1]["solver_failures"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["risk-averse", "nominal", "stochastic"])
+@pytest.mark.parametrize("theta", [(0.2, 0.5), (0.45, 0.9), (0.08, 0.3)])
+def test_learning_agents_swing_up_at_default_settings(name, theta):
+    qs, _, _ = run(CLASSES[name](MODEL), theta=theta, seed=1)
+    assert np.all(np.abs(qs[-20:] - math.pi) < 0.2)

@@ -1,0 +1,132 @@
+"""The compiled planning kernel against the NumPy dynamics, and its adjoint gradient
+against central finite differences; the aggregators against their definitions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from riskmpc.agents.mpc import kernels
+from riskmpc.agents.mpc.aggregation import Aggregator
+from riskmpc.agents.mpc.lqr import discrete_lqr
+from riskmpc.agents.mpc.solver import PlanningCost
+from riskmpc.envs.model import CartPoleModel
+
+MODEL = CartPoleModel()
+NO_GRAD = np.zeros((0, 0))
+
+
+def weights(terminal: str = "energy") -> np.ndarray:
+    cost = PlanningCost(terminal, energy_weight=50.0, angle_backoff=0.05, angle_margin=0.2,
+                        limit_weight=30.0, cart_weight=3.0)
+    return cost.weights(MODEL)
+
+
+def problem(seed: int, n: int = 12, s: int = 5):
+    rng = np.random.default_rng(seed)
+    x0 = np.array([0.3, -0.5, rng.uniform(2.5, 3.6), rng.uniform(-2, 2)])
+    u = rng.uniform(-10, 10, n)
+    thetas = MODEL.sample_prior(rng, s)
+    p = np.stack([discrete_lqr(MODEL, t)[0] for t in thetas])
+    return x0, u, thetas, p
+
+
+def reference_cost(x0, u, theta, w, p):
+    """The planning cost written with the NumPy model: stage + terminal."""
+    ref, q, qf = w[kernels.W_REF:kernels.W_REF + 4], w[kernels.W_Q:kernels.W_Q + 4], w[kernels.W_QF:kernels.W_QF + 4]
+
+    def limit(x):
+        return w[kernels.W_LIM] * max(0.0, abs(x[2]) - w[kernels.W_QLIM]) ** 2
+
+    x, total = np.array(x0), 0.0
+    for ui in u:
+        total += q @ (x - ref) ** 2 + w[kernels.W_R] * ui ** 2 + limit(x)
+        x = MODEL.step(x, ui, theta)
+    e = theta[1] * x[3] ** 2 / (2 * MODEL.gravity) - math.cos(x[2])
+    d = x - ref
+    return total + qf @ d ** 2 + limit(x) + w[kernels.W_ENERGY] * (e - 1) ** 2 + d @ p @ d
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rollout_equals_numpy_dynamics(seed):
+    x0, u, thetas, _ = problem(seed)
+    xs = kernels.rollout(x0, u, thetas[0], weights())
+    x = x0
+    for i, ui in enumerate(u):
+        x = MODEL.step(x, ui, thetas[0])
+        np.testing.assert_allclose(xs[i + 1], x, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("terminal", ["stage", "energy", "lqr"])
+def test_costs_equal_numpy_reference(terminal):
+    x0, u, thetas, p = problem(1)
+    p = p if terminal == "lqr" else np.zeros_like(p)
+    w = weights(terminal)
+    got = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD)
+    want = [reference_cost(x0, u, t, w, ps) for t, ps in zip(thetas, p)]
+    np.testing.assert_allclose(got, want, rtol=1e-11)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_adjoint_gradient_matches_finite_differences(seed):
+    x0, u, thetas, p = problem(seed)
+    w = weights("energy")
+    grad = np.empty((len(thetas), len(u)))
+    kernels.plan_costs(x0, u, thetas, w, p, grad)
+    h = 1e-6
+    fd = np.empty_like(grad)
+    for i in range(len(u)):
+        up, um = u.copy(), u.copy()
+        up[i] += h
+        um[i] -= h
+        fd[:, i] = (kernels.plan_costs(x0, up, thetas, w, p, NO_GRAD)
+                    - kernels.plan_costs(x0, um, thetas, w, p, NO_GRAD)) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def aggregators(s: int):
+    uniform = np.full(s, 1.0 / s)
+    return {"mean": Aggregator("mean", uniform, tau=0.0),
+            "max": Aggregator("max", uniform, tau=0.7),
+            "cvar": Aggregator("cvar", uniform, alpha=0.3, tau=0.7)}
+
+
+@pytest.mark.parametrize("kind", ["mean", "max", "cvar"])
+def test_aggregated_gradient_matches_finite_differences(kind):
+    x0, u, thetas, p = problem(5)
+    w = weights("energy")
+    agg = aggregators(len(thetas))[kind]
+    extra = agg.initial_extra(kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD)) + 0.3
+
+    def objective(z):
+        grads = np.empty((len(thetas), len(u)))
+        costs = kernels.plan_costs(x0, z[:len(u)], thetas, w, p, grads)
+        return agg(costs, grads, z[len(u):])
+
+    z = np.concatenate([u, extra])
+    _, grad = objective(z)
+    h = 1e-6
+    fd = np.array([(objective(z + h * e)[0] - objective(z - h * e)[0]) / (2 * h)
+                   for e in np.eye(len(z))])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_worst_case_bounds_mean_and_smoothing_error():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        costs = rng.uniform(0, 100, 9)
+        grads = np.zeros((9, 3))
+        agg = aggregators(9)
+        mean = agg["mean"](costs, grads, np.empty(0))[0]
+        smax = agg["max"](costs, grads, np.empty(0))[0]
+        t = agg["cvar"].initial_extra(costs)
+        cvar = agg["cvar"](costs, grads, t)[0]
+        assert mean <= smax
+        assert costs.max() <= smax <= costs.max() + 0.7 * math.log(9) + 1e-12
+        # exact CVaR_0.3 of 9 equally likely costs: mean of the worst 2.7 of them
+        top = np.sort(costs)[::-1]
+        exact = (top[0] + top[1] + 0.7 * top[2]) / 2.7
+        assert exact - 1e-9 <= cvar <= exact + 0.7 * math.log(2) / 0.3 + 1e-9
+        assert mean - 1e-9 <= exact <= costs.max() + 1e-9

@@ -1,0 +1,91 @@
+"""The solver core: LQR agreement near the upright, the sub-optimal policy's monotone
+improvement (paper eq. 16), the anytime budget and the fallback on a failed solve."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from riskmpc.agents.mpc.aggregation import Aggregator
+from riskmpc.agents.mpc.lqr import discrete_lqr, lqr_table
+from riskmpc.agents.mpc.solver import PlanningCost, PlanSolver
+from riskmpc.envs.model import CartPoleModel
+
+MODEL = CartPoleModel()
+THETA = np.array([[0.2, 0.5]])
+TARGET = np.array(MODEL.target)
+
+
+@pytest.mark.parametrize("dx", [[0.02, 0.0, 0.01, 0.0], [0.0, -0.05, 0.0, 0.03],
+                                [-0.01, 0.02, -0.008, -0.02]])
+def test_long_horizon_lqr_terminal_applies_the_lqr_action(dx):
+    p, k = discrete_lqr(MODEL, THETA[0])
+    solver = PlanSolver(MODEL, 30, PlanningCost("lqr"), "optimal", 200, None)
+    x0 = TARGET + np.array(dx)
+    result = solver.solve(x0, THETA, Aggregator("mean", np.ones(1)), np.zeros(30), p[None])
+    u_lqr = -k @ (x0 - TARGET)
+    assert abs(result.plan[0] - u_lqr) <= 0.03 * abs(u_lqr)
+
+
+def test_lqr_table_matches_exact_riccati_on_its_grid_and_between():
+    table = lqr_table(MODEL)
+    thetas = np.array([[0.05, 0.25], [0.5, 1.0], [0.2, 0.5], [0.33, 0.71]])
+    p, k = table.lookup(thetas)
+    for theta, pt, kt in zip(thetas, p, k):
+        pe, ke = discrete_lqr(MODEL, theta)
+        np.testing.assert_allclose(kt, ke, rtol=0.03)
+        np.testing.assert_allclose(pt, pe, rtol=0.05, atol=1e-3 * np.abs(pe).max())
+
+
+@pytest.mark.parametrize("kind", ["mean", "max", "cvar"])
+@pytest.mark.parametrize("seed", range(3))
+def test_suboptimal_policy_never_worse_than_warm_start(kind, seed):
+    rng = np.random.default_rng(seed)
+    thetas = MODEL.sample_prior(rng, 5)
+    agg = Aggregator(kind, np.full(5, 0.2), alpha=0.4)
+    solver = PlanSolver(MODEL, 10, PlanningCost("energy", 100.0), "suboptimal", 2, None)
+    x0 = np.array([0.0, 0.0, rng.uniform(0, 3), rng.uniform(-3, 3)])
+    warm = rng.uniform(-10, 10, 10)
+    result = solver.solve(x0, thetas, agg, warm, np.zeros((5, 4, 4)))
+    assert result.value <= result.warm_value
+    assert result.iterations <= 2 and not result.failed
+    # the reported value is the objective of the returned plan
+    costs = solver.scenario_costs(x0, result.plan, thetas, np.zeros((5, 4, 4)))
+    calibrated = agg.calibrated(solver.scenario_costs(x0, warm, thetas, np.zeros((5, 4, 4))))
+    value, _ = calibrated(costs, np.zeros((5, 10)), result.extra)
+    assert value == pytest.approx(result.value, rel=1e-12)
+    # more iterations improve further (or stay)
+    longer = PlanSolver(MODEL, 10, PlanningCost("energy", 100.0), "optimal", 100, None)
+    assert longer.solve(x0, thetas, agg, warm, np.zeros((5, 4, 4))).value <= result.value + 1e-9
+
+
+def test_restart_guesses_only_help_and_plan_respects_bounds():
+    solver = PlanSolver(MODEL, 10, PlanningCost("energy", 300.0), "suboptimal", 1, None)
+    x0 = np.zeros(4)
+    agg = Aggregator("mean", np.ones(1))
+    plain = solver.solve(x0, THETA, agg, np.zeros(10), np.zeros((1, 4, 4)))
+    guessed = solver.solve(x0, THETA, agg, np.zeros(10), np.zeros((1, 4, 4)),
+                           (np.full(10, 10.0), np.full(10, -10.0)))
+    assert guessed.warm_value == plain.warm_value
+    assert guessed.value <= guessed.warm_value
+    assert np.all(np.abs(guessed.plan) <= MODEL.force_bound)
+
+
+def test_time_budget_stops_early_and_keeps_the_best_point():
+    solver = PlanSolver(MODEL, 40, PlanningCost("energy", 300.0), "optimal", 10_000, 1e-9)
+    result = solver.solve(np.zeros(4), THETA, Aggregator("mean", np.ones(1)), np.full(40, 3.0),
+                          np.zeros((1, 4, 4)))
+    assert result.evaluations <= 2 and result.value <= result.warm_value
+
+
+def test_non_finite_objective_is_a_failure_returning_the_warm_start():
+    cost = PlanningCost("stage")
+    solver = PlanSolver(MODEL, 5, cost, "optimal", 20, None)
+    solver.weights[0] = math.nan
+    warm = np.linspace(-1, 1, 5)
+    result = solver.solve(np.zeros(4), THETA, Aggregator("mean", np.ones(1)), warm,
+                          np.zeros((1, 4, 4)))
+    assert result.failed
+    np.testing.assert_array_equal(result.plan, warm)
