@@ -31,8 +31,10 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents import make_agent
 
 AGENTS = ("nominal", "tube", "stochastic", "risk-averse", "cvar", "oracle")
-PRESETS = {"default": {}, "paper": {"horizon": 5, "terminal_cost": "stage", "n_particles": 1000,
-                                    "level": 0.9, "restarts": False}}
+PRESETS = {"default": {},
+           "paper": {"horizon": 5, "terminal_cost": "stage", "policy": "optimal",
+                     "max_iterations": 200, "restarts": False, "n_particles": 1000,
+                     "level": 0.9, "region": "eti", "n_scenarios": 9}}
 
 
 def run_episode(name: str, config: dict, theta: tuple[float, float], env_seed: int,

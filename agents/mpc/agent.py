@@ -77,11 +77,11 @@ class MPCAgent(BaseAgent):
         """
 
         horizon: int = 15
-        policy: str = "optimal"
-        max_iterations: int = 50
+        policy: str = "suboptimal"
+        max_iterations: int = 15
         time_budget: float | None = None
         terminal_cost: str = "hybrid"
-        energy_weight: float = 3000.0
+        energy_weight: float = 5000.0
         cart_weight: float = 300.0
         catch_angle: float = 0.6
         angle_backoff: float = 0.0
@@ -91,7 +91,7 @@ class MPCAgent(BaseAgent):
         n_particles: int = 1000
         level: float = 0.9
         region: str = "eti"
-        n_scenarios: int = 9
+        n_scenarios: int = 5
         alpha: float = 0.2
         smoothing: float = 0.01
 
