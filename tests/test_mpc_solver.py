@@ -75,9 +75,11 @@ def test_restart_guesses_only_help_and_plan_respects_bounds():
 
 def test_time_budget_stops_early_and_keeps_the_best_point():
     solver = PlanSolver(MODEL, 40, PlanningCost("energy", 300.0), "optimal", 10_000, 1e-9)
+    guesses = (np.full(40, 10.0), np.full(40, -10.0))
     result = solver.solve(np.zeros(4), THETA, Aggregator("mean", np.ones(1)), np.full(40, 3.0),
-                          np.zeros((1, 4, 4)))
-    assert result.evaluations <= 2 and result.value <= result.warm_value
+                          np.zeros((1, 4, 4)), guesses)
+    assert result.evaluations == 3 and result.iterations == 0 and not result.failed
+    assert result.value <= result.warm_value
 
 
 def test_non_finite_objective_is_a_failure_returning_the_warm_start():

@@ -139,26 +139,32 @@ class PlanSolver:
         best: list = [math.inf, None]
         evaluations = 0
 
+        def record(value: float, z: NDArray[np.float64]) -> None:
+            if math.isfinite(value) and value < best[0]:
+                best[0], best[1] = value, z.copy()
+
         def objective(z: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
             nonlocal evaluations
-            if self.time_budget is not None and evaluations and (
-                    time.perf_counter() - start > self.time_budget):
+            if self.time_budget is not None and time.perf_counter() - start > self.time_budget:
                 raise _Budget
             evaluations += 1
             costs = kernels.plan_costs(x0, z[:n], thetas, self.weights, terminal_p, grads)
             value, grad = aggregator(costs, grads, z[n:])
-            if math.isfinite(value) and value < best[0]:
-                best[0], best[1] = value, z.copy()
+            record(value, z)
             return value, grad
 
+        # the starts are always evaluated (cost only), whatever the budget
         candidates = [np.clip(warm, -bound, bound)] + [np.clip(g, -bound, bound) for g in guesses]
-        aggregator = aggregator.calibrated(self.scenario_costs(x0, candidates[0], thetas,
-                                                               terminal_p))
         starts = []
         for plan in candidates:
-            extra = aggregator.initial_extra(self.scenario_costs(x0, plan, thetas, terminal_p))
-            z = np.concatenate([plan, extra])
-            starts.append((objective(z)[0], z))
+            costs = self.scenario_costs(x0, plan, thetas, terminal_p)
+            if not starts:
+                aggregator = aggregator.calibrated(costs)
+            z = np.concatenate([plan, aggregator.initial_extra(costs)])
+            value = aggregator(costs, np.zeros((len(thetas), n)), z[n:])[0]
+            evaluations += 1
+            record(value, z)
+            starts.append((value if math.isfinite(value) else math.inf, z))
         warm_value = starts[0][0]
         z0 = min(starts, key=lambda item: item[0])[1]
         iterations, failed = [0], not math.isfinite(warm_value)
