@@ -182,7 +182,7 @@ class MPCAgent(BaseAgent):
             self._failures += 1
             plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
         self._plan = self._warm_start(observation, plan, thetas, solver, k)
-        self._previous = (observation, float(plan[0]))
+        self._previous = (observation, float(np.float32(plan[0])))  # the force as applied
         self._diag = {"solve_time": result.solve_time, "iterations": result.iterations,
                       "evaluations": result.evaluations, "solver_failures": self._failures,
                       "plan_value": result.value, "warm_value": result.warm_value,
