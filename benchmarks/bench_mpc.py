@@ -26,7 +26,9 @@ from riskmpc.agents import load_agent_class
 
 
 def step_times(name: str, config: dict, episodes: int, seed: int = 0) -> np.ndarray:
-    """Per-step wall times [s] of ``act`` over ``episodes`` 100-step episodes."""
+    """Per-step times [s] of ``act`` over ``episodes`` 100-step episodes: ``(steps, 2)``,
+    wall clock and CPU time of this thread (the CPU time is what the step costs when the
+    machine is shared: it leaves out the time the process waits for a core)."""
     cls = load_agent_class(name)
     env = gym.make("riskmpc/HiddenCartPole-v0")
     times = []
@@ -36,9 +38,9 @@ def step_times(name: str, config: dict, episodes: int, seed: int = 0) -> np.ndar
         agent = cls(env.unwrapped.model, **config, **extra)
         agent.reset(obs, seed=seed + episode)
         for _ in range(100):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.thread_time()
             action = agent.act(obs)
-            times.append(time.perf_counter() - start)
+            times.append((time.perf_counter() - start, time.thread_time() - cpu))
             obs, *_ = env.step(action)
     return np.array(times)
 
@@ -53,10 +55,13 @@ def main() -> None:
     config = PRESETS[args.preset]
     step_times("oracle", config, 1)  # compile the kernels before timing
     print(f"preset {args.preset} {config}; {args.episodes} x 100 steps per agent; theta* = (0.2, 0.5)")
-    print(f"{'agent':12s} {'median ms':>9s} {'p99 ms':>7s} {'max ms':>7s}")
+    print(f"{'agent':12s} {'wall: median ms':>15s} {'p99 ms':>7s} {'max ms':>7s} "
+          f"{'cpu: median ms':>14s} {'p99 ms':>7s}")
     for name in args.agents:
         t = step_times(name, config, args.episodes) * 1e3
-        print(f"{name:12s} {np.median(t):9.2f} {np.percentile(t, 99):7.2f} {t.max():7.2f}")
+        wall, cpu = t[:, 0], t[:, 1]
+        print(f"{name:12s} {np.median(wall):15.2f} {np.percentile(wall, 99):7.2f} {wall.max():7.2f} "
+              f"{np.median(cpu):14.2f} {np.percentile(cpu, 99):7.2f}")
     if not args.sweep:
         return
     for key, values in (("horizon", (5, 10, 15, 20, 30)), ("n_scenarios", (1, 4, 9, 16, 25))):
@@ -64,9 +69,10 @@ def main() -> None:
         base = None
         for value in values:
             t = step_times("risk-averse", {**config, key: value}, args.episodes) * 1e3
-            base = base or np.median(t)
-            print(f"  {key}={value:3d}  median {np.median(t):7.2f} ms  p99 {np.percentile(t, 99):7.2f} ms"
-                  f"  x{np.median(t) / base:5.2f}")
+            cpu = np.median(t[:, 1])
+            base = base or cpu
+            print(f"  {key}={value:3d}  wall median {np.median(t[:, 0]):7.2f} ms  p99 "
+                  f"{np.percentile(t[:, 0], 99):7.2f} ms  cpu median {cpu:6.2f} ms  x{cpu / base:5.2f}")
 
 
 if __name__ == "__main__":

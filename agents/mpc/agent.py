@@ -54,14 +54,18 @@ class MPCAgent(BaseAgent):
 
         Attributes:
             horizon: N, steps of the plan (paper: 5).
-            policy: "optimal" (L-BFGS-B to tolerance, at most ``max_iterations``) or
-                "suboptimal" (exactly ``max_iterations`` iterations from the warm start).
+            policy: "optimal" (L-BFGS-B to a tight tolerance, at most ``max_iterations``)
+                or "suboptimal" (at most ``max_iterations`` iterations from the warm
+                start, stopping early at a looser tolerance; never worse than the warm
+                start, paper eq. 16).
             max_iterations: L-BFGS-B iteration cap per step.
             time_budget: wall-clock budget per solve [s], or None (anytime mode).
             terminal_cost: "stage" (paper), "energy", "lqr" or "hybrid" (see module doc).
             energy_weight: w_e of the energy terminal term.
             cart_weight: energy terminal: factor on the p and p_dot terminal weights.
             catch_angle: "hybrid": use the LQR terminal when ``|q - pi| <`` this [rad].
+            catch_iterations: "hybrid": iteration cap in that LQR (catch) mode, where the
+                shifted plan is nearly optimal already.
             angle_backoff: plan towards ``q = pi - angle_backoff`` [rad] (the reported
                 cost stays the paper's).
             angle_margin: the soft ``|q| <= pi`` penalty starts at ``pi - angle_margin``.
@@ -84,6 +88,7 @@ class MPCAgent(BaseAgent):
         energy_weight: float = 5000.0
         cart_weight: float = 300.0
         catch_angle: float = 0.6
+        catch_iterations: int = 5
         angle_backoff: float = 0.0
         angle_margin: float = 0.0
         limit_weight: float = 0.0
@@ -96,7 +101,8 @@ class MPCAgent(BaseAgent):
         smoothing: float = 0.01
 
         def __post_init__(self) -> None:
-            for key in ("horizon", "max_iterations", "n_particles", "n_scenarios"):
+            for key in ("horizon", "max_iterations", "catch_iterations", "n_particles",
+                        "n_scenarios"):
                 value = getattr(self, key)
                 _check(isinstance(value, (int, np.integer)) and not isinstance(value, bool)
                        and value >= 1, f"{key} must be an integer >= 1, got {value!r}")
@@ -132,6 +138,8 @@ class MPCAgent(BaseAgent):
         solver = dict(horizon=c.horizon, policy=c.policy, max_iterations=c.max_iterations,
                       time_budget=c.time_budget)
         self._far = PlanSolver(self.model, cost=far, **solver)
+        if near is not far:
+            solver["max_iterations"] = c.catch_iterations
         self._near = self._far if near is far else PlanSolver(self.model, cost=near, **solver)
         self._lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
 

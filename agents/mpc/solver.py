@@ -25,6 +25,8 @@ from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.envs.model import CartPoleModel
 
 POLICIES = ("optimal", "suboptimal")
+OPTIMAL_TOLERANCE = {"ftol": 1e-12, "gtol": 1e-8}
+SUBOPTIMAL_TOLERANCE = {"ftol": 1e-8, "gtol": 1e-6}  # stop early when the warm start is ~optimal
 
 
 @dataclass(frozen=True)
@@ -103,8 +105,9 @@ class PlanSolver:
         model: the public model (bounds, dt, weights).
         horizon: N >= 1 steps.
         cost: the planning cost.
-        policy: "optimal" (iterate to tolerance, at most ``max_iterations``) or
-            "suboptimal" (exactly ``max_iterations`` iterations from the warm start).
+        policy: "optimal" (iterate to a tight tolerance, at most ``max_iterations``) or
+            "suboptimal" (at most ``max_iterations`` iterations from the warm start, with
+            a looser tolerance: few iterations when the shifted plan is nearly optimal).
         max_iterations: L-BFGS-B iteration cap.
         time_budget: wall-clock budget per solve [s] or None (anytime mode).
     """
@@ -174,10 +177,7 @@ class PlanSolver:
 
         try:
             options = {"maxiter": self.max_iterations, "maxfun": 4 * self.max_iterations + 10}
-            if self.policy == "suboptimal":
-                options.update(ftol=0.0, gtol=0.0)
-            else:
-                options.update(ftol=1e-12, gtol=1e-8)
+            options.update(SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE)
             bounds = [(-bound, bound)] * n + [(None, None)] * aggregator.n_extra
             minimize(objective, z0, jac=True, method="L-BFGS-B", bounds=bounds,
                      options=options, callback=count)
