@@ -45,6 +45,7 @@ def run(agent, theta=(0.2, 0.5), steps=100, seed=0):
                                     {"terminal_cost": "quartic"}, {"region": "box"},
                                     {"n_scenarios": 0}, {"time_budget": -1.0},
                                     {"n_particles": 1}, {"energy_weight": -1.0},
+                                    {"catch_iterations": 0}, {"restarts": "yes"},
                                     {"no_such_key": 1}])
 @pytest.mark.parametrize("name", ALL)
 def test_bad_config_raises_before_any_episode(name, config):

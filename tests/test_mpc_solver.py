@@ -1,5 +1,5 @@
 """The solver core: LQR agreement near the upright, the sub-optimal policy's monotone
-improvement (paper eq. 16), the anytime budget and the fallback on a failed solve."""
+improvement (paper eq. 20), the anytime budget and the fallback on a failed solve."""
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ scenario count are the same for all of them (a fair comparison).
 
 One control step (paper Algorithm 1, lines 5-12): update the particle filter with the last
 transition, build the scenarios (and the ambiguity set), shift the previous plan and append
-a terminal control (eq. 15), improve it with L-BFGS-B (eq. 16) and apply its first force.
+a terminal control (eq. 19), improve it with L-BFGS-B (eq. 20) and apply its first force.
 Disturbances w are treated risk-neutrally by certainty equivalence: predictions use w = 0.
 
 Planning cost (``terminal_cost``): "stage" is the paper's (V_f = the stage cost's state
@@ -57,7 +57,7 @@ class MPCAgent(BaseAgent):
             policy: "optimal" (L-BFGS-B to a tight tolerance, at most ``max_iterations``)
                 or "suboptimal" (at most ``max_iterations`` iterations from the warm
                 start, stopping early at a looser tolerance; never worse than the warm
-                start, paper eq. 16).
+                start, paper eq. 20).
             max_iterations: L-BFGS-B iteration cap per step.
             time_budget: wall-clock budget per solve [s], or None (anytime mode).
             terminal_cost: "stage" (paper), "energy", "lqr" or "hybrid" (see module doc).
@@ -202,7 +202,7 @@ class MPCAgent(BaseAgent):
     def _warm_start(self, x: NDArray[np.float64], plan: NDArray[np.float64],
                     thetas: NDArray[np.float64], solver: PlanSolver,
                     gains: NDArray[np.float64] | None) -> NDArray[np.float64]:
-        """Paper eq. 15: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
+        """Paper eq. 19: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
         predicted terminal state (mean scenario) when planning with the LQR terminal cost,
         else 0."""
         v_f = 0.0
@@ -218,7 +218,7 @@ class MPCAgent(BaseAgent):
     def diagnostics(self) -> dict[str, Any]:
         """After each ``act``: solve_time [s], step_time [s] (filter + scenarios + solve),
         iterations, evaluations, solver_failures (cumulative), plan_value, warm_value
-        (eq. 16: plan_value <= warm_value), mode ("swing"/"catch"), n_scenarios; for the
+        (eq. 20: plan_value <= warm_value), mode ("swing"/"catch"), n_scenarios; for the
         learning agents also estimate (2,) posterior mean, estimate_low/high (2,) the
         bounding box of the level-``level`` credible region, credible_region (object with
         ``.contains``), radius (eps of the set the planner used, see the subclass), ess,

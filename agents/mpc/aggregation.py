@@ -4,13 +4,13 @@ Each aggregator maps scenario costs ``J (S,)`` and their gradients ``G (S, N)`` 
 objective value and its gradient. Non-smooth risk measures are smoothed soundly, with the
 temperature ``tau = smoothing * mean_s |J_s(warm start)|`` [cost units] fixed for the
 whole solve by :meth:`Aggregator.calibrated` (so the objective is one smooth function
-during the solve, and the sub-optimal comparison of paper eq. 16 is exact):
+during the solve, and the sub-optimal comparison of paper eq. 20 is exact):
 
 - ``mean``: ``sum_s w_s J_s`` (expectation over weighted scenarios; nominal, oracle and
   stochastic use it with S = 1 or with K equally weighted posterior draws).
 - ``max``: log-sum-exp smooth max ``tau * log sum_s exp(J_s / tau)``; for any ``J``,
   ``max_s J_s <= smax <= max_s J_s + tau * log S`` (worst case over the scenarios of the
-  ambiguity set or the tube, paper eq. 11).
+  ambiguity set or the tube, paper eq. 16).
 - ``cvar``: ``CVaR_alpha(J) = min_t t + E[(J - t)_+] / alpha`` (paper Section 3) with
   ``(z)_+`` replaced by ``tau * softplus(z / tau)``; ``t`` is one extra decision variable,
   and ``CVaR <= min_t objective <= CVaR + tau * log(2) / alpha``.

@@ -5,9 +5,9 @@ policy with ``mu(x, v_i) = v_i``), bounded by the model's force bound, plus the 
 variables of the risk measure (``t`` for CVaR). The objective aggregates the scenario
 costs of :func:`riskmpc.agents.mpc.kernels.plan_costs` with an
 :class:`~riskmpc.agents.mpc.aggregation.Aggregator`. The solve starts from the best of
-the warm start (paper eq. 15, built by the agent) and any extra initial guesses, and
+the warm start (paper eq. 19, built by the agent) and any extra initial guesses, and
 returns the best point it evaluated, so the returned plan is never worse than the warm
-start (paper eq. 16) under either policy, also when stopped by the time budget.
+start (paper eq. 20) under either policy, also when stopped by the time budget.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ class PlanResult:
 
     Attributes:
         plan: (N,) forces [N]. extra: the risk measure's extra variables at the optimum.
-        value: objective of ``plan``; warm_value: objective of the warm start (eq. 16:
+        value: objective of ``plan``; warm_value: objective of the warm start (eq. 20:
         value <= warm_value). iterations: L-BFGS-B iterations. evaluations: objective
         evaluations. failed: the solver raised or produced non-finite numbers (the plan
         is then the warm start). solve_time [s].

@@ -5,7 +5,7 @@
 | `nominal`     | the posterior mean (1)                             | the cost               |
 | `tube`        | ``n_scenarios`` points of the fixed prior box      | smooth max             |
 | `stochastic`  | ``n_scenarios`` posterior draws                    | mean                   |
-| `risk-averse` | ``n_scenarios`` points of the ambiguity set A_k    | smooth max (eq. 11)    |
+| `risk-averse` | ``n_scenarios`` points of the ambiguity set A_k    | smooth max (eq. 16)    |
 | `cvar`        | ``n_scenarios`` posterior draws                    | smooth CVaR_alpha      |
 | `oracle`      | the true theta (1), given as ``params=(m, l)``     | the cost               |
 
