@@ -138,9 +138,8 @@ class MPCAgent(BaseAgent):
         solver = dict(horizon=c.horizon, policy=c.policy, max_iterations=c.max_iterations,
                       time_budget=c.time_budget)
         self._far = PlanSolver(self.model, cost=far, **solver)
-        if near is not far:
-            solver["max_iterations"] = c.catch_iterations
-        self._near = self._far if near is far else PlanSolver(self.model, cost=near, **solver)
+        self._near = self._far if near is far else PlanSolver(
+            self.model, cost=near, **{**solver, "max_iterations": c.catch_iterations})
         self._lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
 
     # --- strategy -------------------------------------------------------------------------
