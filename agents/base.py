@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -85,10 +86,14 @@ class BaseAgent:
         self._started = True
 
     def act(self, observation: ArrayLike) -> NDArray[np.float32]:
-        """Force [N] for ``observation (4,)``, shape ``(1,)``, clipped to the force bound."""
+        """Force [N] for ``observation (4,)``, shape ``(1,)``, clipped to the force bound.
+
+        Runs with BLAS limited to one thread (see :func:`_blas_controller`).
+        """
         if not self._started:
             raise RuntimeError(f"{self.name}: act() called before reset(observation)")
-        u = float(self._act(_as_observation(observation)))
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            u = float(self._act(_as_observation(observation)))
         bound = self.model.force_bound
         if not np.isfinite(u):
             raise FloatingPointError(f"{self.name} produced a non-finite action {u}")
@@ -117,6 +122,19 @@ class BaseAgent:
             self.reset(single)
         action = self.act(single)
         return (action[None, :] if batched else action), state
+
+
+@functools.cache
+def _blas_controller() -> Any:
+    """The process's BLAS thread pools, found once (after the agents' imports loaded them).
+
+    Every ``act`` runs with BLAS limited to one thread (about 30 us to switch): agents
+    work on tiny vectors, where OpenBLAS threads only add synchronisation; measured here,
+    a 5-iteration L-BFGS-B solve took 44 ms with 2 BLAS threads and 0.94 ms with one.
+    """
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 def _as_observation(observation: ArrayLike) -> NDArray[np.float64]:
