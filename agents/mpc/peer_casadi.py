@@ -1,0 +1,215 @@
+"""The peer: the risk-averse planning problem in CasADi, solved by IPOPT (``bench`` extra).
+
+The same problem as the risk-averse agent's, written as an epigraph NLP over the plan
+``u (N,)`` [N] and one extra variable ``t``,
+
+    min_{u, t} t   s.t.   J_s(u) <= t  (s = 1..S),   |u_i| <= force bound,     (paper eq. 11)
+
+with ``J_s`` exactly :func:`riskmpc.agents.mpc.kernels.plan_costs`' scenario cost: the same
+RK4 (:func:`riskmpc.envs.dynamics._rk4_components` evaluated on CasADi symbols), the same
+weight vector ``weights (kernels.N_WEIGHTS,)``, terminal cost (energy shaping and per-scenario
+``P_s``) and soft angle penalty. The only difference to our solver is the max: IPOPT takes
+the exact worst case, ours its log-sum-exp smoothing (``max <= smax <= max + tau log S``).
+
+One NLP is built per ``(N, S)`` (and IPOPT options) with ``x0``, ``thetas``, ``weights`` and
+``P`` as CasADi parameters, so a control step only calls the solver.
+:class:`RiskAverseIpoptMPC` is the risk-averse agent with its two :class:`PlanSolver` s
+swapped for :class:`IpoptPlanSolver` s: same filter, ambiguity set, scenarios, warm start
+(eq. 15) and restarts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from riskmpc.agents.mpc import kernels
+from riskmpc.agents.mpc.aggregation import Aggregator
+from riskmpc.agents.mpc.solver import PlanningCost, PlanResult, PlanSolver
+from riskmpc.agents.mpc.variants import RiskAverseMPC
+from riskmpc.envs import dynamics
+from riskmpc.envs.model import CartPoleModel
+
+
+def _casadi() -> Any:
+    try:
+        import casadi
+    except ImportError as error:  # pragma: no cover - depends on the environment
+        raise ImportError("the CasADi/IPOPT peer needs casadi: pip install 'riskmpc[bench]'") from error
+    return casadi
+
+
+def _state_cost(ca: Any, x: Any, w: Any, diag: int) -> Any:
+    """``(x - x_ref)^T diag(w[diag:diag+4]) (x - x_ref)`` plus the soft angle penalty."""
+    cost = 0
+    for n in range(4):
+        cost += w[diag + n] * (x[n] - w[kernels.W_REF + n]) ** 2
+    return cost + w[kernels.W_LIM] * ca.fmax(0, ca.fabs(x[2]) - w[kernels.W_QLIM]) ** 2
+
+
+def scenario_cost(ca: Any, x0: Any, u: Any, theta: Any, w: Any, p: Any) -> Any:
+    """Symbolic ``J_s(u)`` of ``kernels.plan_costs`` for one scenario.
+
+    Args:
+        ca: the casadi module. x0: (4,) [m, m/s, rad, rad/s]. u: (N,) [N].
+        theta: (2,) [kg, m]. w: (kernels.N_WEIGHTS,) weights. p: (4, 4) terminal quadratic.
+    """
+    M, g, dt = w[kernels.W_CART], w[kernels.W_GRAV], w[kernels.W_DT]
+    x = [x0[n] for n in range(4)]
+    total = 0
+    for i in range(u.shape[0]):
+        total += _state_cost(ca, x, w, kernels.W_Q) + w[kernels.W_R] * u[i] ** 2
+        x = dynamics._rk4_components(*x, u[i], theta[0], theta[1], dt, M, g, ca.sin, ca.cos)
+    total += _state_cost(ca, x, w, kernels.W_QF)
+    energy = theta[1] * x[3] ** 2 / (2 * g) - ca.cos(x[2])
+    total += w[kernels.W_ENERGY] * (energy - 1) ** 2
+    d = ca.vertcat(*[x[n] - w[kernels.W_REF + n] for n in range(4)])
+    return total + ca.dot(d, ca.mtimes(p, d))
+
+
+def pack_parameters(x0: NDArray[np.float64], thetas: NDArray[np.float64], weights: NDArray[np.float64],
+                    terminal_p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The NLP's parameter vector ``(4 + 2 S + N_WEIGHTS + 16 S,)``: x0, thetas, weights, P."""
+    return np.concatenate([np.asarray(x0, float).ravel(), np.asarray(thetas, float).ravel(),
+                           np.asarray(weights, float).ravel(), np.asarray(terminal_p, float).ravel()])
+
+
+@dataclasses.dataclass(frozen=True)
+class EpigraphNLP:
+    """The built problem for one ``(N, S)``.
+
+    Attributes:
+        horizon: N. n_scenarios: S.
+        solver: ``casadi.nlpsol`` over ``[u (N,), t]`` with parameters :func:`pack_parameters`
+            and constraints ``J_s(u) - t <= 0 (S,)``.
+        costs: ``casadi.Function`` ``(u (N,), params) -> J (S,)``, the same expression.
+    """
+
+    horizon: int
+    n_scenarios: int
+    solver: Any
+    costs: Any
+
+
+@functools.lru_cache(maxsize=16)
+def build_epigraph_nlp(horizon: int, n_scenarios: int, max_iter: int = 200,
+                       tol: float = 1e-8) -> EpigraphNLP:
+    """Build (once, cached) the IPOPT epigraph NLP for horizon N and S scenarios.
+
+    ``max_iter`` and ``tol`` are IPOPT's iteration cap and convergence tolerance.
+    """
+    ca = _casadi()
+    n, s = int(horizon), int(n_scenarios)
+    u, t = ca.SX.sym("u", n), ca.SX.sym("t")
+    x0, thetas = ca.SX.sym("x0", 4), ca.SX.sym("thetas", 2 * s)
+    w, p = ca.SX.sym("w", kernels.N_WEIGHTS), ca.SX.sym("P", 16 * s)
+    costs = []
+    for k in range(s):
+        # row-major (4, 4) block of P: the quadratic form does not depend on the order
+        p_k = ca.reshape(p[16 * k:16 * (k + 1)], 4, 4)
+        costs.append(scenario_cost(ca, x0, u, thetas[2 * k:2 * k + 2], w, p_k))
+    costs = ca.vertcat(*costs)
+    params = ca.vertcat(x0, thetas, w, p)
+    options = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+               "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol)}
+    solver = ca.nlpsol("peer", "ipopt", {"x": ca.vertcat(u, t), "p": params, "f": t,
+                                          "g": costs - t}, options)
+    return EpigraphNLP(n, s, solver, ca.Function("costs", [u, params], [costs]))
+
+
+class IpoptPlanSolver:
+    """Drop-in for :class:`PlanSolver` (same ``solve`` signature and result) using IPOPT.
+
+    Minimises the exact worst case ``max_s J_s``; the aggregator must be a "max". The
+    solve starts from the best (by ``max_s J_s``) of the warm start and the guesses, and
+    returns that start if IPOPT ends worse or non-finite (paper eq. 16).
+
+    Args:
+        model: the public model. horizon: N. cost: the planning cost.
+        max_iter, tol: IPOPT's iteration cap and tolerance.
+    """
+
+    def __init__(self, model: CartPoleModel, horizon: int, cost: PlanningCost,
+                 max_iter: int = 200, tol: float = 1e-8) -> None:
+        self.model = model
+        self.horizon = int(horizon)
+        self.cost = cost
+        self.weights = cost.weights(model)
+        self.max_iter, self.tol = int(max_iter), float(tol)
+        self._no_grad = np.zeros((0, 0))
+
+    def worst_case(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
+                   thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> float:
+        """``max_s J_s(plan)`` by the compiled kernel."""
+        return float(kernels.plan_costs(x0, plan, thetas, self.weights, terminal_p, self._no_grad).max())
+
+    def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
+              warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
+              guesses: tuple[NDArray[np.float64], ...] = ()) -> PlanResult:
+        """As :meth:`PlanSolver.solve`; ``value`` and ``warm_value`` are exact maxima."""
+        if aggregator.kind != "max":
+            raise ValueError(f"the IPOPT peer solves worst-case (max) problems only, got an "
+                             f"aggregator of kind {aggregator.kind!r}; use it for risk-averse")
+        start = time.perf_counter()
+        bound = self.model.force_bound
+        starts = [np.clip(plan, -bound, bound) for plan in (warm, *guesses)]
+        values = [self.worst_case(x0, plan, thetas, terminal_p) for plan in starts]
+        warm_value = values[0]
+        best = int(np.argmin(values))
+        nlp = build_epigraph_nlp(self.horizon, len(thetas), self.max_iter, self.tol)
+        n = self.horizon
+        failed, iterations, plan, value = False, 0, starts[best], values[best]
+        try:
+            out = nlp.solver(x0=np.append(starts[best], values[best]),
+                             p=pack_parameters(x0, thetas, self.weights, terminal_p),
+                             lbx=np.append(np.full(n, -bound), -np.inf),
+                             ubx=np.append(np.full(n, bound), np.inf), ubg=0.0)
+            iterations = int(nlp.solver.stats()["iter_count"])
+            candidate = np.clip(np.asarray(out["x"]).ravel()[:n], -bound, bound)
+            candidate_value = self.worst_case(x0, candidate, thetas, terminal_p)
+            if math.isfinite(candidate_value) and candidate_value < value:
+                plan, value = candidate, candidate_value
+        except RuntimeError:
+            failed = True
+        failed = failed or not math.isfinite(warm_value)
+        return PlanResult(plan=plan.copy(), extra=np.empty(0), value=value, warm_value=warm_value,
+                          iterations=iterations, evaluations=len(starts), failed=failed,
+                          solve_time=time.perf_counter() - start)
+
+
+class RiskAverseIpoptMPC(RiskAverseMPC):
+    """:class:`RiskAverseMPC` whose plan is solved by IPOPT (the exact max) instead of
+    L-BFGS-B: filter, ambiguity set, scenarios, terminal cost and warm start unchanged."""
+
+    name = "risk-averse-ipopt"
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(RiskAverseMPC.Config):
+        """:class:`MPCAgent.Config` plus IPOPT's ``ipopt_max_iter`` and ``ipopt_tol``
+        (``policy``, ``max_iterations`` and ``time_budget`` are L-BFGS-B's and unused)."""
+
+        ipopt_max_iter: int = 200
+        ipopt_tol: float = 1e-8
+
+        def __post_init__(self) -> None:
+            super().__post_init__()
+            if not (isinstance(self.ipopt_max_iter, int) and self.ipopt_max_iter >= 1):
+                raise ValueError(f"ipopt_max_iter must be an integer >= 1, got {self.ipopt_max_iter!r}")
+            if not (isinstance(self.ipopt_tol, (int, float)) and 0 < self.ipopt_tol < 1):
+                raise ValueError(f"ipopt_tol must lie in (0, 1), got {self.ipopt_tol!r}")
+
+    def __init__(self, model: CartPoleModel, **config: Any) -> None:
+        super().__init__(model, **config)
+        far = self._peer(self._far)
+        self._near = far if self._near is self._far else self._peer(self._near)
+        self._far = far
+
+    def _peer(self, solver: PlanSolver) -> IpoptPlanSolver:
+        c = self.config
+        return IpoptPlanSolver(solver.model, solver.horizon, solver.cost, c.ipopt_max_iter, c.ipopt_tol)
