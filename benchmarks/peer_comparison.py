@@ -32,6 +32,7 @@ from scipy.stats import wilcoxon
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from closed_loop import PRESETS, run_episode  # noqa: E402  (the MPC helper's episode loop)
 
+from riskmpc.agents.mpc.peer_casadi import HESSIANS  # noqa: E402
 from riskmpc.envs.model import CartPoleModel  # noqa: E402
 
 AGENTS = ("risk-averse", "risk-averse-ipopt")
@@ -100,13 +101,16 @@ def main() -> None:
     parser.add_argument("--theta", choices=("fixed", "prior"), default="fixed",
                         help="fixed: theta* = (0.2, 0.5); prior: drawn per episode")
     parser.add_argument("--seed", type=int, default=0, help="root seed")
+    parser.add_argument("--peer-hessian", choices=HESSIANS, default=HESSIANS[0],
+                        help="IPOPT's Hessian for the peer (see peer_casadi.build_epigraph_nlp)")
     parser.add_argument("--out", default="peer_comparison.json", help="JSON file to write")
     parser.add_argument("--verbose", action="store_true", help="one line per episode")
     args = parser.parse_args()
     config = dict(PRESETS[args.preset])
+    configs = {AGENTS[0]: config, AGENTS[1]: {**config, "ipopt_hessian": args.peer_hessian}}
     model = CartPoleModel()
     results: dict[str, list[dict]] = {name: [] for name in AGENTS}
-    meta = {"preset": args.preset, "config": config, "theta": args.theta, "seed": args.seed,
+    meta = {"preset": args.preset, "config": config, "peer_hessian": args.peer_hessian, "theta": args.theta, "seed": args.seed,
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                        f"Python {platform.python_version()}",
             "threads": os.environ["OMP_NUM_THREADS"]}
@@ -116,7 +120,7 @@ def main() -> None:
         theta = (0.2, 0.5) if args.theta == "fixed" else tuple(
             float(v) for v in model.sample_prior(np.random.default_rng(theta_seed)))
         for name in AGENTS:
-            row = run_episode(name, config, theta, env_seed, agent_seed)
+            row = run_episode(name, configs[name], theta, env_seed, agent_seed)
             results[name].append(row)
             if args.verbose:
                 print(f"episode {i:3d} {name:18s} theta=({theta[0]:.3f}, {theta[1]:.3f}) cost "
@@ -128,7 +132,7 @@ def main() -> None:
                        "per_episode": {n: [{k: (v if k != "times" else list(map(float, v)))
                                             for k, v in r.items()} for r in rows]
                                        for n, rows in results.items()}}, f, default=float)
-    print(f"preset {args.preset} {config}, theta {args.theta}, {args.episodes} paired episodes, "
+    print(f"preset {args.preset} {config}, peer Hessian {args.peer_hessian}, theta {args.theta}, {args.episodes} paired episodes, "
           f"root seed {args.seed}, {meta['machine']}, {time.perf_counter() - start:.0f} s")
     print(report(summary))
     print(f"saved {args.out}")

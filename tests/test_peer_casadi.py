@@ -12,8 +12,8 @@ pytest.importorskip("casadi")
 from riskmpc.agents import make_agent  # noqa: E402
 from riskmpc.agents.base import ConfigError  # noqa: E402
 from riskmpc.agents.mpc import Aggregator, PlanningCost, PlanSolver, kernels, lqr_table  # noqa: E402
-from riskmpc.agents.mpc.peer_casadi import (IpoptPlanSolver, build_epigraph_nlp,  # noqa: E402
-                                            pack_parameters)
+from riskmpc.agents.mpc.peer_casadi import (HESSIANS, IpoptPlanSolver,  # noqa: E402
+                                            build_epigraph_nlp, pack_parameters)
 from riskmpc.envs.model import CartPoleModel  # noqa: E402
 
 MODEL = CartPoleModel()
@@ -54,8 +54,9 @@ PROBLEMS = [("energy+limit", (0.0, 0.0, 0.0, 0.0)), ("energy+limit", (0.3, 0.5, 
             ("lqr+backoff", (0.1, 0.0, math.pi - 0.3, 0.5)), ("stage", (0.0, 0.0, math.pi - 0.5, 0.0))]
 
 
+@pytest.mark.parametrize("hessian", HESSIANS)
 @pytest.mark.parametrize("cost_name, x0", PROBLEMS)
-def test_ipopt_optimum_no_worse_than_lbfgsb(cost_name: str, x0: tuple) -> None:
+def test_ipopt_optimum_no_worse_than_lbfgsb(cost_name: str, x0: tuple, hessian: str) -> None:
     horizon, n_scenarios = 10, 5
     cost, x0 = COSTS[cost_name], np.array(x0)
     thetas = MODEL.sample_prior(np.random.default_rng(7), n_scenarios)
@@ -63,7 +64,7 @@ def test_ipopt_optimum_no_worse_than_lbfgsb(cost_name: str, x0: tuple) -> None:
     aggregator = Aggregator("max", np.full(n_scenarios, 1.0 / n_scenarios), smoothing=0.01)
     warm = np.zeros(horizon)
     ours = PlanSolver(MODEL, horizon, cost, "optimal", 50, None).solve(x0, thetas, aggregator, warm, p)
-    peer_solver = IpoptPlanSolver(MODEL, horizon, cost)
+    peer_solver = IpoptPlanSolver(MODEL, horizon, cost, hessian=hessian)
     peer = peer_solver.solve(x0, thetas, aggregator, warm, p)
     ours_max = peer_solver.worst_case(x0, ours.plan, thetas, p)
     assert not peer.failed
@@ -102,6 +103,8 @@ def test_agent_config_is_validated() -> None:
         make_agent("risk-averse-ipopt", MODEL, ipopt_iterations=5)
     with pytest.raises(ValueError, match="ipopt_tol"):
         make_agent("risk-averse-ipopt", MODEL, ipopt_tol=0.0)
+    with pytest.raises(ValueError, match="ipopt_hessian"):
+        make_agent("risk-averse-ipopt", MODEL, ipopt_hessian="bfgs")
 
 
 def _spy(agent) -> list:

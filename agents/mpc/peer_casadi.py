@@ -97,15 +97,27 @@ class EpigraphNLP:
     costs: Any
 
 
-@functools.lru_cache(maxsize=16)
-def build_epigraph_nlp(horizon: int, n_scenarios: int, max_iter: int = 200,
-                       tol: float = 1e-8) -> EpigraphNLP:
+HESSIANS = ("limited-memory", "exact")
+
+
+def build_epigraph_nlp(horizon: int, n_scenarios: int, max_iter: int = 200, tol: float = 1e-8,
+                       hessian: str = "limited-memory") -> EpigraphNLP:
     """Build (once, cached) the IPOPT epigraph NLP for horizon N and S scenarios.
 
-    ``max_iter`` and ``tol`` are IPOPT's iteration cap and convergence tolerance.
+    ``max_iter`` and ``tol`` are IPOPT's iteration cap and convergence tolerance;
+    ``hessian`` its ``hessian_approximation``: "exact" (IPOPT's default, CasADi's symbolic
+    Hessian of the Lagrangian) or "limited-memory" (L-BFGS; reaches the same optima on
+    these problems and is faster here, as the exact Hessian's expression is ~35x larger
+    than the constraint Jacobian's for N = 15, S = 9).
     """
+    if hessian not in HESSIANS:
+        raise ValueError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
+    return _build(int(horizon), int(n_scenarios), int(max_iter), float(tol), hessian)
+
+
+@functools.lru_cache(maxsize=16)
+def _build(n: int, s: int, max_iter: int, tol: float, hessian: str) -> EpigraphNLP:
     ca = _casadi()
-    n, s = int(horizon), int(n_scenarios)
     u, t = ca.SX.sym("u", n), ca.SX.sym("t")
     x0, thetas = ca.SX.sym("x0", 4), ca.SX.sym("thetas", 2 * s)
     w, p = ca.SX.sym("w", kernels.N_WEIGHTS), ca.SX.sym("P", 16 * s)
@@ -117,7 +129,8 @@ def build_epigraph_nlp(horizon: int, n_scenarios: int, max_iter: int = 200,
     costs = ca.vertcat(*costs)
     params = ca.vertcat(x0, thetas, w, p)
     options = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
-               "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol)}
+               "ipopt.max_iter": max_iter, "ipopt.tol": tol,
+               "ipopt.hessian_approximation": hessian}
     solver = ca.nlpsol("peer", "ipopt", {"x": ca.vertcat(u, t), "p": params, "f": t,
                                           "g": costs - t}, options)
     return EpigraphNLP(n, s, solver, ca.Function("costs", [u, params], [costs]))
@@ -132,16 +145,17 @@ class IpoptPlanSolver:
 
     Args:
         model: the public model. horizon: N. cost: the planning cost.
-        max_iter, tol: IPOPT's iteration cap and tolerance.
+        max_iter, tol, hessian: IPOPT's iteration cap, tolerance and Hessian
+            (see :func:`build_epigraph_nlp`).
     """
 
     def __init__(self, model: CartPoleModel, horizon: int, cost: PlanningCost,
-                 max_iter: int = 200, tol: float = 1e-8) -> None:
+                 max_iter: int = 200, tol: float = 1e-8, hessian: str = "limited-memory") -> None:
         self.model = model
         self.horizon = int(horizon)
         self.cost = cost
         self.weights = cost.weights(model)
-        self.max_iter, self.tol = int(max_iter), float(tol)
+        self.max_iter, self.tol, self.hessian = int(max_iter), float(tol), hessian
         self._no_grad = np.zeros((0, 0))
 
     def worst_case(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
@@ -162,7 +176,7 @@ class IpoptPlanSolver:
         values = [self.worst_case(x0, plan, thetas, terminal_p) for plan in starts]
         warm_value = values[0]
         best = int(np.argmin(values))
-        nlp = build_epigraph_nlp(self.horizon, len(thetas), self.max_iter, self.tol)
+        nlp = build_epigraph_nlp(self.horizon, len(thetas), self.max_iter, self.tol, self.hessian)
         n = self.horizon
         failed, iterations, plan, value = False, 0, starts[best], values[best]
         try:
@@ -191,11 +205,13 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
 
     @dataclasses.dataclass(frozen=True)
     class Config(RiskAverseMPC.Config):
-        """:class:`MPCAgent.Config` plus IPOPT's ``ipopt_max_iter`` and ``ipopt_tol``
-        (``policy``, ``max_iterations`` and ``time_budget`` are L-BFGS-B's and unused)."""
+        """:class:`MPCAgent.Config` plus IPOPT's ``ipopt_max_iter``, ``ipopt_tol`` and
+        ``ipopt_hessian`` (see :func:`build_epigraph_nlp`); ``policy``, ``max_iterations``
+        and ``time_budget`` are L-BFGS-B's and unused."""
 
         ipopt_max_iter: int = 200
         ipopt_tol: float = 1e-8
+        ipopt_hessian: str = "limited-memory"
 
         def __post_init__(self) -> None:
             super().__post_init__()
@@ -203,6 +219,8 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
                 raise ValueError(f"ipopt_max_iter must be an integer >= 1, got {self.ipopt_max_iter!r}")
             if not (isinstance(self.ipopt_tol, (int, float)) and 0 < self.ipopt_tol < 1):
                 raise ValueError(f"ipopt_tol must lie in (0, 1), got {self.ipopt_tol!r}")
+            if self.ipopt_hessian not in HESSIANS:
+                raise ValueError(f"ipopt_hessian must be one of {HESSIANS}, got {self.ipopt_hessian!r}")
 
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
@@ -212,4 +230,5 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
 
     def _peer(self, solver: PlanSolver) -> IpoptPlanSolver:
         c = self.config
-        return IpoptPlanSolver(solver.model, solver.horizon, solver.cost, c.ipopt_max_iter, c.ipopt_tol)
+        return IpoptPlanSolver(solver.model, solver.horizon, solver.cost, c.ipopt_max_iter,
+                               c.ipopt_tol, c.ipopt_hessian)
