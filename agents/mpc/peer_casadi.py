@@ -11,7 +11,8 @@ weight vector ``weights (kernels.N_WEIGHTS,)``, terminal cost (energy shaping an
 ``P_s``) and soft angle penalty. The only difference to our solver is the max: IPOPT takes
 the exact worst case, ours its log-sum-exp smoothing (``max <= smax <= max + tau log S``).
 
-One NLP is built per ``(N, S)`` (and IPOPT options) with ``x0``, ``thetas``, ``weights`` and
+IPOPT runs with a limited-memory Hessian by default (``hessian="exact"`` for CasADi's
+symbolic one). One NLP is built per ``(N, S)`` (and IPOPT options) with ``x0``, ``thetas``, ``weights`` and
 ``P`` as CasADi parameters, so a control step only calls the solver.
 :class:`RiskAverseIpoptMPC` is the risk-averse agent with its two :class:`PlanSolver` s
 swapped for :class:`IpoptPlanSolver` s: same filter, ambiguity set, scenarios, warm start
@@ -174,12 +175,15 @@ class IpoptPlanSolver:
         bound = self.model.force_bound
         starts = [np.clip(plan, -bound, bound) for plan in (warm, *guesses)]
         values = [self.worst_case(x0, plan, thetas, terminal_p) for plan in starts]
+        values = [v if math.isfinite(v) else math.inf for v in values]
         warm_value = values[0]
         best = int(np.argmin(values))
         nlp = build_epigraph_nlp(self.horizon, len(thetas), self.max_iter, self.tol, self.hessian)
         n = self.horizon
         failed, iterations, plan, value = False, 0, starts[best], values[best]
         try:
+            if not math.isfinite(value):
+                raise RuntimeError("no finite start: the epigraph variable t has no initial value")
             out = nlp.solver(x0=np.append(starts[best], values[best]),
                              p=pack_parameters(x0, thetas, self.weights, terminal_p),
                              lbx=np.append(np.full(n, -bound), -np.inf),
