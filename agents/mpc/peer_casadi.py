@@ -157,6 +157,7 @@ class IpoptPlanSolver:
         self.cost = cost
         self.weights = cost.weights(model)
         self.max_iter, self.tol, self.hessian = int(max_iter), float(tol), hessian
+        _casadi()  # fail here, naming the extra, rather than at the first solve
         self._no_grad = np.zeros((0, 0))
 
     def worst_case(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
