@@ -4,8 +4,9 @@
    around theta* = (0.2, 0.5), as the ambiguity set gives them), the time of one planning
    cost + gradient evaluation (``kernels.plan_costs``) and of one full L-BFGS-B solve
    (``PlanSolver``, policy "optimal", the agent's default iteration cap) from three fixed
-   states: at rest hanging down, mid-swing (energy terminal cost) and near upright (LQR
-   terminal cost). With ``--peer``, the CasADi/IPOPT peer's solve on N <= 20, S <= 9.
+   states: at rest hanging down, mid-swing (energy terminal cost, with the agent's
+   restarts +-u_max) and near upright (LQR terminal cost). With ``--peer``, the
+   CasADi/IPOPT peer's solve of the same problems on N <= 20, S <= 9.
 2. Estimation: one particle-filter update (``ParticleFilter.update``) and one ambiguity-set
    update (``AmbiguitySet.update``, ETI and HPD) for 100 ... 100,000 particles, on
    transitions of a simulated episode.
@@ -92,11 +93,13 @@ def mpc_growth(horizons: list[int], counts: list[int], repeats: int, peer: bool)
                 solve_times, iterations = [], []
                 for _, x0, cost in STATES:
                     solver, x0 = make(cost), np.array(x0)
-                    p = lqr_table(MODEL).lookup(thetas)[0] if cost.terminal == "lqr" else zeros
-                    result = solver.solve(x0, thetas, agg, np.zeros(n), p)
+                    p, guesses = zeros, (np.full(n, MODEL.force_bound), np.full(n, -MODEL.force_bound))
+                    if cost.terminal == "lqr":
+                        p, guesses = lqr_table(MODEL).lookup(thetas)[0], ()
+                    result = solver.solve(x0, thetas, agg, np.zeros(n), p, guesses)
                     iterations.append(result.iterations)
-                    solve_times.append(median_time(lambda: solver.solve(x0, thetas, agg, np.zeros(n), p),
-                                                   repeats))
+                    solve_times.append(median_time(
+                        lambda: solver.solve(x0, thetas, agg, np.zeros(n), p, guesses), repeats))
                 row = {"solver": name, "horizon": n, "n_scenarios": s_real,
                        "solve_s": float(np.median(solve_times)), "solve_s_by_state": solve_times,
                        "iterations": iterations}
@@ -224,7 +227,7 @@ def plot(results: dict, path: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="growth", help="path prefix of the .json and .png files")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--peer", action="store_true", help="also time the CasADi/IPOPT peer")
     parser.add_argument("--quick", action="store_true", help="smoke run: small grid, 2 repeats")
     args = parser.parse_args()
