@@ -7,7 +7,7 @@ scenario count are the same for all of them (a fair comparison).
 
 One control step (paper Algorithm 1, lines 5-12): update the particle filter with the last
 transition, build the scenarios (and the ambiguity set), shift the previous plan and append
-a terminal control (eq. 15), improve it with L-BFGS-B (eq. 16) and apply its first force.
+a terminal control (eq. 19), improve it with L-BFGS-B (eq. 20) and apply its first force.
 Disturbances w are treated risk-neutrally by certainty equivalence: predictions use w = 0.
 
 Planning cost (``terminal_cost``): "stage" is the paper's (V_f = the stage cost's state
@@ -54,14 +54,18 @@ class MPCAgent(BaseAgent):
 
         Attributes:
             horizon: N, steps of the plan (paper: 5).
-            policy: "optimal" (L-BFGS-B to tolerance, at most ``max_iterations``) or
-                "suboptimal" (exactly ``max_iterations`` iterations from the warm start).
+            policy: "optimal" (L-BFGS-B to a tight tolerance, at most ``max_iterations``)
+                or "suboptimal" (at most ``max_iterations`` iterations from the warm
+                start, stopping early at a looser tolerance; never worse than the warm
+                start, paper eq. 20).
             max_iterations: L-BFGS-B iteration cap per step.
             time_budget: wall-clock budget per solve [s], or None (anytime mode).
             terminal_cost: "stage" (paper), "energy", "lqr" or "hybrid" (see module doc).
             energy_weight: w_e of the energy terminal term.
             cart_weight: energy terminal: factor on the p and p_dot terminal weights.
             catch_angle: "hybrid": use the LQR terminal when ``|q - pi| <`` this [rad].
+            catch_iterations: "hybrid": iteration cap in that LQR (catch) mode, where the
+                shifted plan is nearly optimal already.
             angle_backoff: plan towards ``q = pi - angle_backoff`` [rad] (the reported
                 cost stays the paper's).
             angle_margin: the soft ``|q| <= pi`` penalty starts at ``pi - angle_margin``.
@@ -77,13 +81,14 @@ class MPCAgent(BaseAgent):
         """
 
         horizon: int = 15
-        policy: str = "optimal"
-        max_iterations: int = 50
+        policy: str = "suboptimal"
+        max_iterations: int = 15
         time_budget: float | None = None
         terminal_cost: str = "hybrid"
-        energy_weight: float = 3000.0
+        energy_weight: float = 5000.0
         cart_weight: float = 300.0
         catch_angle: float = 0.6
+        catch_iterations: int = 5
         angle_backoff: float = 0.0
         angle_margin: float = 0.0
         limit_weight: float = 0.0
@@ -91,12 +96,13 @@ class MPCAgent(BaseAgent):
         n_particles: int = 1000
         level: float = 0.9
         region: str = "eti"
-        n_scenarios: int = 9
+        n_scenarios: int = 5
         alpha: float = 0.2
         smoothing: float = 0.01
 
         def __post_init__(self) -> None:
-            for key in ("horizon", "max_iterations", "n_particles", "n_scenarios"):
+            for key in ("horizon", "max_iterations", "catch_iterations", "n_particles",
+                        "n_scenarios"):
                 value = getattr(self, key)
                 _check(isinstance(value, (int, np.integer)) and not isinstance(value, bool)
                        and value >= 1, f"{key} must be an integer >= 1, got {value!r}")
@@ -132,6 +138,8 @@ class MPCAgent(BaseAgent):
         solver = dict(horizon=c.horizon, policy=c.policy, max_iterations=c.max_iterations,
                       time_budget=c.time_budget)
         self._far = PlanSolver(self.model, cost=far, **solver)
+        if near is not far:
+            solver["max_iterations"] = c.catch_iterations
         self._near = self._far if near is far else PlanSolver(self.model, cost=near, **solver)
         self._lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
 
@@ -182,7 +190,7 @@ class MPCAgent(BaseAgent):
             self._failures += 1
             plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
         self._plan = self._warm_start(observation, plan, thetas, solver, k)
-        self._previous = (observation, float(plan[0]))
+        self._previous = (observation, float(np.float32(plan[0])))  # the force as applied
         self._diag = {"solve_time": result.solve_time, "iterations": result.iterations,
                       "evaluations": result.evaluations, "solver_failures": self._failures,
                       "plan_value": result.value, "warm_value": result.warm_value,
@@ -194,7 +202,7 @@ class MPCAgent(BaseAgent):
     def _warm_start(self, x: NDArray[np.float64], plan: NDArray[np.float64],
                     thetas: NDArray[np.float64], solver: PlanSolver,
                     gains: NDArray[np.float64] | None) -> NDArray[np.float64]:
-        """Paper eq. 15: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
+        """Paper eq. 19: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
         predicted terminal state (mean scenario) when planning with the LQR terminal cost,
         else 0."""
         v_f = 0.0
@@ -210,7 +218,7 @@ class MPCAgent(BaseAgent):
     def diagnostics(self) -> dict[str, Any]:
         """After each ``act``: solve_time [s], step_time [s] (filter + scenarios + solve),
         iterations, evaluations, solver_failures (cumulative), plan_value, warm_value
-        (eq. 16: plan_value <= warm_value), mode ("swing"/"catch"), n_scenarios; for the
+        (eq. 20: plan_value <= warm_value), mode ("swing"/"catch"), n_scenarios; for the
         learning agents also estimate (2,) posterior mean, estimate_low/high (2,) the
         bounding box of the level-``level`` credible region, credible_region (object with
         ``.contains``), radius (eps of the set the planner used, see the subclass), ess,

@@ -5,9 +5,9 @@ policy with ``mu(x, v_i) = v_i``), bounded by the model's force bound, plus the 
 variables of the risk measure (``t`` for CVaR). The objective aggregates the scenario
 costs of :func:`riskmpc.agents.mpc.kernels.plan_costs` with an
 :class:`~riskmpc.agents.mpc.aggregation.Aggregator`. The solve starts from the best of
-the warm start (paper eq. 15, built by the agent) and any extra initial guesses, and
+the warm start (paper eq. 19, built by the agent) and any extra initial guesses, and
 returns the best point it evaluated, so the returned plan is never worse than the warm
-start (paper eq. 16) under either policy, also when stopped by the time budget.
+start (paper eq. 20) under either policy, also when stopped by the time budget.
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.envs.model import CartPoleModel
 
 POLICIES = ("optimal", "suboptimal")
+OPTIMAL_TOLERANCE = {"ftol": 1e-12, "gtol": 1e-8}
+SUBOPTIMAL_TOLERANCE = {"ftol": 1e-8, "gtol": 1e-6}  # stop early when the warm start is ~optimal
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,7 @@ class PlanResult:
 
     Attributes:
         plan: (N,) forces [N]. extra: the risk measure's extra variables at the optimum.
-        value: objective of ``plan``; warm_value: objective of the warm start (eq. 16:
+        value: objective of ``plan``; warm_value: objective of the warm start (eq. 20:
         value <= warm_value). iterations: L-BFGS-B iterations. evaluations: objective
         evaluations. failed: the solver raised or produced non-finite numbers (the plan
         is then the warm start). solve_time [s].
@@ -103,8 +105,9 @@ class PlanSolver:
         model: the public model (bounds, dt, weights).
         horizon: N >= 1 steps.
         cost: the planning cost.
-        policy: "optimal" (iterate to tolerance, at most ``max_iterations``) or
-            "suboptimal" (exactly ``max_iterations`` iterations from the warm start).
+        policy: "optimal" (iterate to a tight tolerance, at most ``max_iterations``) or
+            "suboptimal" (at most ``max_iterations`` iterations from the warm start, with
+            a looser tolerance: few iterations when the shifted plan is nearly optimal).
         max_iterations: L-BFGS-B iteration cap.
         time_budget: wall-clock budget per solve [s] or None (anytime mode).
     """
@@ -139,26 +142,32 @@ class PlanSolver:
         best: list = [math.inf, None]
         evaluations = 0
 
+        def record(value: float, z: NDArray[np.float64]) -> None:
+            if math.isfinite(value) and value < best[0]:
+                best[0], best[1] = value, z.copy()
+
         def objective(z: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
             nonlocal evaluations
-            if self.time_budget is not None and evaluations and (
-                    time.perf_counter() - start > self.time_budget):
+            if self.time_budget is not None and time.perf_counter() - start > self.time_budget:
                 raise _Budget
             evaluations += 1
             costs = kernels.plan_costs(x0, z[:n], thetas, self.weights, terminal_p, grads)
             value, grad = aggregator(costs, grads, z[n:])
-            if math.isfinite(value) and value < best[0]:
-                best[0], best[1] = value, z.copy()
+            record(value, z)
             return value, grad
 
+        # the starts are always evaluated (cost only), whatever the budget
         candidates = [np.clip(warm, -bound, bound)] + [np.clip(g, -bound, bound) for g in guesses]
-        aggregator = aggregator.calibrated(self.scenario_costs(x0, candidates[0], thetas,
-                                                               terminal_p))
         starts = []
         for plan in candidates:
-            extra = aggregator.initial_extra(self.scenario_costs(x0, plan, thetas, terminal_p))
-            z = np.concatenate([plan, extra])
-            starts.append((objective(z)[0], z))
+            costs = self.scenario_costs(x0, plan, thetas, terminal_p)
+            if not starts:
+                aggregator = aggregator.calibrated(costs)
+            z = np.concatenate([plan, aggregator.initial_extra(costs)])
+            value = aggregator(costs, np.zeros((len(thetas), n)), z[n:])[0]
+            evaluations += 1
+            record(value, z)
+            starts.append((value if math.isfinite(value) else math.inf, z))
         warm_value = starts[0][0]
         z0 = min(starts, key=lambda item: item[0])[1]
         iterations, failed = [0], not math.isfinite(warm_value)
@@ -168,8 +177,7 @@ class PlanSolver:
 
         try:
             options = {"maxiter": self.max_iterations, "maxfun": 4 * self.max_iterations + 10}
-            if self.policy == "suboptimal":
-                options.update(ftol=0.0, gtol=0.0)
+            options.update(SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE)
             bounds = [(-bound, bound)] * n + [(None, None)] * aggregator.n_extra
             minimize(objective, z0, jac=True, method="L-BFGS-B", bounds=bounds,
                      options=options, callback=count)
