@@ -3,7 +3,7 @@
 1. MPC: for horizons N = 5, 10, 20, 40 and S = 1, 5, 9, 25 scenarios (points of an ETI box
    around theta* = (0.2, 0.5), as the ambiguity set gives them), the time of one planning
    cost + gradient evaluation (``kernels.plan_costs``) and of one full L-BFGS-B solve
-   (``PlanSolver``, policy "optimal", the agent's default iteration cap) from three fixed
+   (``PlanSolver`` with the agent's default policy and iteration caps) from three fixed
    states: at rest hanging down, mid-swing (energy terminal cost, with the agent's
    restarts +-u_max) and near upright (LQR terminal cost). With ``--peer``, the
    CasADi/IPOPT peer's solve of the same problems on N <= 20, S <= 9.
@@ -13,7 +13,9 @@
 3. A control step of the ``risk-averse`` agent at the default and paper presets, split
    into solve time and the rest (filter, ambiguity set, LQR lookup, warm start).
 
-Medians over repeats; saves JSON and a PNG of the growth curves.
+Medians over repeats; saves JSON and a PNG of the growth curves. (``bench_mpc.py --sweep``
+times whole closed-loop steps against N and S one at a time; this script separates the
+kernel, the solve and the estimator on the full grid.)
 
     OMP_NUM_THREADS=1 python benchmarks/bench_growth.py --out benchmarks/results/growth
     python benchmarks/bench_growth.py --quick      # a smoke run: few repeats, small grid
@@ -40,14 +42,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from closed_loop import PRESETS  # noqa: E402  (the MPC helper's presets)
 
 from riskmpc.agents.estimation import AmbiguitySet, BoxRegion, ParticleFilter  # noqa: E402
-from riskmpc.agents.mpc import Aggregator, PlanningCost, PlanSolver, kernels, lqr_table  # noqa: E402
+from riskmpc.agents.mpc import (Aggregator, MPCAgent, PlanningCost, PlanSolver,  # noqa: E402
+                                kernels, lqr_table)
 from riskmpc.envs.model import CartPoleModel  # noqa: E402
 
 MODEL = CartPoleModel()
 THETA = np.array([0.2, 0.5])
+DEFAULT = MPCAgent.Config()  # the agent's default policy, iteration caps and weights
+SWING = PlanningCost("energy", DEFAULT.energy_weight, cart_weight=DEFAULT.cart_weight)
 # (name, x0, planning cost): the three regimes of a swing-up episode
-STATES = (("rest", (0.0, 0.0, 0.0, 0.0), PlanningCost("energy", 3000.0, cart_weight=300.0)),
-          ("swing", (0.3, 0.5, 1.5, 2.0), PlanningCost("energy", 3000.0, cart_weight=300.0)),
+STATES = (("rest", (0.0, 0.0, 0.0, 0.0), SWING), ("swing", (0.3, 0.5, 1.5, 2.0), SWING),
           ("catch", (0.1, 0.0, math.pi - 0.3, 0.5), PlanningCost("lqr")))
 
 
@@ -81,7 +85,9 @@ def mpc_growth(horizons: list[int], counts: list[int], repeats: int, peer: bool)
             zeros = np.zeros((s_real, 4, 4))
             evaluation = median_time(lambda: kernels.plan_costs(np.array(STATES[1][1]), plan, thetas,
                                                                 weights, zeros, grad), 20 * repeats)
-            solvers = [("ours", lambda cost: PlanSolver(MODEL, n, cost, "optimal", 50, None))]
+            solvers = [("ours", lambda cost: PlanSolver(
+                MODEL, n, cost, DEFAULT.policy, DEFAULT.max_iterations if cost is SWING
+                else DEFAULT.catch_iterations, None))]
             if peer and n <= 20 and s <= 9:
                 from riskmpc.agents.mpc.peer_casadi import IpoptPlanSolver, build_epigraph_nlp
 
