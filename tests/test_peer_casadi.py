@@ -78,7 +78,7 @@ def test_ipopt_optimum_no_worse_than_lbfgsb(cost_name: str, x0: tuple, hessian: 
 
 
 def test_never_worse_than_the_best_start() -> None:
-    """Paper eq. 16 for the peer: with one IPOPT iteration the plan is still no worse than
+    """Paper eq. 20 for the peer: with one IPOPT iteration the plan is still no worse than
     the best of the warm start and the restarts."""
     cost, x0 = COSTS["energy+limit"], np.zeros(4)
     thetas = MODEL.sample_prior(np.random.default_rng(3), 3)

@@ -3,7 +3,7 @@
 The same problem as the risk-averse agent's, written as an epigraph NLP over the plan
 ``u (N,)`` [N] and one extra variable ``t``,
 
-    min_{u, t} t   s.t.   J_s(u) <= t  (s = 1..S),   |u_i| <= force bound,     (paper eq. 11)
+    min_{u, t} t   s.t.   J_s(u) <= t  (s = 1..S),   |u_i| <= force bound,     (paper eq. 16)
 
 with ``J_s`` exactly :func:`riskmpc.agents.mpc.kernels.plan_costs`' scenario cost: the same
 RK4 (:func:`riskmpc.envs.dynamics._rk4_components` evaluated on CasADi symbols), the same
@@ -16,7 +16,7 @@ symbolic one). One NLP is built per ``(N, S)`` (and IPOPT options) with ``x0``, 
 ``P`` as CasADi parameters, so a control step only calls the solver.
 :class:`RiskAverseIpoptMPC` is the risk-averse agent with its two :class:`PlanSolver` s
 swapped for :class:`IpoptPlanSolver` s: same filter, ambiguity set, scenarios, warm start
-(eq. 15) and restarts.
+(eq. 19) and restarts.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ class IpoptPlanSolver:
 
     Minimises the exact worst case ``max_s J_s``; the aggregator must be a "max". The
     solve starts from the best (by ``max_s J_s``) of the warm start and the guesses, and
-    returns that start if IPOPT ends worse or non-finite (paper eq. 16).
+    returns that start if IPOPT ends worse or non-finite (paper eq. 20).
 
     Args:
         model: the public model. horizon: N. cost: the planning cost.
