@@ -54,12 +54,15 @@ class BaseAgent:
 
     Subclasses set ``name`` and ``Config`` (a dataclass whose fields are the agent's
     config keys, validated in ``__post_init__``) and implement :meth:`_reset` and
-    :meth:`_act`. ``requires_true_params = True`` marks an agent (the oracle) that the
+    :meth:`_act`. ``benchmark_peer = True`` marks another implementation of an existing
+    agent kept for speed comparisons (the CasADi/IPOPT peer): a preset's ``agents = "all"``
+    leaves it out; name it to run it. ``requires_true_params = True`` marks an agent (the oracle) that the
     harness must construct with ``params=(m, l)``.
     """
 
     name: ClassVar[str] = "base"
     requires_true_params: ClassVar[bool] = False
+    benchmark_peer: ClassVar[bool] = False
 
     @dataclasses.dataclass(frozen=True)
     class Config:

@@ -6,7 +6,7 @@ A preset is a TOML file; every key is optional and defaults to the paper's setti
     episodes = 50                 # Monte Carlo episodes per agent
     seed = 0                      # root seed (see riskmpc.evaluation.seeding)
     max_steps = 100               # steps per episode
-    agents = "all"                # or a list of installed agent names
+    agents = "all"                # every installed agent but benchmark peers, or a list of names
     [env]
     params = [0.2, 0.5]           # true theta = (m [kg], l [m]), or "prior" (drawn per episode)
     noise_std = 0.01              # sigma_w
@@ -248,9 +248,22 @@ def _parse_env(table: Any) -> EnvSpec:
     return spec
 
 
+def _all_agents(installed: list[str]) -> list[str]:
+    """Every installed agent but the benchmark peers (``benchmark_peer = True``)."""
+    selected = []
+    for name in installed:
+        try:
+            peer = getattr(load_agent_class(name), "benchmark_peer", False)
+        except (AgentLoadError, DuplicateAgentError):
+            peer = False  # a broken plug-in stays in the run and fails alone, with its name
+        if peer is not True:
+            selected.append(name)
+    return selected
+
+
 def _parse_agent_names(value: Any, installed: list[str]) -> list[str]:
     if value == "all":
-        return installed
+        return _all_agents(installed)
     if (not isinstance(value, list) or not value
             or not all(isinstance(v, str) for v in value)):
         raise PresetError(f"'agents' must be \"all\" or a non-empty list of agent names, got "

@@ -207,6 +207,7 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
     L-BFGS-B: filter, ambiguity set, scenarios, terminal cost and warm start unchanged."""
 
     name = "risk-averse-ipopt"
+    benchmark_peer = True  # not in a preset's "all": it is ~14x slower and needs CasADi
 
     @dataclasses.dataclass(frozen=True)
     class Config(RiskAverseMPC.Config):
