@@ -12,7 +12,8 @@ import sys
 from collections.abc import Sequence
 from importlib import metadata
 
-SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",)
+SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
+                                       "riskmpc.evaluation.cli_train_rl")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,1 @@
+"""The stable-baselines3 RL baseline (extra ``rl``): training, and the ``sac`` agent."""

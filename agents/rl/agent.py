@@ -1,0 +1,81 @@
+"""The ``sac`` agent: a SAC policy trained with theta re-drawn from the prior every episode."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from riskmpc.agents.base import BaseAgent
+from riskmpc.agents.rl.features import policy_features
+from riskmpc.agents.rl.sb3 import import_sb3
+from riskmpc.agents.rl.weights import build_sac_policy, force_space, read_policy_state
+from riskmpc.envs.model import CartPoleModel
+
+SHIPPED_POLICY = "policies/sac_hidden_cartpole.zip"
+
+
+def shipped_policy_path() -> Path:
+    """Path of the SAC policy shipped inside the package."""
+    return Path(str(resources.files("riskmpc.agents.rl").joinpath(SHIPPED_POLICY)))
+
+
+class SACAgent(BaseAgent):
+    """Soft actor-critic policy ``u = pi(features(x))``, memoryless (no estimator).
+
+    Loaded weights-only (see :mod:`riskmpc.agents.rl.weights`), so a crafted archive
+    cannot run code. Inference uses one torch thread.
+    """
+
+    name = "sac"
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        """``path``: SB3 ``.zip`` of a SAC model (None = the shipped policy).
+        ``deterministic``: apply the mean action (True) or sample from the squashed
+        Gaussian policy with the generator seeded by ``reset(seed=...)`` (False)."""
+
+        path: str | None = None
+        deterministic: bool = True
+
+        def __post_init__(self) -> None:
+            if self.path is not None and not isinstance(self.path, (str, os.PathLike)):
+                raise ValueError(f"path must be a file path or None, got {self.path!r}")
+            if not isinstance(self.deterministic, bool):
+                raise ValueError(f"deterministic must be True or False, got {self.deterministic!r}")
+
+    def __init__(self, model: CartPoleModel, **config: Any) -> None:
+        super().__init__(model, **config)
+        import_sb3()  # first, so a missing extra is named before torch fails
+        import torch
+
+        torch.set_num_threads(1)
+        self._torch = torch
+        self.policy_path = Path(self.config.path) if self.config.path is not None else shipped_policy_path()
+        if not self.policy_path.is_file():
+            raise ValueError(f"no policy file at {self.policy_path}; give path= an SB3 .zip "
+                             "written by `riskmpc train-rl`")
+        state = read_policy_state(self.policy_path)
+        self._actor = build_sac_policy(state, force_space(model.force_bound), str(self.policy_path)).actor
+        self._rng = np.random.default_rng()
+
+    def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def _act(self, observation: NDArray[np.float64]) -> float:
+        torch = self._torch
+        with torch.no_grad():
+            obs = torch.as_tensor(policy_features(observation)[None, :])
+            mean, log_std, _ = self._actor.get_action_dist_params(obs)
+            pre = float(mean[0, 0])
+            if not self.config.deterministic:
+                pre += float(np.exp(float(log_std[0, 0]))) * float(self._rng.standard_normal())
+        return self.model.force_bound * float(np.tanh(pre))
+
+    def diagnostics(self) -> dict[str, Any]:
+        return {"policy_path": str(self.policy_path), "deterministic": self.config.deterministic}

@@ -1,0 +1,246 @@
+"""Training an SB3 agent on ``riskmpc/HiddenCartPole-v0`` with theta re-drawn every episode.
+
+Used by ``riskmpc train-rl``. Writes into ``out``: ``model.zip`` (latest checkpoint, saved
+at every evaluation), ``best_model.zip`` (best evaluation so far), ``curve.csv``,
+``curve.png`` and ``settings.json`` (every setting and library version).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+import riskmpc.envs
+from riskmpc.agents.rl.features import PolicyFeatures, RewardScale, policy_features
+from riskmpc.agents.rl.sb3 import import_sb3
+
+OFF_POLICY = ("sac", "td3", "ddpg")
+CURVE_FIELDS = ("timesteps", "wall_s", "mean_cost", "std_cost", "success_rate",
+                "mean_tracking_error", "mean_violations")
+SUCCESS_WINDOW = 20
+SUCCESS_TOLERANCE = 0.2  # rad
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything a training run depends on (written to ``settings.json``).
+
+    Attributes:
+        algo: SB3 algorithm with continuous actions: sac, td3, ddpg, ppo, a2c.
+        timesteps: environment steps to train for.
+        seed: seeds SB3, the training envs (env i gets ``seed + i``) and nothing else.
+        n_envs: parallel training environments (DummyVecEnv, one process).
+        reward_scale: training reward = reward_scale * env reward (evaluation is unscaled).
+        gamma, learning_rate, batch_size, buffer_size, learning_starts: SB3 hyperparameters
+            (the last three for off-policy algorithms only).
+        net_arch: hidden layer widths of the actor and the critic(s).
+        eval_every: evaluate (and checkpoint) every this many steps.
+        eval_seeds: reset seeds of the fixed evaluation episodes (theta from the prior).
+    """
+
+    algo: str = "sac"
+    timesteps: int = 200_000
+    seed: int = 0
+    n_envs: int = 1
+    reward_scale: float = 0.01
+    gamma: float = 0.99
+    learning_rate: float = 1e-3
+    batch_size: int = 256
+    buffer_size: int = 200_000
+    learning_starts: int = 2_000
+    net_arch: tuple[int, ...] = (128, 128)
+    eval_every: int = 5_000
+    eval_seeds: tuple[int, ...] = tuple(range(10_000, 10_010))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "algo", self.algo.lower())
+        object.__setattr__(self, "net_arch", tuple(int(w) for w in self.net_arch))
+        object.__setattr__(self, "eval_seeds", tuple(int(s) for s in self.eval_seeds))
+        for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if self.learning_starts < 0:
+            raise ValueError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        for name in ("learning_rate", "reward_scale"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not self.eval_seeds:
+            raise ValueError("eval_seeds must name at least one evaluation episode")
+
+
+def make_training_env(reward_scale: float) -> gym.Env:
+    """``riskmpc/HiddenCartPole-v0`` with :class:`PolicyFeatures` and :class:`RewardScale`."""
+    return RewardScale(PolicyFeatures(gym.make(riskmpc.envs.ENV_ID)), reward_scale)
+
+
+def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence[int],
+                      reset: Callable[[NDArray[np.float64], int], None] | None = None
+                      ) -> dict[str, NDArray[np.float64]]:
+    """Run one episode of ``riskmpc/HiddenCartPole-v0`` per reset seed (theta from the prior).
+
+    Args:
+        act: state ``(4,)`` -> force [N].
+        seeds: env reset seeds.
+        reset: optional ``reset(first_state, seed)`` called at the start of each episode.
+
+    Returns:
+        Per-episode arrays ``(len(seeds),)``: ``total_cost`` (sum of the env's stage costs),
+        ``tracking_error`` (mean of (q - pi)^2 over the visited states after each step
+        [rad^2]), ``violations`` (steps with |q| > pi), ``success`` (1.0 if |q - pi| < 0.2 rad
+        over the last 20 states).
+    """
+    env = gym.make(riskmpc.envs.ENV_ID)
+    rows = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        if reset is not None:
+            reset(obs, int(seed))
+        cost, qs, done = 0.0, [], False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(act(obs))
+            cost += info["stage_cost"]
+            qs.append(obs[2])
+            done = terminated or truncated
+        err = np.asarray(qs) - math.pi
+        rows.append((cost, float(np.mean(err ** 2)), float(np.sum(np.abs(qs) > math.pi)),
+                     float(np.all(np.abs(err[-SUCCESS_WINDOW:]) < SUCCESS_TOLERANCE))))
+    env.close()
+    cols = np.array(rows).T
+    return dict(zip(("total_cost", "tracking_error", "violations", "success"), cols))
+
+
+def _algo_class(name: str) -> Any:
+    sb3 = import_sb3()
+    cls = getattr(sb3, name.upper(), None)
+    if cls is None or name == "dqn":
+        raise ValueError(f"unknown or discrete-only SB3 algorithm {name!r}; use one with "
+                         "continuous actions: sac, td3, ddpg, ppo, a2c")
+    return cls
+
+
+def _algo_kwargs(s: TrainSettings) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {"gamma": s.gamma, "learning_rate": s.learning_rate,
+                              "policy_kwargs": {"net_arch": list(s.net_arch)}}
+    if s.algo in OFF_POLICY:
+        kwargs.update(batch_size=s.batch_size, buffer_size=s.buffer_size,
+                      learning_starts=s.learning_starts)
+    return kwargs
+
+
+def _write_settings(s: TrainSettings, out: Path) -> None:
+    import stable_baselines3
+    import torch
+
+    record = {"settings": dataclasses.asdict(s), "env_id": riskmpc.envs.ENV_ID,
+              "features": "riskmpc.agents.rl.features.policy_features",
+              "versions": {"python": platform.python_version(), "numpy": np.__version__,
+                           "gymnasium": gym.__version__, "torch": torch.__version__,
+                           "stable_baselines3": stable_baselines3.__version__}}
+    (out / "settings.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def plot_curve(csv_path: Path, png_path: Path) -> None:
+    """Draw ``curve.csv`` (mean cost and success rate vs. steps) into ``png_path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    steps = [int(r["timesteps"]) for r in rows]
+    fig, (ax_cost, ax_succ) = plt.subplots(2, 1, sharex=True, figsize=(6, 5))
+    ax_cost.plot(steps, [float(r["mean_cost"]) for r in rows], marker=".")
+    ax_cost.set_ylabel("mean total cost (100 steps)")
+    ax_cost.set_yscale("log")
+    ax_succ.plot(steps, [float(r["success_rate"]) for r in rows], marker=".", color="tab:green")
+    ax_succ.set_ylabel("swing-up success rate")
+    ax_succ.set_ylim(-0.05, 1.05)
+    ax_succ.set_xlabel("training steps")
+    fig.suptitle("RL baseline on riskmpc/HiddenCartPole-v0 (theta from the prior)")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+def train(settings: TrainSettings, out: str | os.PathLike, *, progress: bool = True) -> Path:
+    """Train ``settings.algo`` and write the run into directory ``out``; returns ``out/model.zip``."""
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+    from tqdm import tqdm
+
+    algo_cls = _algo_class(settings.algo)
+    torch.set_num_threads(1)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_settings(settings, out)
+    csv_path = out / "curve.csv"
+    with open(csv_path, "w", newline="") as fh:
+        csv.writer(fh).writerow(CURVE_FIELDS)
+
+    venv = DummyVecEnv([lambda: make_training_env(settings.reward_scale)] * settings.n_envs)
+    venv.seed(settings.seed)
+    model = algo_cls("MlpPolicy", venv, seed=settings.seed, device="cpu", verbose=0,
+                     **_algo_kwargs(settings))
+    start = time.perf_counter()
+    best = (-1.0, -math.inf)  # (success rate, -mean cost)
+    last_eval = -1
+
+    def evaluate_and_save(timesteps: int) -> None:
+        nonlocal best, last_eval
+        if timesteps == last_eval:
+            return
+        last_eval = timesteps
+        m = evaluate_episodes(
+            lambda x: model.predict(policy_features(x), deterministic=True)[0], settings.eval_seeds)
+        row = (timesteps, round(time.perf_counter() - start, 1), float(np.mean(m["total_cost"])),
+               float(np.std(m["total_cost"])), float(np.mean(m["success"])),
+               float(np.mean(m["tracking_error"])), float(np.mean(m["violations"])))
+        with open(csv_path, "a", newline="") as fh:
+            csv.writer(fh).writerow(row)
+        model.save(out / "model.zip")
+        score = (row[4], -row[2])
+        if score > best:
+            best = score
+            model.save(out / "best_model.zip")
+        plot_curve(csv_path, out / "curve.png")
+
+    class Periodic(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=settings.timesteps, disable=not progress, unit="step",
+                            smoothing=0.05)
+            self.next_eval = settings.eval_every
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += settings.eval_every
+                evaluate_and_save(self.num_timesteps)
+                last = best
+                self.bar.set_postfix(best_success=f"{last[0]:.2f}", best_cost=f"{-last[1]:.0f}")
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    model.learn(total_timesteps=settings.timesteps, callback=Periodic())
+    evaluate_and_save(model.num_timesteps)
+    venv.close()
+    return out / "model.zip"

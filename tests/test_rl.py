@@ -1,0 +1,207 @@
+"""The RL baseline: training CLI, the shipped SAC policy, safe loading, the missing extra."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import io
+import json
+import math
+import pickle
+import sys
+import zipfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import riskmpc.envs
+from riskmpc.agents import Agent, ConfigError, make_agent
+from riskmpc.agents.rl.agent import shipped_policy_path
+from riskmpc.agents.rl.features import PolicyFeatures, policy_features
+from riskmpc.agents.rl.training import evaluate_episodes
+from riskmpc.envs import CartPoleModel
+from riskmpc.evaluation.cli import main
+
+MODEL = CartPoleModel()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A few hundred SAC steps through the real CLI."""
+    out = tmp_path_factory.mktemp("tiny_run")
+    code = main(["train-rl", "--timesteps", "300", "--learning-starts", "100", "--eval-every",
+                 "150", "--seed", "3", "--out", str(out), "--no-progress"])
+    assert code == 0
+    return out
+
+
+class _Touch:
+    """Unpickling this creates ``path``: the stand-in for arbitrary code execution."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+def _rollout_actions(agent, seed: int, steps: int = 30) -> np.ndarray:
+    env = gym.make(riskmpc.envs.ENV_ID)
+    obs, _ = env.reset(seed=seed)
+    agent.reset(obs, seed=seed)
+    actions = []
+    for _ in range(steps):
+        u = agent.act(obs)
+        actions.append(u)
+        obs, *_ = env.step(u)
+    return np.array(actions)
+
+
+# --- features ----------------------------------------------------------------------------
+def test_features_of_upright_and_hanging_states():
+    f = policy_features(np.array([[1.0, -2.0, math.pi, 3.0], [0.0, 0.0, -2 * math.pi, 0.0]]))
+    assert f.shape == (2, 6) and f.dtype == np.float32
+    np.testing.assert_allclose(f[0], [1.0, -2.0, 0.0, -1.0, 0.0, 3.0], atol=1e-6)
+    np.testing.assert_allclose(f[1], [0.0, 0.0, 0.0, 1.0, -3 * math.pi, 0.0], atol=1e-6)
+    wrapped = PolicyFeatures(gym.make(riskmpc.envs.ENV_ID))
+    obs, _ = wrapped.reset(seed=0)
+    assert wrapped.observation_space.contains(obs)
+
+
+# --- training ----------------------------------------------------------------------------
+def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
+    from stable_baselines3 import SAC
+
+    for name in ("model.zip", "best_model.zip", "curve.csv", "curve.png", "settings.json"):
+        assert (tiny_run / name).is_file(), name
+    with open(tiny_run / "curve.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["timesteps"]) for r in rows] == [150, 300]
+    settings = json.loads((tiny_run / "settings.json").read_text())
+    assert settings["settings"]["timesteps"] == 300 and settings["settings"]["seed"] == 3
+    assert settings["env_id"] == riskmpc.envs.ENV_ID
+    agent = make_agent("sac", MODEL, path=str(tiny_run / "model.zip"))
+    reference = SAC.load(tiny_run / "model.zip", device="cpu")  # our own file: safe to unpickle
+    agent.reset(np.zeros(4))
+    for x in np.random.default_rng(0).normal(size=(10, 4)):
+        expected = reference.predict(policy_features(x), deterministic=True)[0]
+        np.testing.assert_allclose(agent.act(x), expected, atol=1e-5)
+
+
+def test_unknown_algorithm_is_a_clear_cli_error(tmp_path: Path, capsys):
+    assert main(["train-rl", "--algo", "dqn", "--out", str(tmp_path), "--no-progress"]) == 2
+    assert "continuous actions" in capsys.readouterr().err
+
+
+# --- the shipped policy ------------------------------------------------------------------
+def test_shipped_policy_acts_in_bounds_and_is_deterministic():
+    assert shipped_policy_path().is_file()
+    a, b = make_agent("sac", MODEL), make_agent("sac", MODEL, deterministic=True)
+    assert isinstance(a, Agent)
+    ua, ub = _rollout_actions(a, seed=5), _rollout_actions(b, seed=5)
+    assert np.all(np.abs(ua) <= MODEL.force_bound) and ua.dtype == np.float32
+    np.testing.assert_array_equal(ua, ub)
+    assert np.ptp(ua) > 1.0  # it does something: a swing-up needs large, varied forces
+
+
+def test_stochastic_policy_is_reproducible_by_seed():
+    agent = make_agent("sac", MODEL, deterministic=False)
+    first, again = _rollout_actions(agent, seed=1), _rollout_actions(agent, seed=1)
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, _rollout_actions(agent, seed=2))
+
+
+def test_sb3_evaluate_policy_drives_the_agent_and_sees_the_env_reward():
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    agent = make_agent("sac", MODEL)
+    venv = DummyVecEnv([lambda: Monitor(gym.make(riskmpc.envs.ENV_ID))])
+    venv.seed(11)
+    mean_reward, _ = evaluate_policy(agent, venv, n_eval_episodes=1, deterministic=True)
+    cost = evaluate_episodes(agent.act, [11], reset=lambda x, s: agent.reset(x))["total_cost"][0]
+    assert mean_reward == pytest.approx(-cost, rel=1e-6)  # VecEnv rewards are float32
+
+
+# --- safe loading ------------------------------------------------------------------------
+def _write_zip(path: Path, entries: dict[str, bytes]) -> Path:
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in entries.items():
+            archive.writestr(name, data)
+    return path
+
+
+def _malicious_data(marker: Path) -> bytes:
+    blob = base64.b64encode(pickle.dumps(_Touch(marker))).decode()
+    return json.dumps({"policy_class": {":type:": "<class 'abc.ABCMeta'>",
+                                        ":serialized:": blob}}).encode()
+
+
+def test_the_payload_is_real(tmp_path: Path):
+    marker = tmp_path / "pwned"
+    pickle.loads(pickle.dumps(_Touch(marker)))
+    assert marker.exists()  # so its absence below means the loader never unpickled it
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")  # the raw-pickle case
+def test_malicious_archive_is_refused_without_running_code(tmp_path: Path):
+    import torch
+
+    marker = tmp_path / "pwned"
+    evil_pth = io.BytesIO()
+    torch.save({"actor.latent_pi.0.weight": _Touch(marker)}, evil_pth)
+    for pth in (evil_pth.getvalue(), pickle.dumps(_Touch(marker))):
+        archive = _write_zip(tmp_path / "evil.zip", {"data": _malicious_data(marker),
+                                                     "policy.pth": pth})
+        with pytest.raises(ValueError, match="not plain weights"):
+            make_agent("sac", MODEL, path=str(archive))
+        assert not marker.exists()
+    with pytest.raises(ValueError, match="no 'policy.pth'"):
+        make_agent("sac", MODEL, path=str(_write_zip(tmp_path / "data_only.zip",
+                                                     {"data": _malicious_data(marker)})))
+    assert not marker.exists()
+
+
+def test_malicious_data_entry_is_never_read(tmp_path: Path):
+    marker = tmp_path / "pwned"
+    with zipfile.ZipFile(shipped_policy_path()) as shipped:
+        weights = shipped.read("policy.pth")
+    archive = _write_zip(tmp_path / "m.zip", {"data": _malicious_data(marker), "policy.pth": weights})
+    agent = make_agent("sac", MODEL, path=str(archive))
+    np.testing.assert_array_equal(_rollout_actions(agent, 0), _rollout_actions(make_agent("sac", MODEL), 0))
+    assert not marker.exists()
+
+
+def test_model_for_other_spaces_is_refused(tmp_path: Path):
+    from stable_baselines3 import SAC, TD3
+
+    raw_state_env = gym.make(riskmpc.envs.ENV_ID)  # (4,) state, not the (6,) features
+    SAC("MlpPolicy", raw_state_env, device="cpu").save(tmp_path / "raw.zip")
+    with pytest.raises(ValueError, match="does not fit this environment"):
+        make_agent("sac", MODEL, path=str(tmp_path / "raw.zip"))
+    TD3("MlpPolicy", PolicyFeatures(raw_state_env), device="cpu").save(tmp_path / "td3.zip")
+    with pytest.raises(ValueError, match="not a SAC policy"):
+        make_agent("sac", MODEL, path=str(tmp_path / "td3.zip"))
+    (tmp_path / "junk.zip").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not an SB3 model archive"):
+        make_agent("sac", MODEL, path=str(tmp_path / "junk.zip"))
+    with pytest.raises(ValueError, match="no policy file"):
+        make_agent("sac", MODEL, path=str(tmp_path / "missing.zip"))
+
+
+def test_config_is_validated():
+    with pytest.raises(ConfigError, match="allowed"):
+        make_agent("sac", MODEL, temperature=1.0)
+    with pytest.raises(ConfigError, match="deterministic"):
+        make_agent("sac", MODEL, deterministic="yes")
+
+
+def test_missing_rl_extra_names_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    with pytest.raises(ImportError, match=r'pip install "riskmpc\[rl\]"'):
+        make_agent("sac", MODEL)
