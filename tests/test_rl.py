@@ -21,8 +21,8 @@ pytest.importorskip("stable_baselines3")
 import riskmpc.envs
 from riskmpc.agents import Agent, ConfigError, make_agent
 from riskmpc.agents.rl.agent import shipped_policy_path
-from riskmpc.agents.rl.features import PolicyFeatures, policy_features
-from riskmpc.agents.rl.training import evaluate_episodes
+from riskmpc.agents.rl.features import BackSwingShaping, PolicyFeatures, policy_features
+from riskmpc.agents.rl.training import evaluate_episodes, make_training_env
 from riskmpc.envs import CartPoleModel
 from riskmpc.evaluation.cli import main
 
@@ -70,6 +70,34 @@ def test_features_of_upright_and_hanging_states():
     wrapped = PolicyFeatures(gym.make(riskmpc.envs.ENV_ID))
     obs, _ = wrapped.reset(seed=0)
     assert wrapped.observation_space.contains(obs)
+
+
+@pytest.mark.parametrize("q", [-3.5, -math.pi, -1.0, -1e-3, 0.0, 1.0, 4.0])
+def test_back_swing_shaping_softens_only_the_back_swing(q: float):
+    start = {"initial_state": [0.3, 0.1, q, -0.2]}
+    u = np.array([2.0], dtype=np.float32)
+    true_env, shaped = gym.make(riskmpc.envs.ENV_ID), BackSwingShaping(gym.make(riskmpc.envs.ENV_ID), 0.5)
+    true_env.reset(seed=0, options=start)
+    shaped.reset(seed=0, options=start)
+    true_r, shaped_r = true_env.step(u)[1], shaped.step(u)[1]
+    if -math.pi <= q < 0.0:  # the angle term 10 (q - pi)^2 becomes 10 (pi^2 - q^2 / 2)
+        assert shaped_r - true_r == pytest.approx(10.0 * ((q - math.pi) ** 2 - math.pi ** 2 + 0.5 * q * q))
+        assert shaped_r > true_r
+    else:
+        assert shaped_r == true_r
+    scaled = make_training_env(0.01, 0.5)
+    scaled.reset(seed=0, options=start)
+    assert scaled.step(u)[1] == pytest.approx(0.01 * shaped_r)
+
+
+def test_evaluation_reports_the_true_cost():
+    env = gym.make(riskmpc.envs.ENV_ID)
+    env.reset(seed=4)
+    rewards = [env.step(np.zeros(1, dtype=np.float32))[1] for _ in range(100)]
+    m = evaluate_episodes(lambda x: np.zeros(1, dtype=np.float32), [4])
+    assert m["total_cost"][0] == pytest.approx(-sum(rewards))
+    assert m["success"][0] == 0.0 and m["violations"][0] == 0.0
+    assert m["tracking_error"][0] == pytest.approx(math.pi ** 2, rel=1e-3)  # hanging still
 
 
 # --- training ----------------------------------------------------------------------------

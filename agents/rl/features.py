@@ -55,6 +55,41 @@ class PolicyFeatures(gym.ObservationWrapper):
         return policy_features(observation)
 
 
+class BackSwingShaping(gym.Wrapper):
+    """Training-only reward: the paper's cost with the back-swing side softened.
+
+    The env's angle cost ``w_q (q - pi)^2`` (unwrapped ``q``) is larger on ``q < 0`` than
+    hanging still, so any pumping swing is punished and SAC stays hanging down. On
+    ``-pi <= q < 0`` this wrapper charges ``w_q (pi^2 - back_swing * q^2)`` instead: it
+    falls as the pole swings back, but less than the true cost on the ``q > 0`` side, so
+    the upright at ``+pi`` stays the only optimum; beyond ``-pi`` the true cost (a jump
+    of ``>= 3 w_q pi^2``) acts as the constraint penalty. The reward of step k is the
+    cost of the state before the step, as in the env. Evaluation uses the true cost.
+    """
+
+    def __init__(self, env: gym.Env, back_swing: float = 0.5) -> None:
+        super().__init__(env)
+        if not 0.0 <= back_swing < 1.0:
+            raise ValueError(f"back_swing must be in [0, 1), got {back_swing!r}")
+        self.back_swing = float(back_swing)
+        self.angle_weight = float(env.unwrapped.model.state_weights[2])
+        self._q = 0.0
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._q = float(obs[2])
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        q, self._q = self._q, float(obs[2])
+        if -math.pi <= q < 0.0:
+            true_term = (q - math.pi) ** 2
+            soft_term = math.pi ** 2 - self.back_swing * q * q
+            reward = float(reward) + self.angle_weight * (true_term - soft_term)
+        return obs, reward, terminated, truncated, info
+
+
 class RewardScale(gym.RewardWrapper):
     """Multiplies the reward by ``scale`` (training only: the env's reward is -stage cost,
     about -100 per step hanging down, too large for SAC's critics). Evaluation always
