@@ -21,7 +21,7 @@ pytest.importorskip("stable_baselines3")
 import riskmpc.envs
 from riskmpc.agents import Agent, ConfigError, make_agent
 from riskmpc.agents.rl.agent import shipped_policy_path
-from riskmpc.agents.rl.features import BackSwingShaping, PolicyFeatures, policy_features
+from riskmpc.agents.rl.features import PolicyFeatures, TrainingCost, policy_features
 from riskmpc.agents.rl.training import evaluate_episodes, make_training_env
 from riskmpc.envs import CartPoleModel
 from riskmpc.evaluation.cli import main
@@ -72,20 +72,21 @@ def test_features_of_upright_and_hanging_states():
     assert wrapped.observation_space.contains(obs)
 
 
-@pytest.mark.parametrize("q", [-3.5, -math.pi, -1.0, -1e-3, 0.0, 1.0, 4.0])
-def test_back_swing_shaping_softens_only_the_back_swing(q: float):
+@pytest.mark.parametrize("q, expected_angle_cost", [
+    (0.0, 10 * math.pi ** 2), (1.0, 10 * (1 - math.pi) ** 2), (3.0, 10 * (3 - math.pi) ** 2),
+    (3.3, 10 * (3.3 - math.pi) ** 2 + 5.0), (7.0, 10 * math.pi ** 2 + 5.0),
+    (-1.0, 10 * (math.pi ** 2 - 0.5)), (-4.0, 10 * math.pi ** 2 + 5.0)])
+def test_training_cost_replaces_only_the_angle_term(q: float, expected_angle_cost: float):
     start = {"initial_state": [0.3, 0.1, q, -0.2]}
     u = np.array([2.0], dtype=np.float32)
-    true_env, shaped = gym.make(riskmpc.envs.ENV_ID), BackSwingShaping(gym.make(riskmpc.envs.ENV_ID), 0.5)
+    true_env = gym.make(riskmpc.envs.ENV_ID)
+    shaped = TrainingCost(gym.make(riskmpc.envs.ENV_ID), back_swing=0.5, violation_cost=5.0)
     true_env.reset(seed=0, options=start)
     shaped.reset(seed=0, options=start)
     true_r, shaped_r = true_env.step(u)[1], shaped.step(u)[1]
-    if -math.pi <= q < 0.0:  # the angle term 10 (q - pi)^2 becomes 10 (pi^2 - q^2 / 2)
-        assert shaped_r - true_r == pytest.approx(10.0 * ((q - math.pi) ** 2 - math.pi ** 2 + 0.5 * q * q))
-        assert shaped_r > true_r
-    else:
-        assert shaped_r == true_r
-    scaled = make_training_env(0.01, 0.5)
+    # reward of step k = -cost of x_k: only the angle term 10 (q - pi)^2 is replaced
+    assert shaped_r - true_r == pytest.approx(10 * (q - math.pi) ** 2 - expected_angle_cost)
+    scaled = make_training_env(0.01, 0.5, 5.0)
     scaled.reset(seed=0, options=start)
     assert scaled.step(u)[1] == pytest.approx(0.01 * shaped_r)
 

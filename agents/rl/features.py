@@ -55,25 +55,43 @@ class PolicyFeatures(gym.ObservationWrapper):
         return policy_features(observation)
 
 
-class BackSwingShaping(gym.Wrapper):
-    """Training-only reward: the paper's cost with the back-swing side softened.
+class TrainingCost(gym.Wrapper):
+    """Training-only reward: the paper's cost with a bounded, swing-friendly angle term.
 
-    The env's angle cost ``w_q (q - pi)^2`` (unwrapped ``q``) is larger on ``q < 0`` than
-    hanging still, so any pumping swing is punished and SAC stays hanging down. On
-    ``-pi <= q < 0`` this wrapper charges ``w_q (pi^2 - back_swing * q^2)`` instead: it
-    falls as the pole swings back, but less than the true cost on the ``q > 0`` side, so
-    the upright at ``+pi`` stays the only optimum; beyond ``-pi`` the true cost (a jump
-    of ``>= 3 w_q pi^2``) acts as the constraint penalty. The reward of step k is the
-    cost of the state before the step, as in the env. Evaluation uses the true cost.
+    The env's angle cost ``w_q (q - pi)^2`` (unwrapped ``q``) has two traps for SAC: on
+    ``q < 0`` it is larger than hanging still, so pumping swings are punished, and past
+    ``2 pi`` (an overshoot) it grows without bound, so after a first overshoot SAC
+    retreats to hanging down. This wrapper charges instead, for the state before the step:
+
+    * ``w_q (q - pi)^2`` on ``0 <= q <= 2 pi`` (the true cost, at most ``w_q pi^2``),
+    * ``w_q (pi^2 - back_swing q^2)`` on ``-pi <= q < 0`` (falls on the back swing, but
+      less than on the ``q > 0`` side, so ``+pi`` stays the only optimum),
+    * ``w_q pi^2`` beyond (bounded),
+    * plus ``violation_cost`` whenever ``|q| > pi`` (the constraint, so the upright is
+      held just below ``pi``).
+
+    Evaluation always uses the env's true cost.
     """
 
-    def __init__(self, env: gym.Env, back_swing: float = 0.5) -> None:
+    def __init__(self, env: gym.Env, back_swing: float = 0.5, violation_cost: float = 10.0) -> None:
         super().__init__(env)
         if not 0.0 <= back_swing < 1.0:
             raise ValueError(f"back_swing must be in [0, 1), got {back_swing!r}")
-        self.back_swing = float(back_swing)
+        if not (math.isfinite(violation_cost) and violation_cost >= 0.0):
+            raise ValueError(f"violation_cost must be finite and >= 0, got {violation_cost!r}")
+        self.back_swing, self.violation_cost = float(back_swing), float(violation_cost)
         self.angle_weight = float(env.unwrapped.model.state_weights[2])
         self._q = 0.0
+
+    def angle_cost(self, q: float) -> float:
+        """The training angle term (with the violation cost) for pole angle ``q`` [rad]."""
+        if 0.0 <= q <= 2.0 * math.pi:
+            term = (q - math.pi) ** 2
+        elif -math.pi <= q < 0.0:
+            term = math.pi ** 2 - self.back_swing * q * q
+        else:
+            term = math.pi ** 2
+        return self.angle_weight * term + (self.violation_cost if abs(q) > math.pi else 0.0)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
@@ -83,11 +101,8 @@ class BackSwingShaping(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         q, self._q = self._q, float(obs[2])
-        if -math.pi <= q < 0.0:
-            true_term = (q - math.pi) ** 2
-            soft_term = math.pi ** 2 - self.back_swing * q * q
-            reward = float(reward) + self.angle_weight * (true_term - soft_term)
-        return obs, reward, terminated, truncated, info
+        true_term = self.angle_weight * (q - math.pi) ** 2
+        return obs, float(reward) + true_term - self.angle_cost(q), terminated, truncated, info
 
 
 class RewardScale(gym.RewardWrapper):

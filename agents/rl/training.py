@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import riskmpc.envs
-from riskmpc.agents.rl.features import (BackSwingShaping, PolicyFeatures, RewardScale,
+from riskmpc.agents.rl.features import (PolicyFeatures, RewardScale, TrainingCost,
                                         policy_features)
 from riskmpc.agents.rl.sb3 import import_sb3
 
@@ -45,8 +45,8 @@ class TrainSettings:
         seed: seeds SB3, the training envs (env i gets ``seed + i``) and nothing else.
         n_envs: parallel training environments (DummyVecEnv, one process).
         reward_scale: training reward = reward_scale * env reward (evaluation is unscaled).
-        back_swing: softening of the angle cost on the back swing during training (see
-            :class:`BackSwingShaping`; 0 = hanging still costs the same as any q < 0 state).
+        back_swing, violation_cost: the training reward's angle term (see
+            :class:`TrainingCost`).
         gamma, learning_rate, batch_size, buffer_size, learning_starts: SB3 hyperparameters
             (the last three for off-policy algorithms only).
         net_arch: hidden layer widths of the actor and the critic(s).
@@ -60,6 +60,7 @@ class TrainSettings:
     n_envs: int = 1
     reward_scale: float = 0.01
     back_swing: float = 0.5
+    violation_cost: float = 10.0
     gamma: float = 0.99
     learning_rate: float = 1e-3
     batch_size: int = 256
@@ -88,10 +89,10 @@ class TrainSettings:
             raise ValueError("eval_seeds must name at least one evaluation episode")
 
 
-def make_training_env(reward_scale: float, back_swing: float) -> gym.Env:
-    """``riskmpc/HiddenCartPole-v0`` with :class:`BackSwingShaping`, :class:`PolicyFeatures`
+def make_training_env(reward_scale: float, back_swing: float, violation_cost: float) -> gym.Env:
+    """``riskmpc/HiddenCartPole-v0`` with :class:`TrainingCost`, :class:`PolicyFeatures`
     and :class:`RewardScale` (the training reward; evaluation uses the bare env)."""
-    env = BackSwingShaping(gym.make(riskmpc.envs.ENV_ID), back_swing)
+    env = TrainingCost(gym.make(riskmpc.envs.ENV_ID), back_swing, violation_cost)
     return RewardScale(PolicyFeatures(env), reward_scale)
 
 
@@ -201,7 +202,8 @@ def train(settings: TrainSettings, out: str | os.PathLike, *, progress: bool = T
     with open(csv_path, "w", newline="") as fh:
         csv.writer(fh).writerow(CURVE_FIELDS)
 
-    venv = DummyVecEnv([lambda: make_training_env(settings.reward_scale, settings.back_swing)] * settings.n_envs)
+    venv = DummyVecEnv([lambda: make_training_env(settings.reward_scale, settings.back_swing,
+                                              settings.violation_cost)] * settings.n_envs)
     venv.seed(settings.seed)
     model = algo_cls("MlpPolicy", venv, seed=settings.seed, device="cpu", verbose=0,
                      **_algo_kwargs(settings))
