@@ -58,6 +58,9 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
     model = riskmpc.envs.CartPoleModel()
     states = visited_states(args.calls)
     sac = make_agent("sac", model, path=args.path)

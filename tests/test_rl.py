@@ -121,6 +121,22 @@ def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
         np.testing.assert_allclose(agent.act(x), expected, atol=1e-5)
 
 
+def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
+    import torch
+
+    from riskmpc.agents.rl.weights import NumpyActor, build_sac_policy, force_space, read_policy_state
+
+    actor = build_sac_policy(read_policy_state(tiny_run / "model.zip"), force_space(10.0)).actor
+    fast = NumpyActor(actor)
+    feats = policy_features(np.random.default_rng(1).normal(scale=3.0, size=(20, 4)))
+    with torch.no_grad():
+        mean, log_std, _ = actor.get_action_dist_params(torch.as_tensor(feats))
+    for f, m, s in zip(feats, mean.numpy(), log_std.numpy()):
+        got_mean, got_log_std = fast(f)
+        np.testing.assert_allclose(got_mean, m, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(got_log_std, s, rtol=1e-5, atol=1e-6)
+
+
 def test_unknown_algorithm_is_a_clear_cli_error(tmp_path: Path, capsys):
     assert main(["train-rl", "--algo", "dqn", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "continuous actions" in capsys.readouterr().err
@@ -135,6 +151,16 @@ def test_shipped_policy_acts_in_bounds_and_is_deterministic():
     assert np.all(np.abs(ua) <= MODEL.force_bound) and ua.dtype == np.float32
     np.testing.assert_array_equal(ua, ub)
     assert np.ptp(ua) > 1.0  # it does something: a swing-up needs large, varied forces
+
+
+def test_shipped_policy_swings_up_under_prior_drawn_parameters():
+    agent = make_agent("sac", MODEL)
+    m = evaluate_episodes(agent.act, range(100, 110), reset=lambda x, s: agent.reset(x))
+    assert np.mean(m["success"]) >= 0.8  # 96% over 50 episodes: see benchmarks/eval_rl.py
+    random_agent = make_agent("random", MODEL)
+    floor = evaluate_episodes(random_agent.act, range(100, 110),
+                              reset=lambda x, s: random_agent.reset(x, seed=s))
+    assert np.mean(m["total_cost"]) < 0.5 * np.mean(floor["total_cost"])
 
 
 def test_stochastic_policy_is_reproducible_by_seed():

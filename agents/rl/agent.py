@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.sb3 import import_sb3
-from riskmpc.agents.rl.weights import build_sac_policy, force_space, read_policy_state
+from riskmpc.agents.rl.weights import NumpyActor, build_sac_policy, force_space, read_policy_state
 from riskmpc.envs.model import CartPoleModel
 
 SHIPPED_POLICY = "policies/sac_hidden_cartpole.zip"
@@ -29,7 +29,7 @@ class SACAgent(BaseAgent):
     """Soft actor-critic policy ``u = pi(features(x))``, memoryless (no estimator).
 
     Loaded weights-only (see :mod:`riskmpc.agents.rl.weights`), so a crafted archive
-    cannot run code. Inference uses one torch thread.
+    cannot run code. Inference is a NumPy forward pass of the actor (no torch per step).
     """
 
     name = "sac"
@@ -52,29 +52,23 @@ class SACAgent(BaseAgent):
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
         import_sb3()  # first, so a missing extra is named before torch fails
-        import torch
-
-        torch.set_num_threads(1)
-        self._torch = torch
         self.policy_path = Path(self.config.path) if self.config.path is not None else shipped_policy_path()
         if not self.policy_path.is_file():
             raise ValueError(f"no policy file at {self.policy_path}; give path= an SB3 .zip "
                              "written by `riskmpc train-rl`")
         state = read_policy_state(self.policy_path)
-        self._actor = build_sac_policy(state, force_space(model.force_bound), str(self.policy_path)).actor
+        policy = build_sac_policy(state, force_space(model.force_bound), str(self.policy_path))
+        self._actor = NumpyActor(policy.actor)
         self._rng = np.random.default_rng()
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
     def _act(self, observation: NDArray[np.float64]) -> float:
-        torch = self._torch
-        with torch.no_grad():
-            obs = torch.as_tensor(policy_features(observation)[None, :])
-            mean, log_std, _ = self._actor.get_action_dist_params(obs)
-            pre = float(mean[0, 0])
-            if not self.config.deterministic:
-                pre += float(np.exp(float(log_std[0, 0]))) * float(self._rng.standard_normal())
+        mean, log_std = self._actor(policy_features(observation))
+        pre = float(mean[0])
+        if not self.config.deterministic:
+            pre += float(np.exp(log_std[0])) * float(self._rng.standard_normal())
         return self.model.force_bound * float(np.tanh(pre))
 
     def diagnostics(self) -> dict[str, Any]:

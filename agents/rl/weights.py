@@ -95,3 +95,40 @@ def force_space(force_bound: float) -> spaces.Box:
     """The env's action space ``Box(-force_bound, force_bound, (1,), float32)``."""
     bound = np.float32(force_bound)
     return spaces.Box(-bound, bound, shape=(1,), dtype=np.float32)
+
+
+class NumpyActor:
+    """The SAC actor's forward pass in NumPy (float64): ~10x faster than torch for one state.
+
+    Built from an SB3 ``Actor`` whose hidden layers are Linear + ReLU (SB3's default).
+    """
+
+    def __init__(self, actor: Any) -> None:
+        import torch.nn as nn
+        from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
+
+        if actor.use_sde:
+            raise ValueError("gSDE actors are not supported; train with SB3's default "
+                             "(use_sde=False), as `riskmpc train-rl` does")
+        self.hidden: list[tuple[np.ndarray, np.ndarray]] = []
+        for module in actor.latent_pi:
+            if isinstance(module, nn.Linear):
+                self.hidden.append(_numpy_layer(module))
+            elif not isinstance(module, nn.ReLU):
+                raise ValueError(f"unsupported actor layer {module!r}: hidden layers must be "
+                                 "Linear + ReLU (SB3's default activation)")
+        self.mu, self.log_std = _numpy_layer(actor.mu), _numpy_layer(actor.log_std)
+        self.log_std_bounds = (float(LOG_STD_MIN), float(LOG_STD_MAX))
+
+    def __call__(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, log_std)`` of the pre-tanh Gaussian, each ``(1,)``, for ``features (6,)``."""
+        h = np.asarray(features, dtype=np.float64)
+        for w, b in self.hidden:
+            h = np.maximum(w @ h + b, 0.0)
+        log_std = np.clip(self.log_std[0] @ h + self.log_std[1], *self.log_std_bounds)
+        return self.mu[0] @ h + self.mu[1], log_std
+
+
+def _numpy_layer(linear: Any) -> tuple[np.ndarray, np.ndarray]:
+    return (linear.weight.detach().numpy().astype(np.float64),
+            linear.bias.detach().numpy().astype(np.float64))
