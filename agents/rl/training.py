@@ -14,6 +14,7 @@ import math
 import os
 import platform
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,7 +165,10 @@ def _write_settings(s: TrainSettings, out: Path) -> None:
 
 def plot_curve(csv_path: Path, png_path: Path) -> None:
     """Draw ``curve.csv`` (mean cost and success rate vs. steps) into ``png_path``."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise ImportError('the learning-curve PNG needs matplotlib: pip install "riskmpc[report]"') from exc
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -228,7 +232,10 @@ def train(settings: TrainSettings, out: str | os.PathLike, *, progress: bool = T
         if score > best:
             best = score
             model.save(out / "best_model.zip")
-        plot_curve(csv_path, out / "curve.png")
+        try:
+            plot_curve(csv_path, out / "curve.png")
+        except ImportError as exc:  # the CSV is the record; the PNG is a convenience
+            warnings.warn(f"{exc}; curve.png not written", stacklevel=2)
 
     class Periodic(BaseCallback):
         def _on_training_start(self) -> None:
