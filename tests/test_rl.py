@@ -156,7 +156,7 @@ def test_shipped_policy_acts_in_bounds_and_is_deterministic():
 def test_shipped_policy_swings_up_under_prior_drawn_parameters():
     agent = make_agent("sac", MODEL)
     m = evaluate_episodes(agent.act, range(100, 110), reset=lambda x, s: agent.reset(x))
-    assert np.mean(m["success"]) >= 0.8  # 96% over 50 episodes: see benchmarks/eval_rl.py
+    assert np.mean(m["success"]) >= 0.8  # 100% over seeds 0..49: benchmarks/eval_rl.py
     random_agent = make_agent("random", MODEL)
     floor = evaluate_episodes(random_agent.act, range(100, 110),
                               reset=lambda x, s: random_agent.reset(x, seed=s))
