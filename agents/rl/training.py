@@ -32,8 +32,6 @@ from riskmpc.agents.rl.sb3 import import_sb3
 OFF_POLICY = ("sac", "td3", "ddpg")
 CURVE_FIELDS = ("timesteps", "wall_s", "mean_cost", "std_cost", "success_rate",
                 "mean_tracking_error", "mean_violations")
-SUCCESS_WINDOW = 20
-SUCCESS_TOLERANCE = 0.2  # rad
 
 
 @dataclass(frozen=True)
@@ -102,35 +100,41 @@ def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence
                       ) -> dict[str, NDArray[np.float64]]:
     """Run one episode of ``riskmpc/HiddenCartPole-v0`` per reset seed (theta from the prior).
 
+    The metrics are the harness's (:func:`riskmpc.evaluation.metrics.episode_metrics`),
+    computed on the env's true cost, whatever reward the policy was trained on.
+
     Args:
         act: state ``(4,)`` -> force [N].
         seeds: env reset seeds.
         reset: optional ``reset(first_state, seed)`` called at the start of each episode.
 
     Returns:
-        Per-episode arrays ``(len(seeds),)``: ``total_cost`` (sum of the env's stage costs),
-        ``tracking_error`` (mean of (q - pi)^2 over the visited states after each step
-        [rad^2]), ``violations`` (steps with |q| > pi), ``success`` (1.0 if |q - pi| < 0.2 rad
-        over the last 20 states).
+        Per-episode arrays ``(len(seeds),)`` of ``total_cost``, ``tracking_error``
+        [rad^2], ``violations`` [steps] and ``success`` (see the metrics module).
     """
+    from riskmpc.evaluation.metrics import episode_metrics
+    from riskmpc.evaluation.trajectory import TrajectoryRecorder
+
     env = gym.make(riskmpc.envs.ENV_ID)
+    keys = ("total_cost", "tracking_error", "violations", "success")
     rows = []
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
         if reset is not None:
             reset(obs, int(seed))
-        cost, qs, done = 0.0, [], False
+        recorder = TrajectoryRecorder(obs, env.unwrapped.hidden_params.as_array())
+        done = False
         while not done:
-            obs, _, terminated, truncated, info = env.step(act(obs))
-            cost += info["stage_cost"]
-            qs.append(obs[2])
+            start = time.perf_counter()
+            action = act(obs)
+            act_time = time.perf_counter() - start
+            obs, _, terminated, truncated, info = env.step(action)
+            recorder.add(state=obs, info=info, diagnostics={}, act_time=act_time, step_time=0.0)
             done = terminated or truncated
-        err = np.asarray(qs) - math.pi
-        rows.append((cost, float(np.mean(err ** 2)), float(np.sum(np.abs(qs) > math.pi)),
-                     float(np.all(np.abs(err[-SUCCESS_WINDOW:]) < SUCCESS_TOLERANCE))))
+        metrics = episode_metrics(recorder.finish(covered=None), env.unwrapped.model.dt)
+        rows.append([metrics[k] for k in keys])
     env.close()
-    cols = np.array(rows).T
-    return dict(zip(("total_cost", "tracking_error", "violations", "success"), cols))
+    return dict(zip(keys, np.array(rows).T))
 
 
 def _algo_class(name: str) -> Any:
