@@ -14,7 +14,8 @@ from importlib import metadata
 
 SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
                                      "riskmpc.evaluation.cli_evaluate",
-                                     "riskmpc.evaluation.cli_report")
+                                     "riskmpc.evaluation.cli_report",
+                                     "riskmpc.evaluation.cli_bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,166 @@
+"""Speed of the package: one control step per agent and preset, and env steps/s.
+
+A control step is one ``agent.act(obs)`` (filter update + ambiguity set + solve), timed
+in closed loop on ``riskmpc/HiddenCartPole-v0`` on the episodes of a preset (its plant,
+its seeds, its agent configs), after one untimed warm-up episode that compiles the numba
+kernels. Wall time is ``time.perf_counter``; CPU time is this thread's
+``time.thread_time`` (what the step costs when the machine is shared: it leaves out the
+time the process waits for a core). The env figure compares our RK4 cart-pole with
+Gymnasium's Euler ``CartPole-v1`` in the same run.
+
+    from riskmpc.evaluation.bench import bench_agents, env_throughput
+    rows, skipped = bench_agents(["default", "paper"], ["nominal", "risk-averse"], episodes=3)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import riskmpc.envs  # noqa: F401  (registers the environment)
+from riskmpc.agents.registry import list_agents, load_agent_class
+from riskmpc.envs import ENV_ID
+from riskmpc.evaluation.episode import Task, tasks_for
+from riskmpc.evaluation.presets import RunConfig, load_run_config
+from riskmpc.evaluation.seeding import draw_theta, episode_seeds
+
+#: Quantiles of the step time reported per agent, as (JSON key suffix, percentile).
+QUANTILES = (("median", 50.0), ("p95", 95.0), ("p99", 99.0), ("max", 100.0))
+
+
+def machine() -> dict[str, Any]:
+    """Processor, cores, Python and the 1/5/15-minute load average of this machine."""
+    return {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "python": platform.python_version(), "load_average": list(os.getloadavg())}
+
+
+def timed_episode(task: Task) -> np.ndarray:
+    """Per-step times of ``agent.act`` in one episode of ``task``: ``(steps, 2)`` [s],
+    wall clock and thread CPU time. Seeds, true theta and the oracle's ``params`` are
+    those the harness's :func:`~riskmpc.evaluation.episode.run_task` uses."""
+    seeds = episode_seeds(task.seed, task.episode)
+    env = gym.make(ENV_ID, model=task.env.model(), max_episode_steps=task.max_steps,
+                   disable_env_checker=True)
+    model = env.unwrapped.model
+    theta = task.env.params if task.env.params is not None else draw_theta(seeds, model)
+    obs, _ = env.reset(seed=seeds.env, options={"params": theta,
+                                                "initial_state": task.env.initial_state})
+    cls = load_agent_class(task.agent)
+    extra = {"params": tuple(theta)} if getattr(cls, "requires_true_params", False) else {}
+    agent = cls(model, **task.agent_config, **extra)
+    agent.reset(obs, seed=seeds.agent)
+    times = []
+    done = False
+    while not done:
+        wall, cpu = time.perf_counter(), time.thread_time()
+        action = agent.act(obs)
+        times.append((time.perf_counter() - wall, time.thread_time() - cpu))
+        obs, _, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+    return np.array(times)
+
+
+def step_times(config: RunConfig, agent: str, episodes: int,
+               overrides: dict[str, Any] | None = None) -> np.ndarray:
+    """Step times ``(episodes * steps, 2)`` [s] (wall, CPU) of ``agent`` on episodes
+    ``0 .. episodes-1`` of ``config``, with its preset config updated by ``overrides``,
+    after one untimed warm-up episode (index ``episodes``: numba compiles on first use)."""
+    tasks = [dataclasses.replace(t, agent_config={**t.agent_config, **(overrides or {})})
+             for t in tasks_for(config, [(agent, e) for e in range(episodes + 1)])]
+    timed_episode(tasks[-1])
+    return np.concatenate([timed_episode(t) for t in tasks[:-1]])
+
+
+def step_stats(times: np.ndarray, dt: float) -> dict[str, float]:
+    """Quantiles of wall time, median CPU time [ms] and the real-time factor
+    ``dt / median wall step`` of step times ``(steps, 2)`` [s]; ``dt`` [s]."""
+    wall, cpu = times[:, 0] * 1e3, times[:, 1] * 1e3
+    out = {f"wall_ms_{key}": float(np.percentile(wall, q)) for key, q in QUANTILES}
+    out["cpu_ms_median"] = float(np.median(cpu))
+    out["real_time_factor"] = float(dt * 1e3 / np.median(wall))
+    out["steps"] = int(len(times))
+    return out
+
+
+def select_agents(config: RunConfig, agents: list[str] | None) -> tuple[list[str], list[str]]:
+    """``(agents to time, names skipped because they are not installed)``: ``agents``
+    (default: the preset's own list, which leaves out benchmark peers) of ``config``."""
+    wanted = list(config.agents) if agents is None else list(agents)
+    installed = list_agents()
+    return [a for a in wanted if a in installed], [a for a in wanted if a not in installed]
+
+
+def bench_agents(presets: list[str], agents: list[str] | None, episodes: int,
+                 max_steps: int | None = None) -> tuple[dict[str, dict[str, dict]], list[str]]:
+    """``({preset: {agent: step_stats}}, skipped agents)`` over ``episodes`` episodes
+    per agent (``max_steps`` overrides the preset's episode length)."""
+    rows: dict[str, dict[str, dict]] = {}
+    skipped: list[str] = []
+    for preset in presets:
+        config, _ = load_run_config(preset)
+        if max_steps is not None:
+            config = dataclasses.replace(config, max_steps=max_steps)
+        names, missing = select_agents(config, agents)
+        skipped += [a for a in missing if a not in skipped]
+        config = dataclasses.replace(config, agents=tuple(names))
+        dt = config.env.model().dt
+        rows[preset] = {a: step_stats(step_times(config, a, episodes), dt) for a in names}
+    return rows, skipped
+
+
+def steps_per_second(env: gym.Env, actions: list[Any], repeats: int) -> float:
+    """Median over ``repeats`` runs of env steps per second [1/s] over ``actions``
+    (the env is reset whenever an episode ends)."""
+    rates = []
+    for r in range(repeats):
+        env.reset(seed=r)
+        start = time.perf_counter()
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+        rates.append(len(actions) / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
+def env_throughput(steps: int = 20000, repeats: int = 7, seed: int = 0) -> dict[str, dict]:
+    """Steps/s of ``riskmpc/HiddenCartPole-v0`` and ``CartPole-v1`` and their ratio, through
+    ``gym.make`` (with its wrappers) and unwrapped: ``{label: {riskmpc_steps_per_s,
+    cartpole_v1_steps_per_s, ratio}}``; random actions (uniform force in [-10, 10] N
+    against random pushes left/right)."""
+    rng = np.random.default_rng(seed)
+    ours = [np.array([u], dtype=np.float32) for u in rng.uniform(-10, 10, steps)]
+    theirs = [int(a) for a in rng.integers(0, 2, steps)]
+    rows = {}
+    for label, wrap in (("gym.make", lambda e: e), ("unwrapped", lambda e: e.unwrapped)):
+        a = steps_per_second(wrap(gym.make(ENV_ID)), ours, repeats)
+        b = steps_per_second(wrap(gym.make("CartPole-v1")), theirs, repeats)
+        rows[label] = {"riskmpc_steps_per_s": a, "cartpole_v1_steps_per_s": b, "ratio": a / b}
+    return rows
+
+
+def agent_table(rows: dict[str, dict[str, dict]]) -> str:
+    """The per-(preset, agent) step times of :func:`bench_agents` as a text table."""
+    lines = [f"{'preset':8s} {'agent':18s} {'median ms':>9s} {'p95 ms':>8s} {'p99 ms':>8s} "
+             f"{'max ms':>8s} {'cpu med ms':>10s} {'dt/step':>8s} {'steps':>6s}"]
+    for preset, agents in rows.items():
+        for name, s in agents.items():
+            lines.append(f"{preset:8s} {name:18s} {s['wall_ms_median']:9.2f} {s['wall_ms_p95']:8.2f} "
+                         f"{s['wall_ms_p99']:8.2f} {s['wall_ms_max']:8.2f} {s['cpu_ms_median']:10.2f} "
+                         f"{s['real_time_factor']:8.2f} {s['steps']:6d}")
+    return "\n".join(lines)
+
+
+def env_table(rows: dict[str, dict]) -> str:
+    """The figures of :func:`env_throughput` as a text table."""
+    lines = [f"{'':10s} {'HiddenCartPole-v0':>18s} {'CartPole-v1':>12s} {'ratio':>6s}"]
+    for label, row in rows.items():
+        lines.append(f"{label:10s} {row['riskmpc_steps_per_s']:16,.0f}/s "
+                     f"{row['cartpole_v1_steps_per_s']:10,.0f}/s {row['ratio']:6.2f}")
+    return "\n".join(lines)
