@@ -32,14 +32,10 @@ import argparse
 import json
 import math
 import platform
-import sys
 import time
 from collections.abc import Callable
 
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from closed_loop import PRESETS  # noqa: E402  (the MPC helper's presets)
 
 from riskmpc.agents.estimation import AmbiguitySet, BoxRegion, ParticleFilter  # noqa: E402
 from riskmpc.agents.mpc import (Aggregator, MPCAgent, PlanningCost, PlanSolver,  # noqa: E402
@@ -151,30 +147,20 @@ def filter_growth(counts: list[int], repeats: int) -> list[dict]:
 
 
 def step_breakdown(presets: list[str]) -> list[dict]:
-    """Mean step / solve / rest time [s] of one ``risk-averse`` episode per preset (and medians).
+    """Mean step / solve / rest time [s] of episode 0 of ``risk-averse`` per preset (and
+    medians), run by the harness's ``run_task`` with the preset's config.
 
-    The times come from the agent's diagnostics (``step_time``, ``solve_time``).
+    The times are the harness's ``act`` wall times and the agent-reported ``solve_time``;
+    the first step (warm-up) is left out.
     """
-    import gymnasium as gym
-
-    import riskmpc.envs  # noqa: F401
-    from riskmpc.agents import make_agent
+    from riskmpc.evaluation.episode import run_task, tasks_for
+    from riskmpc.evaluation.presets import load_run_config
 
     rows = []
     for preset in presets:
-        env = gym.make("riskmpc/HiddenCartPole-v0")
-        obs, _ = env.reset(seed=0, options={"params": tuple(THETA)})
-        agent = make_agent("risk-averse", env.unwrapped.model, **PRESETS[preset])
-        agent.reset(obs, seed=0)
-        steps, solves = [], []
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(agent.act(obs))
-            diag = agent.diagnostics()
-            steps.append(diag["step_time"])
-            solves.append(diag["solve_time"])
-            done = terminated or truncated
-        steps, solves = np.array(steps[1:]), np.array(solves[1:])
+        config, _ = load_run_config(preset, agents=["risk-averse"], episodes=1)
+        traj = run_task(tasks_for(config, [("risk-averse", 0)])[0]).trajectory
+        steps, solves = traj.act_time[1:], traj.solve_time[1:]
         row = {"preset": preset, "step_mean_s": float(steps.mean()), "solve_mean_s": float(solves.mean()),
                "rest_mean_s": float((steps - solves).mean()), "step_median_s": float(np.median(steps)),
                "rest_median_s": float(np.median(steps - solves)),

@@ -1,78 +1,59 @@
 """Wall time of one control step per MPC agent, and how it grows with N and scenarios.
 
 One control step = filter update + scenarios / ambiguity set + solve (what ``act`` does),
-timed in closed loop on ``riskmpc/HiddenCartPole-v0`` from the hanging start, single
-process, single-threaded BLAS. Prints median and p99 [ms] per agent at the chosen preset,
-then the risk-averse step's median against the horizon N and the scenario count S (with
-the ratio to the smallest setting, measured in the same run).
+timed in closed loop on the episodes of a preset (``riskmpc.evaluation.bench``: the
+preset's plant, seeds and agent configs, one untimed warm-up episode per agent), single
+process, single-threaded BLAS. Prints median / p95 / p99 / max [ms] and the thread CPU
+median per agent, then with ``--sweep`` the risk-averse step against the horizon N and
+the scenario count S (with the CPU-time ratio to the smallest setting, measured in the
+same run). ``riskmpc bench`` prints the per-agent table for several presets at once.
 
-    python benchmarks/bench_mpc.py                      # default preset, all agents
+    python benchmarks/bench_mpc.py                      # default preset, its agents
     python benchmarks/bench_mpc.py --preset paper
     python benchmarks/bench_mpc.py --episodes 3 --sweep
 """
 
 from __future__ import annotations
 
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy: threaded BLAS slows L-BFGS-B ~40x here
+
 import argparse
-import time
 
-from closed_loop import AGENTS, PRESETS  # first: it pins BLAS to one thread before numpy
+from riskmpc.evaluation.bench import agent_table, bench_agents, step_stats, step_times
+from riskmpc.evaluation.presets import load_run_config
 
-import gymnasium as gym
-import numpy as np
-
-import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents import load_agent_class
-
-
-def step_times(name: str, config: dict, episodes: int, seed: int = 0) -> np.ndarray:
-    """Per-step times [s] of ``act`` over ``episodes`` 100-step episodes: ``(steps, 2)``,
-    wall clock and CPU time of this thread (the CPU time is what the step costs when the
-    machine is shared: it leaves out the time the process waits for a core)."""
-    cls = load_agent_class(name)
-    env = gym.make("riskmpc/HiddenCartPole-v0")
-    times = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode, options={"params": (0.2, 0.5)})
-        extra = {"params": (0.2, 0.5)} if name == "oracle" else {}
-        agent = cls(env.unwrapped.model, **config, **extra)
-        agent.reset(obs, seed=seed + episode)
-        for _ in range(100):
-            start, cpu = time.perf_counter(), time.thread_time()
-            action = agent.act(obs)
-            times.append((time.perf_counter() - start, time.thread_time() - cpu))
-            obs, *_ = env.step(action)
-    return np.array(times)
+SWEEPS = (("horizon", (5, 10, 15, 20, 30)), ("n_scenarios", (1, 4, 9, 16, 25)))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="default")
-    parser.add_argument("--agents", nargs="+", default=list(AGENTS))
+    parser.add_argument("--preset", default="default", help="preset name or TOML file")
+    parser.add_argument("--agents", nargs="+", default=None, help="default: the preset's agents")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--sweep", action="store_true", help="also sweep N and S (risk-averse)")
     args = parser.parse_args()
-    config = PRESETS[args.preset]
-    step_times("oracle", config, 1)  # compile the kernels before timing
-    print(f"preset {args.preset} {config}; {args.episodes} x 100 steps per agent; theta* = (0.2, 0.5)")
-    print(f"{'agent':12s} {'wall: median ms':>15s} {'p99 ms':>7s} {'max ms':>7s} "
-          f"{'cpu: median ms':>14s} {'p99 ms':>7s}")
-    for name in args.agents:
-        t = step_times(name, config, args.episodes) * 1e3
-        wall, cpu = t[:, 0], t[:, 1]
-        print(f"{name:12s} {np.median(wall):15.2f} {np.percentile(wall, 99):7.2f} {wall.max():7.2f} "
-              f"{np.median(cpu):14.2f} {np.percentile(cpu, 99):7.2f}")
+    rows, skipped = bench_agents([args.preset], args.agents, args.episodes)
+    print(f"preset {args.preset}; {args.episodes} episodes per agent after a warm-up")
+    print(agent_table(rows))
+    if skipped:
+        print(f"skipped (not installed): {', '.join(skipped)}")
     if not args.sweep:
         return
-    for key, values in (("horizon", (5, 10, 15, 20, 30)), ("n_scenarios", (1, 4, 9, 16, 25))):
+    config, _ = load_run_config(args.preset, agents=["risk-averse"])
+    dt = config.env.model().dt
+    for key, values in SWEEPS:
         print(f"risk-averse step vs {key} (other settings: preset {args.preset})")
         base = None
         for value in values:
-            t = step_times("risk-averse", {**config, key: value}, args.episodes) * 1e3
-            cpu = np.median(t[:, 1])
-            base = base or cpu
-            print(f"  {key}={value:3d}  wall median {np.median(t[:, 0]):7.2f} ms  p99 "
-                  f"{np.percentile(t[:, 0], 99):7.2f} ms  cpu median {cpu:6.2f} ms  x{cpu / base:5.2f}")
+            times = step_times(config, "risk-averse", args.episodes, {key: value})
+            s = step_stats(times[:, 0], dt, times[:, 1])
+            base = base or s["cpu_ms_median"]
+            print(f"  {key}={value:3d}  wall median {s['wall_ms_median']:7.2f} ms  p99 "
+                  f"{s['wall_ms_p99']:7.2f} ms  cpu median {s['cpu_ms_median']:6.2f} ms  "
+                  f"x{s['cpu_ms_median'] / base:5.2f}")
 
 
 if __name__ == "__main__":

@@ -77,14 +77,15 @@ def step_times(config: RunConfig, agent: str, episodes: int,
     return np.concatenate([timed_episode(t) for t in tasks[:-1]])
 
 
-def step_stats(times: np.ndarray, dt: float) -> dict[str, float]:
-    """Quantiles of wall time, median CPU time [ms] and the real-time factor
-    ``dt / median wall step`` of step times ``(steps, 2)`` [s]; ``dt`` [s]."""
-    wall, cpu = times[:, 0] * 1e3, times[:, 1] * 1e3
-    out = {f"wall_ms_{key}": float(np.percentile(wall, q)) for key, q in QUANTILES}
-    out["cpu_ms_median"] = float(np.median(cpu))
-    out["real_time_factor"] = float(dt * 1e3 / np.median(wall))
-    out["steps"] = int(len(times))
+def step_stats(wall: np.ndarray, dt: float, cpu: np.ndarray | None = None) -> dict[str, float]:
+    """Quantiles of the step wall times ``wall`` ``(steps,)`` [s] in ms, the real-time
+    factor ``dt / median step`` (``dt`` [s]) and, given ``cpu`` ``(steps,)`` [s], its median."""
+    ms = np.asarray(wall) * 1e3
+    out = {f"wall_ms_{key}": float(np.percentile(ms, q)) for key, q in QUANTILES}
+    if cpu is not None:
+        out["cpu_ms_median"] = float(np.median(cpu) * 1e3)
+    out["real_time_factor"] = float(dt * 1e3 / np.median(ms))
+    out["steps"] = int(len(ms))
     return out
 
 
@@ -110,7 +111,10 @@ def bench_agents(presets: list[str], agents: list[str] | None, episodes: int,
         skipped += [a for a in missing if a not in skipped]
         config = dataclasses.replace(config, agents=tuple(names))
         dt = config.env.model().dt
-        rows[preset] = {a: step_stats(step_times(config, a, episodes), dt) for a in names}
+        rows[preset] = {}
+        for a in names:
+            times = step_times(config, a, episodes)
+            rows[preset][a] = step_stats(times[:, 0], dt, times[:, 1])
     return rows, skipped
 
 

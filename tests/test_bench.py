@@ -43,7 +43,7 @@ def test_bench_writes_positive_finite_figures(tmp_path):
 
 def test_step_stats_of_known_times():
     wall = np.array([1.0, 2.0, 3.0, 4.0, 10.0]) * 1e-3  # [s]
-    stats = step_stats(np.stack([wall, wall / 2], axis=1), dt=0.03)
+    stats = step_stats(wall, dt=0.03, cpu=wall / 2)
     assert stats["wall_ms_median"] == pytest.approx(3.0)
     assert stats["wall_ms_max"] == pytest.approx(10.0)
     assert stats["cpu_ms_median"] == pytest.approx(1.5)
