@@ -39,7 +39,7 @@ def main() -> None:
     print(f"preset {args.preset}; {args.episodes} episodes per agent after a warm-up")
     print(agent_table(rows))
     if skipped:
-        print(f"skipped (not installed): {', '.join(skipped)}")
+        print(f"skipped (not installed or not loadable): {', '.join(skipped)}")
     if not args.sweep:
         return
     config, _ = load_run_config(args.preset, agents=["risk-averse"])

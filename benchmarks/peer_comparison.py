@@ -8,7 +8,8 @@ machine load affects both alike; one untimed warm-up episode of each comes first
 compilation, CasADi's NLP build). Prints the per-step wall time of ``act`` (median, p95)
 of each and their ratio, the harness's closed-loop metrics of both and the paired
 Wilcoxon signed-rank tests (``riskmpc.evaluation.summary``; differences are ours - peer);
-saves JSON after every episode.
+saves JSON after every episode (the harness's records, each with its
+per-step ``act_time`` [s]).
 
     OMP_NUM_THREADS=1 python benchmarks/peer_comparison.py --episodes 50
     python benchmarks/peer_comparison.py --episodes 5 --preset paper --out peer_paper.json
@@ -117,7 +118,8 @@ def main() -> None:
         if outcome.trajectory is None:
             print(f"episode {task.episode} {task.agent} failed: {rec['error']}", flush=True)
             continue
-        act_times[task.agent] += outcome.trajectory.act_time.tolist()
+        rec["act_time"] = outcome.trajectory.act_time.tolist()  # per step [s]
+        act_times[task.agent] += rec["act_time"]
         if args.verbose:
             m = rec["metrics"]
             print(f"episode {task.episode:3d} {task.agent:18s} theta={rec['theta_true']} cost "

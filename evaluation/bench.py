@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents.registry import list_agents, load_agent_class
+from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, UnknownAgentError,
+                                     load_agent_class)
 from riskmpc.envs import ENV_ID
 from riskmpc.evaluation.episode import Task, tasks_for
 from riskmpc.evaluation.presets import RunConfig, load_run_config
@@ -90,11 +91,17 @@ def step_stats(wall: np.ndarray, dt: float, cpu: np.ndarray | None = None) -> di
 
 
 def select_agents(config: RunConfig, agents: list[str] | None) -> tuple[list[str], list[str]]:
-    """``(agents to time, names skipped because they are not installed)``: ``agents``
+    """``(agents to time, names skipped: not installed or failing to import)``: ``agents``
     (default: the preset's own list, which leaves out benchmark peers) of ``config``."""
     wanted = list(config.agents) if agents is None else list(agents)
-    installed = list_agents()
-    return [a for a in wanted if a in installed], [a for a in wanted if a not in installed]
+    usable = []
+    for name in wanted:
+        try:
+            load_agent_class(name)
+        except (UnknownAgentError, AgentLoadError, DuplicateAgentError):
+            continue
+        usable.append(name)
+    return usable, [a for a in wanted if a not in usable]
 
 
 def bench_agents(presets: list[str], agents: list[str] | None, episodes: int,

@@ -21,7 +21,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"presets {preset_names()} or TOML files (default: default,paper)")
     p.add_argument("--agents", type=_agent_list, default=None, metavar="A,B,...",
                    help="agents to time (default: each preset's own; benchmark peers such as "
-                        "risk-averse-ipopt only when named); agents not installed are skipped")
+                        "risk-averse-ipopt only when named); agents not installed or failing "
+                        "to import are skipped")
     p.add_argument("--episodes", type=int, default=3, help="timed episodes per agent (default 3)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="steps per episode instead of the preset's")
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"one control step (agent.act), {args.episodes} episode(s) per agent after a warm-up:")
     print(agent_table(agents))
     if skipped:
-        print(f"skipped (not installed): {', '.join(skipped)}")
+        print(f"skipped (not installed or not loadable): {', '.join(skipped)}")
     out = {"machine": info, "episodes": args.episodes, "agents": agents, "skipped": skipped}
     if not args.no_env:
         out["env"] = env_throughput(args.env_steps, args.env_repeats)
