@@ -45,11 +45,14 @@ class AgentSpec:
 def _specs() -> list[AgentSpec]:
     seen: dict[tuple[str, str, str], AgentSpec] = {}
     for dist in metadata.distributions():
-        dist_name = dist.metadata["Name"] or "?"
-        for ep in dist.entry_points:
-            if ep.group == GROUP:
-                spec = AgentSpec(ep.name, ep.value, dist_name, dist.version or "?")
-                seen.setdefault((spec.name, spec.target, spec.distribution), spec)
+        # entry_points.txt first: parsing every METADATA file costs ~1.5 ms per distribution
+        eps = [ep for ep in dist.entry_points if ep.group == GROUP]
+        if not eps:
+            continue
+        dist_name, version = dist.metadata["Name"] or "?", dist.version or "?"
+        for ep in eps:
+            spec = AgentSpec(ep.name, ep.value, dist_name, version)
+            seen.setdefault((spec.name, spec.target, spec.distribution), spec)
     return sorted(seen.values(), key=lambda s: (s.name, s.distribution))
 
 

@@ -239,3 +239,27 @@ def test_ambiguity_set_api():
 def test_bad_region_input_raises_value_error(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def reference_eti_box(pts, w, level):
+    """The ETI box straight from its definition, with full sorts (no tail selection)."""
+    depth = np.full(len(pts), np.inf)
+    for d in range(2):
+        for order in (np.argsort(pts[:, d]), np.argsort(-pts[:, d])):
+            depth[order] = np.minimum(depth[order], np.cumsum(w[order]))
+    cuts = np.unique(depth)  # the largest trimming whose kept set still holds `level`
+    kept = np.array([w[depth >= c].sum() for c in cuts])
+    keep = depth >= cuts[kept >= level - 1e-12].max()
+    return pts[keep].min(axis=0), pts[keep].max(axis=0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_eti_box_equals_its_definition(seed):
+    rng = np.random.default_rng(seed)
+    n = [7, 50, 400, 1000, 3000, 1000][seed]
+    pts = rng.standard_cauchy((n, 2)) if seed == 5 else rng.normal(size=(n, 2)) @ [[1, 0.5], [0, 1]]
+    w = rng.dirichlet(np.ones(n)) if seed % 2 else np.full(n, 1 / n)
+    for level in (0.5, 0.9, 0.99):
+        low, high = reference_eti_box(pts, w, level)
+        region = credible_region(pts, w, level, "eti")
+        assert np.array_equal(region.low, low) and np.array_equal(region.high, high)

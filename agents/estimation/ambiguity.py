@@ -56,6 +56,7 @@ class AmbiguitySet:
     def reset(self) -> None:
         """Forget every region: the next :meth:`update` is step ``k = 0``."""
         self._region: CredibleRegion | None = None
+        self._scenarios: tuple[CredibleRegion | None, NDArray[np.float64] | None] = (None, None)
         self.candidate: CredibleRegion | None = None
         self.accepted = False
         self.n_updates = 0
@@ -93,5 +94,11 @@ class AmbiguitySet:
         return self.region.radius
 
     def scenarios(self) -> NDArray[np.float64]:
-        """At most ``n_scenarios`` points ``(S, 2)`` of ``A_k`` for the MPC's inner sup."""
-        return self.region.scenarios(self.n_scenarios)
+        """At most ``n_scenarios`` points ``(S, 2)`` of ``A_k`` for the MPC's inner sup
+        (read-only; computed once per set, which often stays the same for many steps)."""
+        region = self.region
+        if self._scenarios[0] is not region:
+            points = np.array(region.scenarios(self.n_scenarios), dtype=float)
+            points.flags.writeable = False
+            self._scenarios = (region, points)
+        return self._scenarios[1]

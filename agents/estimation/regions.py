@@ -30,6 +30,7 @@ from scipy import ndimage
 from riskmpc.agents.estimation.kernels import cloud_mass, eti_box
 
 REGION_KINDS = ("eti", "hpd")
+_BAD_CLOUD = "particles must be finite and weights finite, >= 0, with a positive sum"
 
 
 def weighted_quantile(values: NDArray[np.float64], weights: NDArray[np.float64],
@@ -106,11 +107,13 @@ def _box_grid(low: NDArray[np.float64], high: NDArray[np.float64], n: int) -> ND
     if n < 4:
         return centre[None, :]
     k = int(np.floor(np.sqrt(n)))
-    a, b = np.meshgrid(np.linspace(low[0], high[0], k), np.linspace(low[1], high[1], k),
-                       indexing="ij")  # linspace hits both ends exactly: corners are inside
-    points = np.stack([a.ravel(), b.ravel()], axis=-1)
+    a = np.linspace(low[0], high[0], k)  # linspace hits both ends exactly: corners are inside
+    b = np.linspace(low[1], high[1], k)
+    points = np.column_stack([np.repeat(a, k), np.tile(b, k)])  # sorted by (m, l)
     if k % 2 == 0 and n > k * k:
         points = np.vstack([points, centre])
+    elif np.all(a[1:] > a[:-1]) and np.all(b[1:] > b[:-1]):
+        return points  # already distinct and sorted: what np.unique would return
     return np.unique(points, axis=0)
 
 
@@ -134,6 +137,15 @@ class BoxRegion(CredibleRegion):
             raise ValueError(f"box is inverted: need low <= high per axis, got {low}, {high}")
         corners.flags.writeable = False
         self.low, self.high, self.level = corners[0], corners[1], level
+
+    @classmethod
+    def _from_box(cls, box: NDArray[np.float64], level: float | None) -> BoxRegion:
+        """The region of a ``box (2, 2)`` already known to be finite and ordered (kernels'
+        output), without the constructor's checks; takes ownership of ``box``."""
+        region = cls.__new__(cls)
+        box.flags.writeable = False
+        region.low, region.high, region.level = box[0], box[1], level
+        return region
 
     def __repr__(self) -> str:
         return f"BoxRegion(low={self.low.tolist()}, high={self.high.tolist()}, level={self.level})"
@@ -339,20 +351,23 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
         raise ValueError(f"particles must have shape (N, 2) with N >= 1, got {pts.shape}")
     if w.shape != pts.shape[:1]:
         raise ValueError(f"weights must have shape ({pts.shape[0]},), got {w.shape}")
-    total = cloud_mass(pts, w)
-    if not total > 0:
-        raise ValueError("particles must be finite and weights finite, >= 0, with a positive sum")
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must lie in (0, 1), got {level!r}")
-    if abs(total - 1.0) > 1e-9:
-        w = w / total
     if kind == "eti":
         box = np.empty((2, 2))
-        eti_box(pts, w, float(level), box)
-        return BoxRegion(*box, level=level)
+        total = eti_box(pts, w, float(level), box)  # validates the cloud as it goes
+        if total > 0 and abs(total - 1.0) > 1e-9:
+            total = eti_box(pts, w / total, float(level), box)
+        if not total > 0:
+            raise ValueError(_BAD_CLOUD)
+        return BoxRegion._from_box(box, level)
     if kind == "hpd":
+        total = cloud_mass(pts, w)
+        if not total > 0:
+            raise ValueError(_BAD_CLOUD)
         if int(bins) != bins or bins < 2:
             raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
         sup = None if support is None else tuple(np.asarray(s, dtype=float) for s in support)
-        return _hpd_region(pts, w, level, sup, int(bins))
+        return _hpd_region(pts, w if abs(total - 1.0) <= 1e-9 else w / total, level, sup,
+                           int(bins))
     raise ValueError(f"unknown credible-region kind {kind!r}; choose one of {REGION_KINDS}")

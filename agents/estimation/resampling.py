@@ -19,9 +19,14 @@ from riskmpc.agents.estimation import kernels
 
 
 def invert_cdf(weights: NDArray[np.float64], positions: NDArray[np.float64]) -> NDArray[np.intp]:
-    """Particle index of each sorted position in ``[0, 1)`` (see :func:`.kernels.invert_cdf`)."""
-    out = np.empty(positions.shape[0], dtype=np.intp)
-    kernels.invert_cdf(weights, positions, out)
+    """Particle index ``(n,)`` of each sorted position ``(n,)`` in ``[0, 1)`` (see
+    :func:`.kernels.invert_cdf`)."""
+    return _invert(weights, positions, 1, 0.0, positions.shape[0])
+
+
+def _invert(weights, offsets, step: int, spacing: float, n: int) -> NDArray[np.intp]:
+    out = np.empty(n, dtype=np.intp)
+    kernels.invert_cdf(weights, offsets, step, spacing, out)
     return out
 
 Scheme = Callable[[NDArray[np.float64], int, np.random.Generator], NDArray[np.intp]]
@@ -29,12 +34,12 @@ Scheme = Callable[[NDArray[np.float64], int, np.random.Generator], NDArray[np.in
 
 def systematic(weights: NDArray[np.float64], n: int, rng: np.random.Generator) -> NDArray[np.intp]:
     """One uniform offset shared by ``n`` evenly spaced positions (lowest variance; default)."""
-    return invert_cdf(weights, (rng.random() + np.arange(n)) / n)
+    return _invert(weights, np.array([rng.random() / n]), 0, 1.0 / n, n)
 
 
 def stratified(weights: NDArray[np.float64], n: int, rng: np.random.Generator) -> NDArray[np.intp]:
     """One independent uniform position in each of ``n`` equal strata of ``[0, 1)``."""
-    return invert_cdf(weights, (rng.random(n) + np.arange(n)) / n)
+    return _invert(weights, rng.random(n) / n, 1, 1.0 / n, n)
 
 
 def multinomial(weights: NDArray[np.float64], n: int, rng: np.random.Generator) -> NDArray[np.intp]:

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
 
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
+from riskmpc.agents.mpc.lbfgsb import minimize_lbfgsb
 from riskmpc.envs.model import CartPoleModel
 
 POLICIES = ("optimal", "suboptimal")
@@ -122,6 +122,16 @@ class PlanSolver:
         self.max_iterations = int(max_iterations)
         self.time_budget = time_budget
         self._no_grad = np.zeros((0, 0))
+        self._bounds_cache: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+
+    def _bounds(self, n_extra: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(low, high)`` of the decision vector: the force bound, then ``n_extra``
+        unbounded variables of the risk measure."""
+        if n_extra not in self._bounds_cache:
+            bound, free = self.model.force_bound, np.full(n_extra, np.inf)
+            self._bounds_cache[n_extra] = (np.concatenate([np.full(self.horizon, -bound), -free]),
+                                           np.concatenate([np.full(self.horizon, bound), free]))
+        return self._bounds_cache[n_extra]
 
     def scenario_costs(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
                        thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -172,15 +182,14 @@ class PlanSolver:
         z0 = min(starts, key=lambda item: item[0])[1]
         iterations, failed = [0], not math.isfinite(warm_value)
 
-        def count(*_: object) -> None:
+        def count() -> None:
             iterations[0] += 1
 
         try:
-            options = {"maxiter": self.max_iterations, "maxfun": 4 * self.max_iterations + 10}
-            options.update(SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE)
-            bounds = [(-bound, bound)] * n + [(None, None)] * aggregator.n_extra
-            minimize(objective, z0, jac=True, method="L-BFGS-B", bounds=bounds,
-                     options=options, callback=count)
+            low, high = self._bounds(aggregator.n_extra)
+            tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
+            minimize_lbfgsb(objective, z0, low, high, maxiter=self.max_iterations,
+                            maxfun=4 * self.max_iterations + 10, callback=count, **tolerance)
         except _Budget:
             pass
         except (ValueError, FloatingPointError, ArithmeticError):

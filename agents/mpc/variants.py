@@ -113,7 +113,7 @@ class RiskAverseMPC(MPCAgent):
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         self.ambiguity.update(self.filter.particles, self.filter.weights)
-        points = np.asarray(self.ambiguity.scenarios(), dtype=float)
+        points = self.ambiguity.scenarios().copy()  # the kernels take writeable arrays
         return points, Aggregator("max", np.full(len(points), 1.0 / len(points)),
                                   smoothing=self.config.smoothing)
 
