@@ -64,11 +64,38 @@ def _limit_threads() -> None:
         os.environ.setdefault(name, "1")
 
 
+def start_fork_server(agents: list[str]) -> None:
+    """Start the process backend's fork server now, in the background.
+
+    The workers fork from it, so what it loads once they all inherit: it imports the
+    harness and, through :mod:`riskmpc.evaluation.warmup`, the classes of ``agents``
+    (their modules cost ~0.7 s to import, otherwise paid by every worker before its first
+    episode). Called before the parent's own start-up work (checking the agents, opening
+    the store), so the two overlap. A no-op without fork servers (not Linux) or if this
+    process already runs one.
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
+        return
+    from multiprocessing import forkserver
+
+    from riskmpc.evaluation import warmup
+
+    _limit_threads()  # inherited by the server and the workers
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["riskmpc.evaluation.episode", warmup.__name__])
+    os.environ[warmup.VARIABLE] = ",".join(agents)
+    try:
+        forkserver.ensure_running()  # the server starts with this environment
+    finally:
+        os.environ.pop(warmup.VARIABLE, None)
+
+
 def _run_process(tasks: list[Task], workers: int) -> Iterator[Outcome]:
     _limit_threads()  # inherited by the workers, which import numpy afresh
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
-        # workers fork from a server that has imported the harness once (cheap start)
+        # workers fork from a server that has imported the harness once (cheap start);
+        # no effect if start_fork_server already started it
         context.set_forkserver_preload(["riskmpc.evaluation.episode"])
     else:  # pragma: no cover - not on Linux
         context = multiprocessing.get_context("spawn")

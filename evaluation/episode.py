@@ -67,6 +67,12 @@ def _agent_class(name: str) -> Any:
     return load_agent_class(name)
 
 
+def preload_agent(name: str) -> None:
+    """Load the class of agent ``name`` now (importing its module), for this process's
+    later episodes; raises what :func:`~riskmpc.agents.registry.load_agent_class` raises."""
+    _agent_class(name)
+
+
 def run_task(task: Task) -> Outcome:
     """Run one episode; an exception of the agent becomes an error record."""
     seeds = episode_seeds(task.seed, task.episode)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from riskmpc.evaluation.backends import check_backend, run_tasks
+from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_server
 from riskmpc.evaluation.episode import tasks_for
 from riskmpc.evaluation.presets import RunConfig, check_agents
 from riskmpc.evaluation.store import ResultsStore
@@ -46,6 +46,8 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     check_backend(backend, workers, scheduler)
+    if backend == "process":  # loads the agents in the background while the checks run
+        start_fork_server(list(config.agents))
     broken = check_agents(config)
     store = (ResultsStore.open(out, config.to_json(), writer=True) if resume
              else ResultsStore.create(out, config.to_json()))

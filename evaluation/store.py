@@ -16,6 +16,7 @@ episode): a second record of a pair (a Dask task that ran twice) is ignored.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -192,9 +193,11 @@ def _read_results(path: Path, repair: bool) -> tuple[list[dict[str, Any]], list[
 
 def _save_npz(path: Path, trajectory: Trajectory) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()  # in memory first: one write instead of many small seeks
+    np.savez(buffer, **trajectory.to_arrays())
     with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz",
                                      delete=False) as tmp:
-        np.savez(tmp, **trajectory.to_arrays())
+        tmp.write(buffer.getbuffer())
         tmp.flush()
         os.fsync(tmp.fileno())
     os.replace(tmp.name, path)

@@ -100,13 +100,19 @@ class TrajectoryRecorder:
                           **arrays)
 
 
-def _vector(value: Any) -> NDArray[np.float64]:
+_NO_VECTOR = (math.nan, math.nan)
+
+
+def _vector(value: Any) -> tuple[float, float] | list[float]:
+    """Two floats (a copy: agents may reuse arrays), NaN if missing or malformed."""
+    if type(value) is np.ndarray and value.shape == (2,) and value.dtype.kind == "f":
+        return value.tolist()  # the common case, ~10x cheaper than np.array(...)
     if value is None:
-        return np.full(2, np.nan)
+        return _NO_VECTOR
     try:
-        return np.array(value, dtype=float).reshape(2)  # a copy: agents may reuse arrays
+        return np.array(value, dtype=float).reshape(2).tolist()
     except (TypeError, ValueError):
-        return np.full(2, np.nan)
+        return _NO_VECTOR
 
 
 def _scalar(value: Any) -> float:

@@ -508,3 +508,31 @@ def test_package_exports_the_harness_lazily():
     assert evaluation.evaluate is runner.evaluate and "write_report" in evaluation.__all__
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         evaluation.nope
+
+
+def test_fork_server_preload_loads_agents_and_ignores_failures(monkeypatch):
+    import importlib
+
+    from riskmpc.evaluation import episode, warmup
+
+    episode._agent_class.cache_clear()
+    monkeypatch.setenv(warmup.VARIABLE, "random,no-such-agent,,")
+    importlib.reload(warmup)  # as the fork server imports it: loads, never raises
+    assert warmup.VARIABLE not in __import__("os").environ
+    assert episode._agent_class.cache_info().currsize == 1  # random; the unknown one failed
+
+
+def test_recorder_copies_diagnostics_and_tolerates_bad_values():
+    rec = TrajectoryRecorder(np.zeros(4), np.array([0.2, 0.5]))
+    estimate = np.array([0.1, 0.6])
+    for diagnostics in ({"estimate": estimate, "radius": 0.3},
+                        {"estimate": [1, 2], "estimate_low": "junk", "radius": "junk"},
+                        {"estimate": np.array([1, 2, 3])}):
+        rec.add(state=np.ones(4), info={"applied_force": 1.0, "stage_cost": 2.0,
+                                        "constraint_violation": False},
+                diagnostics=diagnostics, act_time=1e-3, step_time=1e-4)
+        estimate[:] = 9.0  # the agent reuses its array: the record keeps what it saw
+    traj = rec.finish(covered=None)
+    np.testing.assert_array_equal(traj.estimate[:2], [[0.1, 0.6], [1.0, 2.0]])
+    assert np.isnan(traj.estimate[2]).all() and np.isnan(traj.estimate_low[1]).all()
+    assert traj.radius[0] == 0.3 and np.isnan(traj.radius[1:]).all()

@@ -124,10 +124,11 @@ def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
 def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
     import torch
 
-    from riskmpc.agents.rl.weights import NumpyActor, build_sac_policy, force_space, read_policy_state
+    from riskmpc.agents.rl.weights import (NumpyActor, build_sac_policy, force_space,
+                                           read_policy_arrays, read_policy_state)
 
     actor = build_sac_policy(read_policy_state(tiny_run / "model.zip"), force_space(10.0)).actor
-    fast = NumpyActor(actor)
+    fast = NumpyActor(read_policy_arrays(tiny_run / "model.zip"))
     feats = policy_features(np.random.default_rng(1).normal(scale=3.0, size=(20, 4)))
     with torch.no_grad():
         mean, log_std, _ = actor.get_action_dist_params(torch.as_tensor(feats))
@@ -256,7 +257,30 @@ def test_config_is_validated():
         make_agent("sac", MODEL, deterministic="yes")
 
 
-def test_missing_rl_extra_names_it(monkeypatch):
+def test_torch_free_reader_equals_torch_load(tiny_run: Path):
+    import torch
+
+    from riskmpc.agents.rl.weights import read_policy_arrays
+
+    for path in (shipped_policy_path(), tiny_run / "model.zip"):
+        with zipfile.ZipFile(path) as archive:
+            expected = torch.load(io.BytesIO(archive.read("policy.pth")), weights_only=True)
+        got = read_policy_arrays(path)
+        assert list(got) == list(expected)
+        for key, tensor in expected.items():
+            assert got[key].dtype == tensor.numpy().dtype
+            assert np.array_equal(got[key], tensor.numpy())
+
+
+def test_acting_needs_neither_torch_nor_sb3_but_training_names_the_extra(monkeypatch):
+    from riskmpc.agents.rl import agent as sac_module
+    from riskmpc.agents.rl.weights import read_policy_state
+
+    sac_module._load_actor.cache_clear()
+    expected = _rollout_actions(make_agent("sac", MODEL), 0)
+    sac_module._load_actor.cache_clear()
     monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    monkeypatch.setitem(sys.modules, "torch", None)
+    np.testing.assert_array_equal(_rollout_actions(make_agent("sac", MODEL), 0), expected)
     with pytest.raises(ImportError, match=r'pip install "riskmpc\[rl\]"'):
-        make_agent("sac", MODEL)
+        read_policy_state(shipped_policy_path())

@@ -48,13 +48,28 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
 from riskmpc.agents.estimation import kernels, regions
 from riskmpc.agents.estimation.resampling import get_scheme
 from riskmpc.envs.model import CartPoleModel
 
-DEGENERACY_D2 = float(chi2.isf(1e-6, df=4))
+
+
+def _chi2_4_isf(p: float) -> float:
+    """The chi-square(4) quantile with upper-tail mass ``p``: solves the closed-form
+    survival function ``exp(-x/2) (1 + x/2) = p`` by Newton's method in log space (no
+    scipy.stats import, which costs ~0.5 s per evaluation worker)."""
+    x = -2.0 * math.log(p)
+    for _ in range(50):
+        # g(x) = -x/2 + log(1 + x/2) - log p, g'(x) = -x / (2 (2 + x))
+        step = (-0.5 * x + math.log1p(0.5 * x) - math.log(p)) / (-x / (2.0 * (2.0 + x)))
+        x -= step
+        if abs(step) < 1e-13 * x:
+            break
+    return x
+
+
+DEGENERACY_D2 = _chi2_4_isf(1e-6)
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,6 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import ndimage
 
 from riskmpc.agents.estimation.kernels import cloud_mass, eti_box
 
@@ -156,6 +155,9 @@ class BoxRegion(CredibleRegion):
 
     def boxes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return self.low[None, :], self.high[None, :]
+
+    def bounding_box(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.low, self.high
 
     def covers(self, lows: NDArray[np.float64], highs: NDArray[np.float64]) -> NDArray[np.bool_]:
         return np.all((lows >= self.low) & (highs <= self.high), axis=-1)
@@ -319,6 +321,8 @@ def _hpd_region(particles: NDArray[np.float64], weights: NDArray[np.float64], le
     lo, hi = np.maximum(pad_lo, support[0]), np.minimum(pad_hi, support[1])
     flat = hi <= lo  # an axis on which every particle sits at one value
     lo, hi = np.where(flat, pad_lo, lo), np.where(flat, pad_hi, hi)
+    from scipy import ndimage  # here: the ETI path need not import it (~0.1 s per worker)
+
     cell = (hi - lo) / bins
     idx = np.clip(np.floor((pts - lo) / cell).astype(np.intp), 0, bins - 1)
     hist = np.bincount(idx[:, 0] * bins + idx[:, 1], weights=w, minlength=bins * bins)

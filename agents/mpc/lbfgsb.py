@@ -3,8 +3,9 @@
 ``scipy.optimize.minimize(method="L-BFGS-B")`` wraps the L-BFGS-B routine in bound
 validation, a ``ScalarFunction`` and an ``OptimizeResult`` with an inverse-Hessian
 operator. On this project's 2-core machine that costs ~310 us per call plus ~65 us per
-evaluation (``benchmarks/bench_mpc.py --lbfgsb``), about 3x the planner's own objective
-at the paper's N = 5. :func:`minimize_lbfgsb` calls the very same routine
+evaluation, about 3x the planner's own objective at the paper's N = 5 (a 2-dimensional
+toy problem: 309 us with one evaluation, 507 us with four; ``benchmarks/bench_mpc.py
+--preset paper --lbfgsb`` compares the two drivers on the planner). :func:`minimize_lbfgsb` calls the very same routine
 (``scipy.optimize._lbfgsb.setulb``) in the loop ``minimize`` runs, with the same
 evaluation caching and stopping rules, so its iterates, evaluation counts and result are
 bit-identical to ``minimize``'s (``tests/test_mpc_lbfgsb.py``). The routine is private

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from importlib import resources
 from pathlib import Path
@@ -13,8 +14,7 @@ from numpy.typing import NDArray
 
 from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.rl.features import policy_features
-from riskmpc.agents.rl.sb3 import import_sb3
-from riskmpc.agents.rl.weights import NumpyActor, build_sac_policy, force_space, read_policy_state
+from riskmpc.agents.rl.weights import NumpyActor, read_policy_arrays
 from riskmpc.envs.model import CartPoleModel
 
 SHIPPED_POLICY = "policies/sac_hidden_cartpole.zip"
@@ -25,11 +25,19 @@ def shipped_policy_path() -> Path:
     return Path(str(resources.files("riskmpc.agents.rl").joinpath(SHIPPED_POLICY)))
 
 
+@functools.lru_cache(maxsize=8)
+def _load_actor(path: str, mtime_ns: int, size: int) -> NumpyActor:
+    """The actor of the SB3 archive ``path``, read once per process and file version
+    (an evaluation builds one agent per episode)."""
+    return NumpyActor(read_policy_arrays(path), n_actions=1, source=path)
+
+
 class SACAgent(BaseAgent):
     """Soft actor-critic policy ``u = pi(features(x))``, memoryless (no estimator).
 
     Loaded weights-only (see :mod:`riskmpc.agents.rl.weights`), so a crafted archive
-    cannot run code. Inference is a NumPy forward pass of the actor (no torch per step).
+    cannot run code, and without torch or stable-baselines3 (training needs the ``rl``
+    extra, acting does not). Inference is a NumPy forward pass of the actor.
     """
 
     name = "sac"
@@ -51,14 +59,12 @@ class SACAgent(BaseAgent):
 
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
-        import_sb3()  # first, so a missing extra is named before torch fails
         self.policy_path = Path(self.config.path) if self.config.path is not None else shipped_policy_path()
         if not self.policy_path.is_file():
             raise ValueError(f"no policy file at {self.policy_path}; give path= an SB3 .zip "
                              "written by `riskmpc train-rl`")
-        state = read_policy_state(self.policy_path)
-        policy = build_sac_policy(state, force_space(model.force_bound), str(self.policy_path))
-        self._actor = NumpyActor(policy.actor)
+        stat = self.policy_path.stat()
+        self._actor = _load_actor(str(self.policy_path.resolve()), stat.st_mtime_ns, stat.st_size)
         self._rng = np.random.default_rng()
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:

@@ -1,15 +1,23 @@
-"""Loading an SB3 SAC policy from a ``.zip`` without unpickling anything.
+"""Loading an SB3 SAC policy from a ``.zip`` without unpickling anything, and without torch.
 
 An SB3 archive's ``data`` entry holds cloudpickle blobs, and unpickling runs code. We never
-read it: the policy is rebuilt from *our* spaces, with the layer widths read off the weight
-shapes, and only ``policy.pth`` is read, with ``torch.load(weights_only=True)``, whose
-restricted unpickler accepts tensors and containers and refuses everything else.
+read it: only ``policy.pth`` is read, a ``torch.save`` archive (a zip of ``data.pkl`` and
+one raw little-endian buffer per tensor storage). Its ``data.pkl`` is read by a restricted
+unpickler that knows exactly four globals (``collections.OrderedDict``, torch's tensor
+rebuild function, its typed storages, and nothing else) and builds NumPy arrays from the
+raw buffers, so a crafted archive cannot run code, and loading needs neither torch nor
+stable-baselines3 (importing torch costs ~3 s per evaluation worker; the actor's forward
+pass is NumPy anyway). The layer widths are read off the weight shapes and checked against
+*our* feature and action spaces. :func:`read_policy_state` gives the same weights as torch
+tensors, for an SB3 ``SACPolicy`` (:func:`build_sac_policy`, used by training tools).
 """
 
 from __future__ import annotations
 
+import collections
 import io
 import os
+import pickle
 import re
 import zipfile
 from pathlib import Path
@@ -22,18 +30,69 @@ from riskmpc.agents.rl.features import FEATURE_DIM, feature_space
 from riskmpc.agents.rl.sb3 import import_sb3
 
 WEIGHTS_ENTRY = "policy.pth"
+#: SB3's clamp of the SAC actor's log standard deviation (``sac.policies.LOG_STD_MIN/MAX``).
+LOG_STD_BOUNDS = (-20.0, 2.0)
+_STORAGE_DTYPES = {"DoubleStorage": np.float64, "FloatStorage": np.float32,
+                   "HalfStorage": np.float16, "LongStorage": np.int64, "IntStorage": np.int32,
+                   "ShortStorage": np.int16, "CharStorage": np.int8, "ByteStorage": np.uint8,
+                   "BoolStorage": np.bool_}
 
 
-def read_policy_state(path: str | os.PathLike) -> dict[str, Any]:
-    """The tensors of ``policy.pth`` inside the SB3 archive ``path`` (nothing else is read).
+class _Storage:
+    """Stands for a torch storage type in ``data.pkl``: only its dtype is kept."""
+
+    def __init__(self, dtype: type) -> None:
+        self.dtype = np.dtype(dtype)
+
+
+def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple[int, ...],
+                    stride: tuple[int, ...], *_: Any) -> np.ndarray:
+    """``torch._utils._rebuild_tensor_v2`` for NumPy: a copy of the strided view."""
+    if offset < 0 or any(s < 0 for s in size) or any(s < 0 for s in stride):
+        raise pickle.UnpicklingError("negative tensor offset, size or stride")
+    end = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1 if all(size) else offset
+    if end > storage.shape[0]:
+        raise pickle.UnpicklingError("a tensor reaches beyond its storage")
+    item = storage.dtype.itemsize
+    view = np.lib.stride_tricks.as_strided(storage[offset:], shape=tuple(size),
+                                           strides=tuple(s * item for s in stride))
+    return view.copy()
+
+
+class _WeightsUnpickler(pickle.Unpickler):
+    """Unpickles a state dict of tensors from a ``torch.save`` zip; refuses anything else."""
+
+    def __init__(self, archive: zipfile.ZipFile, prefix: str, byteorder: str) -> None:
+        super().__init__(io.BytesIO(archive.read(f"{prefix}data.pkl")))
+        self._archive, self._prefix = archive, prefix
+        self._order = "<" if byteorder == "little" else ">"
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) == ("collections", "OrderedDict"):
+            return collections.OrderedDict
+        if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
+            return _rebuild_tensor
+        if module == "torch" and name in _STORAGE_DTYPES:
+            return _Storage(_STORAGE_DTYPES[name])
+        raise pickle.UnpicklingError(f"global {module}.{name} is not allowed")
+
+    def persistent_load(self, pid: Any) -> np.ndarray:
+        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
+                and isinstance(pid[1], _Storage) and isinstance(pid[2], str)):
+            raise pickle.UnpicklingError(f"unexpected persistent id {pid!r}")
+        dtype = pid[1].dtype.newbyteorder(self._order)
+        raw = self._archive.read(f"{self._prefix}data/{pid[2]}")
+        return np.frombuffer(raw, dtype=dtype, count=int(pid[4])).astype(dtype.newbyteorder("="))
+
+
+def read_policy_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The tensors of ``policy.pth`` inside the SB3 archive ``path``, as NumPy arrays
+    (nothing else is read; torch is not needed).
 
     Raises:
         ValueError: not a zip, no ``policy.pth``, or ``policy.pth`` holds anything but
             tensors (e.g. a pickle that would run code).
     """
-    import_sb3()
-    import torch
-
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:
@@ -44,20 +103,59 @@ def read_policy_state(path: str | os.PathLike) -> dict[str, Any]:
     except (zipfile.BadZipFile, IsADirectoryError) as exc:
         raise ValueError(f"{path} is not an SB3 model archive (.zip): {exc}") from None
     try:
-        state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+        with zipfile.ZipFile(io.BytesIO(raw)) as weights:
+            pickles = [n for n in weights.namelist() if n.endswith("data.pkl")]
+            if len(pickles) != 1:
+                raise pickle.UnpicklingError("not a torch.save archive (no single data.pkl)")
+            prefix = pickles[0][:-len("data.pkl")]
+            names = set(weights.namelist())
+            order = (weights.read(f"{prefix}byteorder").decode().strip()
+                     if f"{prefix}byteorder" in names else "little")
+            state = _WeightsUnpickler(weights, prefix, order).load()
     except Exception as exc:  # the restricted unpickler refused the content
         raise ValueError(f"refusing {path}: its {WEIGHTS_ENTRY} is not plain weights "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0]}); only "
-                         "tensor-only archives are loaded") from None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+                         f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                         "only tensor-only archives are loaded") from None
+    if not isinstance(state, dict) or not all(isinstance(v, np.ndarray) for v in state.values()):
         raise ValueError(f"refusing {path}: {WEIGHTS_ENTRY} is not a state dict of tensors")
-    return state
+    return dict(state)
+
+
+def read_policy_state(path: str | os.PathLike) -> dict[str, Any]:
+    """:func:`read_policy_arrays` as torch tensors (for :func:`build_sac_policy`)."""
+    import_sb3()
+    import torch
+
+    return {k: torch.from_numpy(v) for k, v in read_policy_arrays(path).items()}
 
 
 def _hidden_widths(state: dict[str, Any], prefix: str) -> list[int]:
+    return [int(state[k].shape[0]) for k in _layer_keys(state, prefix)]
+
+
+def _layer_keys(state: dict[str, Any], prefix: str) -> list[str]:
+    """``prefix{i}.weight`` keys in layer order ``i``."""
     pattern = re.compile(rf"^{re.escape(prefix)}(\d+)\.weight$")
     layers = sorted((int(m.group(1)), k) for k in state if (m := pattern.match(k)))
-    return [int(state[k].shape[0]) for _, k in layers]
+    return [k for _, k in layers]
+
+
+def check_sac_state(state: dict[str, Any], n_actions: int, source: str = "model") -> None:
+    """Raise ``ValueError`` unless ``state`` holds a SAC actor mapping our ``(6,)`` features
+    to ``n_actions`` forces."""
+    if "actor.latent_pi.0.weight" not in state or "actor.mu.weight" not in state:
+        raise ValueError(f"{source} is not a SAC policy (no actor.latent_pi / actor.mu weights); "
+                         "the 'sac' agent loads models trained with --algo sac")
+    n_in = int(state["actor.latent_pi.0.weight"].shape[1])
+    n_out = int(state["actor.mu.weight"].shape[0])
+    if (n_in, n_out) != (FEATURE_DIM, n_actions):
+        raise ValueError(f"{source} does not fit this environment: it maps {n_in} observations "
+                         f"to {n_out} actions, but the cart-pole policy maps the {FEATURE_DIM} "
+                         f"features of riskmpc.agents.rl.features.policy_features to "
+                         f"{n_actions} force; retrain it with `riskmpc train-rl`")
+    if "actor.log_std.weight" not in state:
+        raise ValueError(f"{source}: gSDE actors are not supported; train with SB3's default "
+                         "(use_sde=False), as `riskmpc train-rl` does")
 
 
 def build_sac_policy(state: dict[str, Any], action_space: spaces.Box, source: str = "model") -> Any:
@@ -69,16 +167,7 @@ def build_sac_policy(state: dict[str, Any], action_space: spaces.Box, source: st
     """
     from stable_baselines3.sac.policies import SACPolicy
 
-    if "actor.latent_pi.0.weight" not in state or "actor.mu.weight" not in state:
-        raise ValueError(f"{source} is not a SAC policy (no actor.latent_pi / actor.mu weights); "
-                         "the 'sac' agent loads models trained with --algo sac")
-    n_in = int(state["actor.latent_pi.0.weight"].shape[1])
-    n_out = int(state["actor.mu.weight"].shape[0])
-    if (n_in, n_out) != (FEATURE_DIM, action_space.shape[0]):
-        raise ValueError(f"{source} does not fit this environment: it maps {n_in} observations "
-                         f"to {n_out} actions, but the cart-pole policy maps the {FEATURE_DIM} "
-                         f"features of riskmpc.agents.rl.features.policy_features to "
-                         f"{action_space.shape[0]} force; retrain it with `riskmpc train-rl`")
+    check_sac_state(state, action_space.shape[0], source)
     net_arch = {"pi": _hidden_widths(state, "actor.latent_pi."),
                 "qf": _hidden_widths(state, "critic.qf0.")[:-1]}
     policy = SACPolicy(feature_space(), action_space, lambda _: 0.0, net_arch=net_arch)
@@ -100,25 +189,33 @@ def force_space(force_bound: float) -> spaces.Box:
 class NumpyActor:
     """The SAC actor's forward pass in NumPy (float64): ~10x faster than torch for one state.
 
-    Built from an SB3 ``Actor`` whose hidden layers are Linear + ReLU (SB3's default).
+    SB3's actor: hidden layers Linear + ReLU (its default, what ``riskmpc train-rl`` and
+    :func:`build_sac_policy` use), then the ``mu`` and ``log_std`` heads.
+
+    Args:
+        state: SAC policy weights by SB3's names (``actor.latent_pi.{i}.weight/bias``,
+            ``actor.mu.*``, ``actor.log_std.*``), arrays or tensors; checked with
+            :func:`check_sac_state` and for consistent layer widths.
+        source: names the weights in error messages.
     """
 
-    def __init__(self, actor: Any) -> None:
-        import torch.nn as nn
-        from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
+    def __init__(self, state: dict[str, Any], n_actions: int = 1, source: str = "model") -> None:
+        check_sac_state(state, n_actions, source)
 
-        if actor.use_sde:
-            raise ValueError("gSDE actors are not supported; train with SB3's default "
-                             "(use_sde=False), as `riskmpc train-rl` does")
-        self.hidden: list[tuple[np.ndarray, np.ndarray]] = []
-        for module in actor.latent_pi:
-            if isinstance(module, nn.Linear):
-                self.hidden.append(_numpy_layer(module))
-            elif not isinstance(module, nn.ReLU):
-                raise ValueError(f"unsupported actor layer {module!r}: hidden layers must be "
-                                 "Linear + ReLU (SB3's default activation)")
-        self.mu, self.log_std = _numpy_layer(actor.mu), _numpy_layer(actor.log_std)
-        self.log_std_bounds = (float(LOG_STD_MIN), float(LOG_STD_MAX))
+        def layer(prefix: str) -> tuple[np.ndarray, np.ndarray]:
+            return (np.asarray(state[f"{prefix}weight"], dtype=np.float64),
+                    np.asarray(state[f"{prefix}bias"], dtype=np.float64))
+
+        self.hidden = [layer(k[:-len("weight")]) for k in _layer_keys(state, "actor.latent_pi.")]
+        self.mu, self.log_std = layer("actor.mu."), layer("actor.log_std.")
+        width = FEATURE_DIM
+        for i, (w, b) in enumerate([*self.hidden, self.mu, self.log_std]):
+            if w.ndim != 2 or w.shape[1] != width or b.shape != w.shape[:1]:
+                raise ValueError(f"{source} has weights that do not fit a SAC actor: a layer "
+                                 f"of shape {w.shape} (bias {b.shape}) after width {width}")
+            if i < len(self.hidden):
+                width = w.shape[0]  # both heads read the last hidden layer
+        self.log_std_bounds = LOG_STD_BOUNDS
 
     def __call__(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(mean, log_std)`` of the pre-tanh Gaussian, each ``(1,)``, for ``features (6,)``."""
@@ -127,8 +224,3 @@ class NumpyActor:
             h = np.maximum(w @ h + b, 0.0)
         log_std = np.clip(self.log_std[0] @ h + self.log_std[1], *self.log_std_bounds)
         return self.mu[0] @ h + self.mu[1], log_std
-
-
-def _numpy_layer(linear: Any) -> tuple[np.ndarray, np.ndarray]:
-    return (linear.weight.detach().numpy().astype(np.float64),
-            linear.bias.detach().numpy().astype(np.float64))
