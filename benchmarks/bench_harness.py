@@ -3,14 +3,15 @@
 For 1 and 2 worker processes (process backend) it runs a preset into a temporary folder
 and prints, as medians over ``--repeats``:
 
-- episodes/minute of the run (wall time of :func:`riskmpc.evaluation.runner.evaluate`);
+- episodes/minute of the run (wall time of :func:`riskmpc.evaluation.runner.evaluate`,
+  each run in a fresh process, fork server and worker start-up included);
 - harness overhead = 1 - (sum over episodes of the time in ``agent.act`` and
   ``env.step``) / (workers * wall): everything else (agent construction, recording,
   pickling, writing, scheduling) as a share of the CPU capacity the run had;
 - in-episode overhead = the same against the summed per-episode wall time in the workers
   (what the episode loop itself costs, without idle workers or the parent);
-- peak RSS of the parent plus all its child processes (sampled every 50 ms with psutil,
-  else the parent's and the largest child's ``ru_maxrss``);
+- peak RSS of the run's process plus all its child processes (sampled every 50 ms with
+  psutil, else the largest child's ``ru_maxrss``);
 - the time of the report (``write_report``: tables and figures), separately.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_harness.py                 # default preset
@@ -20,6 +21,8 @@ and prints, as medians over ``--repeats``:
 from __future__ import annotations
 
 import argparse
+import json
+import multiprocessing
 import os
 import resource
 import statistics
@@ -35,17 +38,18 @@ from riskmpc.evaluation.store import ResultsStore
 
 
 class PeakMemory:
-    """Peak summed RSS [bytes] of this process and all its descendants while active."""
+    """Peak summed RSS [bytes] of process ``pid`` (default: this one) and all its
+    descendants while active."""
 
-    def __init__(self, interval: float = 0.05) -> None:
-        self.interval, self.peak = interval, 0
+    def __init__(self, pid: int | None = None, interval: float = 0.05) -> None:
+        self.interval, self.peak, self._pid = interval, 0, pid
         self._stop = threading.Event()
         try:
             import psutil
         except ImportError:
             self._me = None
         else:
-            self._me = psutil.Process()
+            self._me = psutil.Process(pid)
 
     def _sample(self) -> int:
         total = self._me.memory_info().rss
@@ -71,20 +75,39 @@ class PeakMemory:
         if self._me is not None:
             self._stop.set()
             self._thread.join()
-        else:  # max RSS of this process + of the largest finished child, in KiB on Linux
-            own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        else:  # max RSS of the largest finished child (+ this process), in KiB on Linux
+            own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss if self._pid is None else 0
             kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
             self.peak = 1024 * (own + kids)
 
 
+def timed_evaluate(config, out: Path, workers: int) -> None:
+    """The child process of :func:`one_run`: one ``evaluate`` into ``out``, its wall time
+    and counts written to ``out/bench.json``."""
+    start = time.perf_counter()
+    result = evaluate(config, out, backend="process", workers=workers, progress=False,
+                      log=lambda msg: None)
+    wall = time.perf_counter() - start
+    (out / "bench.json").write_text(json.dumps({"wall_s": wall, "ran": result.ran,
+                                                "failed": result.failed}))
+
+
 def one_run(config, workers: int) -> dict[str, float]:
+    """One run in a fresh process, as ``riskmpc evaluate`` runs: it starts its own fork
+    server and workers (a process that ran ``evaluate`` before keeps its fork server,
+    which would hide that start-up)."""
     with tempfile.TemporaryDirectory(prefix="bench-harness-") as tmp:
         out = Path(tmp) / "run"
-        with PeakMemory() as memory:
-            start = time.perf_counter()
-            result = evaluate(config, out, backend="process", workers=workers, progress=False,
-                              log=lambda msg: None)
-            wall = time.perf_counter() - start
+        child = multiprocessing.get_context("spawn").Process(
+            target=timed_evaluate, args=(config, out, workers))
+        child.start()
+        with PeakMemory(child.pid) as memory:  # the run's processes, not this one
+            child.join()
+        if child.exitcode != 0:
+            raise SystemExit(f"the benchmark run failed (exit code {child.exitcode})")
+        timing = json.loads((out / "bench.json").read_text())
+        wall = timing["wall_s"]
+        result = argparse.Namespace(ran=timing["ran"], failed=timing["failed"])
         store = ResultsStore.open(out)
         busy = episode_wall = 0.0
         for rec in store.records():

@@ -29,6 +29,25 @@ def test_long_horizon_lqr_terminal_applies_the_lqr_action(dx):
     assert abs(result.plan[0] - u_lqr) <= 0.03 * abs(u_lqr)
 
 
+def test_batched_riccati_equals_scipy_solve_discrete_are():
+    from scipy.linalg import expm, solve_discrete_are
+
+    from riskmpc.agents.mpc.lqr import discrete_lqr_batch
+    from riskmpc.envs.dynamics import upright_linearization
+
+    thetas = MODEL.sample_prior(np.random.default_rng(0), 12)
+    p, k = discrete_lqr_batch(MODEL, thetas)
+    q, r = np.diag(MODEL.state_weights), np.array([[MODEL.control_weight]])
+    for theta, pb, kb in zip(thetas, p, k):
+        a, b = upright_linearization(theta)
+        phi = expm(np.block([[a, b[:, None]], [np.zeros((1, 5))]]) * MODEL.dt)
+        ad, bd = phi[:4, :4], phi[:4, 4:]
+        pe = solve_discrete_are(ad, bd, q, r)
+        ke = np.linalg.solve(r + bd.T @ pe @ bd, bd.T @ pe @ ad)[0]
+        np.testing.assert_allclose(pb, pe, rtol=1e-10, atol=1e-10 * np.abs(pe).max())
+        np.testing.assert_allclose(kb, ke, rtol=1e-10)
+
+
 def test_lqr_table_matches_exact_riccati_on_its_grid_and_between():
     table = lqr_table(MODEL)
     thetas = np.array([[0.05, 0.25], [0.5, 1.0], [0.2, 0.5], [0.33, 0.71]])
