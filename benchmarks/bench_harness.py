@@ -107,7 +107,6 @@ def one_run(config, workers: int) -> dict[str, float]:
             raise SystemExit(f"the benchmark run failed (exit code {child.exitcode})")
         timing = json.loads((out / "bench.json").read_text())
         wall = timing["wall_s"]
-        result = argparse.Namespace(ran=timing["ran"], failed=timing["failed"])
         store = ResultsStore.open(out)
         busy = episode_wall = 0.0
         for rec in store.records():
@@ -118,8 +117,8 @@ def one_run(config, workers: int) -> dict[str, float]:
         start = time.perf_counter()
         write_report(out)
         report = time.perf_counter() - start
-    return {"episodes": result.ran, "failed": result.failed, "wall_s": wall,
-            "episodes_per_min": 60 * result.ran / wall,
+    return {"episodes": timing["ran"], "failed": timing["failed"], "wall_s": wall,
+            "episodes_per_min": 60 * timing["ran"] / wall,
             "overhead": 1 - busy / (workers * wall),
             "in_episode_overhead": 1 - busy / episode_wall,
             "peak_rss_mib": memory.peak / 2 ** 20, "report_s": report}

@@ -245,3 +245,13 @@ def test_kernel_sin_cos_are_accurate_and_not_finite_for_non_finite_input():
     assert np.all(error <= 4e-16 + 4e-17 * np.abs(a)[:, None])
     sin_cos(np.array([np.nan, np.inf, -np.inf]), out[:3])
     assert not np.isfinite(out[:3]).any()
+
+
+def test_degeneracy_threshold_is_the_chi2_4_quantile():
+    from scipy.stats import chi2
+
+    from riskmpc.agents.estimation.particle_filter import DEGENERACY_D2, _chi2_4_isf
+
+    assert DEGENERACY_D2 == pytest.approx(chi2.isf(1e-6, df=4), rel=1e-14)
+    for p in (0.5, 1e-3, 1e-12):
+        assert _chi2_4_isf(p) == pytest.approx(chi2.isf(p, df=4), rel=1e-12)

@@ -40,10 +40,11 @@ def planner_problem(seed, n_extra=0):
     return fun, z0, low, -low
 
 
-@pytest.mark.skipif(not lbfgsb.DIRECT, reason="this SciPy's L-BFGS-B routine is not the known one")
 @pytest.mark.parametrize("seed", range(8))
 @pytest.mark.parametrize("tolerance", [solver.OPTIMAL_TOLERANCE, solver.SUBOPTIMAL_TOLERANCE])
 def test_direct_driver_equals_scipy_minimize(seed, tolerance):
+    # with a SciPy whose routine is not the known one (lbfgsb.DIRECT False) the driver is
+    # minimize itself, and this still checks the iteration count and the callback
     fun, z0, low, high = planner_problem(seed, n_extra=seed % 2)
     for maxiter in (3, 200):
         steps = []
