@@ -6,13 +6,13 @@ from __future__ import annotations
 import copy
 
 import gymnasium as gym
-import numba
 import numpy as np
 import pytest
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import ParticleFilter
 from riskmpc.agents.estimation import kernels
+from riskmpc.agents.jit import jit
 from riskmpc.envs.model import CartPoleModel
 
 MODEL = CartPoleModel()
@@ -231,7 +231,7 @@ def test_reset_draws_a_fresh_prior_cloud():
 
 
 def test_kernel_sin_cos_are_accurate_and_not_finite_for_non_finite_input():
-    @numba.njit(fastmath=kernels._FASTMATH)  # as in the residual kernel
+    @jit  # compiled as the residual kernel is
     def sin_cos(a, out):
         for i in range(a.shape[0]):
             out[i, 0] = kernels._sin(a[i])

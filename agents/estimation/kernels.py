@@ -21,17 +21,15 @@ from __future__ import annotations
 import math
 import types
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.jit import jit
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
 
-_JIT = {"cache": True, "error_model": "numpy"}
-_FASTMATH = {"contract", "afn", "reassoc", "arcp", "nsz"}  # no nnan / ninf: NaN-safe
-_accelerations = numba.njit(cache=True, inline="always")(dynamics._accelerations)
-_rk4_components = numba.njit(cache=True, inline="always")(types.FunctionType(
+_accelerations = jit(inline=True)(dynamics._accelerations)
+_rk4_components = jit(inline=True)(types.FunctionType(
     dynamics._rk4_components.__code__,
     {**vars(dynamics), "_accelerations": _accelerations},
     "_rk4_components"))
@@ -50,7 +48,7 @@ _COS = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.7557314179296
         2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline=True)
 def _quadrant(a: float) -> tuple[float, float, float]:
     """``(k, sin r, cos r)`` with ``a = r + n pi / 2``, ``|r| <= pi / 4``, ``k = n mod 4``."""
     n = math.floor(a * _TWO_OVER_PI + 0.5)
@@ -63,21 +61,21 @@ def _quadrant(a: float) -> tuple[float, float, float]:
     return n - 4.0 * math.floor(0.25 * n), sin_r, cos_r
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline=True)
 def _sin(a: float) -> float:
     k, sin_r, cos_r = _quadrant(a)
     v = cos_r if (k == 1.0 or k == 3.0) else sin_r
     return -v if k >= 2.0 else v
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline=True)
 def _cos(a: float) -> float:
     k, sin_r, cos_r = _quadrant(a)
     v = sin_r if (k == 1.0 or k == 3.0) else cos_r
     return -v if (k == 1.0 or k == 2.0) else v
 
 
-@numba.njit(**_JIT)
+@jit
 def _reflect(v: float, lo: float, hi: float) -> float:
     if v < lo:
         v = 2.0 * lo - v
@@ -94,7 +92,7 @@ def move_params(model: CartPoleModel, shrink: float, floor: NDArray[np.float64])
                      1.0 / model.noise_std ** 2])
 
 
-@numba.njit(fastmath=_FASTMATH, **_JIT)
+@jit
 def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
     shrink, fv0, fv1, lo0, lo1, hi0, hi1, dt, cart_mass, gravity, inv_var = params
     x0, x1, x2, x3, u, y0, y1, y2, y3 = t
@@ -166,7 +164,7 @@ def jitter_and_residuals(params: NDArray[np.float64], particles: NDArray[np.floa
     return moved, d2, d2_min
 
 
-@numba.njit(**_JIT)
+@jit
 def normalise(log_w, d2, beta, out_log_w, out_w):
     """``log w_i' = log w_i - beta d2_i / 2`` normalised (log-sum-exp) into ``out_log_w``
     and ``out_w``; returns ``(ESS, log sum_i exp(log w_i - beta d2_i / 2))``."""
@@ -187,7 +185,7 @@ def normalise(log_w, d2, beta, out_log_w, out_w):
     return 1.0 / sq, log_sum
 
 
-@numba.njit(**_JIT)
+@jit
 def _ascending(keys):
     """The permutation ``(k,)`` that sorts ``keys (k,)`` ascending: a counting sort into
     ``k`` equal-width buckets, then an insertion sort that only reorders within buckets
@@ -224,7 +222,7 @@ def _ascending(keys):
     return out
 
 
-@numba.njit(**_JIT)
+@jit
 def _tails(values, weights, target, bins=1024):
     """The particles in the lower and in the upper tail of ``values`` that hold mass
     ``>= target`` each (found on a ``bins``-cell weighted histogram, so in O(N)), sorted
@@ -261,7 +259,7 @@ def _tails(values, weights, target, bins=1024):
     return lower[_ascending(values[lower])], upper[_ascending(-values[upper])]
 
 
-@numba.njit(**_JIT)
+@jit
 def eti_box(particles, weights, level, box):
     """Into ``box (2, 2)``: the equal-tail box ``[low, high]`` with joint mass ``>= level``.
 
@@ -320,7 +318,7 @@ def eti_box(particles, weights, level, box):
     return total
 
 
-@numba.njit(**_JIT)
+@jit
 def invert_cdf(weights, offsets, step, spacing, out):
     """Into ``out (n,)``: index ``i`` with ``cdf[i-1] <= t_j < cdf[i]`` for the positions
     ``t_j = offsets[j * step] + j * spacing`` in ``[0, 1)``, ascending in ``j`` (sorted
@@ -338,7 +336,7 @@ def invert_cdf(weights, offsets, step, spacing, out):
         out[j] = i
 
 
-@numba.njit(**_JIT)
+@jit
 def gather(particles, indices, out, copies):
     """``out = particles[indices]`` ``(n, 2)``; ``copies (n,)``: whether ``indices[j]``
     already occurred before ``j`` (the offspring to rejuvenate)."""
@@ -351,7 +349,7 @@ def gather(particles, indices, out, copies):
         seen[k] = True
 
 
-@numba.njit(**_JIT)
+@jit
 def cloud_mass(particles, weights):
     """Total weight of a cloud, or -1 if a particle is not finite or a weight is negative
     or not finite (one pass instead of several NumPy reductions)."""

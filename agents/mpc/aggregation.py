@@ -22,10 +22,11 @@ import math
 
 from dataclasses import dataclass, replace
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import expit
+
+from riskmpc.agents.jit import jit
 
 _KINDS = {"mean": 0, "max": 1, "cvar": 2}
 
@@ -79,7 +80,7 @@ class Aggregator:
         return np.array([0.5 * (lo + hi)])
 
 
-@numba.njit(cache=True)
+@jit
 def _aggregate(kind, costs, grads, weights, tau, alpha, t):
     """Compiled :meth:`Aggregator.__call__`: value and gradient ``(N + n_extra,)``."""
     n_scen, n = grads.shape

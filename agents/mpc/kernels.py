@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from riskmpc.agents.jit import jit
 from riskmpc.envs import dynamics
 
 W_Q = 0          # 4 entries: diagonal of Q
@@ -44,10 +44,10 @@ W_DT = 14        # dt [s]
 W_QF = 15        # 4 entries: diagonal of the terminal state weight Q_f
 N_WEIGHTS = 19
 
-_acc = numba.njit(cache=True, inline="always", error_model="numpy", fastmath=True)(dynamics._accelerations)
+_acc = jit(inline=True)(dynamics._accelerations)
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+@jit(inline=True)
 def _acc_partials(u, s, c, qd, m, l, M, g):
     """Accelerations and their partials w.r.t. ``(q, q_dot, u)``."""
     den = M + m * s * s
@@ -64,7 +64,7 @@ def _acc_partials(u, s, c, qd, m, l, M, g):
     return a_q, a_qd, a_u, b_q, b_qd, b_u
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=True)
+@jit
 def _rk4_forward(x, u, m, l, M, g, dt, stages, k, out):
     """One RK4 step from ``x (4,)``; keeps the four stage states in ``stages (4, 6)``
     (columns 4, 5: sin q, cos q of the stage, reused by the adjoint).
@@ -94,7 +94,7 @@ def _rk4_forward(x, u, m, l, M, g, dt, stages, k, out):
         out[n] = x[n] + dt / 6.0 * (k[0, n] + 2.0 * k[1, n] + 2.0 * k[2, n] + k[3, n])
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=True)
+@jit
 def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
     """Adjoint of :func:`_rk4_forward`: ``xbar (4,)`` in = dJ/dx_next, out = dJ/dx; returns dJ/du.
 
@@ -125,7 +125,7 @@ def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
     return ubar
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+@jit(inline=True)
 def _state_cost(x, w, xbar, diag):
     """``(x - x_ref)^T diag(w[diag:diag+4]) (x - x_ref) + soft limit``; adds its gradient to ``xbar``."""
     cost = 0.0
@@ -140,7 +140,7 @@ def _state_cost(x, w, xbar, diag):
     return cost
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=True)
+@jit
 def plan_costs(x0, u, thetas, weights, terminal_p, grad):
     """Planning cost ``J_s`` of plan ``u (N,)`` from ``x0 (4,)`` for each ``thetas[s]``.
 
@@ -204,7 +204,7 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
     return costs
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=True)
+@jit
 def rollout(x0, u, theta, weights):
     """Predicted states ``(N + 1, 4)`` of plan ``u (N,)`` for one ``theta (2,)`` (w = 0)."""
     n_steps = u.shape[0]

@@ -1,0 +1,63 @@
+"""Same seed, same numbers: real MPC agents give bit-identical episodes whether numba's
+kernels are compiled afresh (an empty ``NUMBA_CACHE_DIR``) or loaded from the disk cache,
+and on the serial and the process backend.
+
+The kernels are compiled with strict IEEE arithmetic (:mod:`riskmpc.agents.jit`); with
+fast-math the cold and warm runs of this test differed (tube episode 0: 8037 vs 3383).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+TIMING = ("act_time", "solve_time", "step_time", "wall_time")
+
+
+def _evaluate(out: Path, cache: Path, *extra: str) -> None:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    res = subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate", "default",
+                          "--agents", "risk-averse,tube", "--episodes", "2", "--no-figures",
+                          "--no-progress", "--out", str(out), *extra],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+
+
+def _untimed(run: Path) -> dict[tuple[str, int], tuple[dict, dict[str, np.ndarray]]]:
+    """Every record and trajectory of a run folder, without its timing fields."""
+    out = {}
+    for line in (run / "results.jsonl").read_text().splitlines():
+        rec = json.loads(line)
+        rec["metrics"] = {k: v for k, v in rec["metrics"].items() if not k.startswith(TIMING)}
+        rec.pop("wall_time")
+        with np.load(run / rec["trajectory"]) as npz:
+            arrays = {k: npz[k] for k in npz.files if not k.startswith(TIMING)}
+        out[rec["agent"], rec["episode"]] = (rec, arrays)
+    return out
+
+
+def _assert_identical(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key][0] == b[key][0], key  # floats compared exactly
+        assert a[key][1].keys() == b[key][1].keys()
+        for name, arr in a[key][1].items():
+            assert np.array_equal(arr, b[key][1][name], equal_nan=True), (key, name)
+
+
+def test_cold_cache_warm_cache_serial_and_process_are_bit_identical(tmp_path):
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    _evaluate(tmp_path / "cold", cache, "--backend", "serial")   # compiles every kernel
+    assert any(cache.rglob("*.nbi")), "the run left no numba cache: the warm run would not be warm"
+    _evaluate(tmp_path / "warm", cache, "--backend", "serial")   # loads them from the cache
+    _evaluate(tmp_path / "process", cache, "--backend", "process", "--workers", "2")
+    cold = _untimed(tmp_path / "cold")
+    assert len(cold) == 4 and all(rec["status"] == "ok" for rec, _ in cold.values())
+    _assert_identical(cold, _untimed(tmp_path / "warm"))
+    _assert_identical(cold, _untimed(tmp_path / "process"))
