@@ -99,20 +99,3 @@ def test_failed_episodes_exit_1(tmp_path):
     assert "failing episode 0 failed: RuntimeError: boom at step 5" in res.stderr or \
         "failing episode 1 failed: RuntimeError: boom at step 5" in res.stderr
     assert "2 episode(s) failed" in res.stderr and "random" in res.stdout
-
-
-def test_process_backend_from_a_fresh_process_equals_serial(tmp_path):
-    """A fresh ``riskmpc evaluate`` starts its own fork server, which preloads the run's
-    agents; the results are those of the serial backend, bit for bit."""
-    (tmp_path / "tiny.toml").write_text(
-        'episodes = 2\nmax_steps = 15\nagents = ["random", "sac", "nominal"]\n')
-    metrics = {}
-    for backend in ("serial", "process"):
-        res = riskmpc("evaluate", "tiny.toml", "--backend", backend, "--workers", "2",
-                      "--out", backend, "--no-figures", "--no-progress", cwd=tmp_path)
-        assert res.returncode == 0, res.stderr
-        records = [json.loads(line)
-                   for line in (tmp_path / backend / "results.jsonl").read_text().splitlines()]
-        metrics[backend] = {(r["agent"], r["episode"]): {k: v for k, v in r["metrics"].items()
-                                                         if "time" not in k} for r in records}
-    assert len(metrics["serial"]) == 6 and metrics["serial"] == metrics["process"]

@@ -421,7 +421,8 @@ def test_preset_sources(tmp_path):
 
 def test_shipped_presets():
     config, _ = load_run_config("default")
-    assert config.episodes == 50 and config.max_steps == 100 and config.agent_configs == {}
+    assert config.episodes == 50 and config.max_steps == 100
+    assert config.agent_configs["risk-averse"]["rule"] == "confidence-sequence"
     assert config.env.params == (0.2, 0.5) and config.env.noise_std == 0.01
     _, paper = read_preset("paper")  # the paper's settings, exactly (Section 7)
     assert paper["episodes"] == 50 and paper["max_steps"] == 100
@@ -430,6 +431,9 @@ def test_shipped_presets():
     for name in ("nominal", "tube", "stochastic", "risk-averse"):
         assert paper["agent"][name]["horizon"] == 5 and paper["agent"][name]["n_particles"] == 1000
     assert paper["agent"]["risk-averse"]["level"] == 0.9
+    assert paper["agent"]["risk-averse"]["rule"] == "paper"  # eq. 14 as written
+    for name in ("nominal", "tube", "stochastic", "risk-averse"):
+        assert paper["agent"][name]["resample_ess"] == 1.0  # resampling at every step
     for name in ("nominal", "tube", "stochastic"):
         assert "level" not in paper["agent"][name]  # the level is the risk-averse agent's
 

@@ -1,6 +1,7 @@
-"""Same seed, same numbers: real MPC agents give bit-identical episodes whether numba's
-kernels are compiled afresh (an empty ``NUMBA_CACHE_DIR``) or loaded from the disk cache,
-and on the serial and the process backend.
+"""Same seed, same numbers: every shipped agent gives bit-identical episodes whether
+numba's kernels are compiled afresh (an empty ``NUMBA_CACHE_DIR``) or loaded from the disk
+cache, and on the serial backend and the process backend (a fresh ``riskmpc evaluate``
+whose fork server preloads the run's agents).
 
 The kernels are compiled with strict IEEE arithmetic (:mod:`riskmpc.agents.jit`); with
 fast-math the cold and warm runs of this test differed (tube episode 0: 8037 vs 3383).
@@ -17,12 +18,13 @@ from pathlib import Path
 import numpy as np
 
 TIMING = ("act_time", "solve_time", "step_time", "wall_time")
+AGENTS = "risk-averse,tube,nominal,stochastic,cvar,oracle,sac,random"  # all shipped but the IPOPT peer
 
 
 def _evaluate(out: Path, cache: Path, *extra: str) -> None:
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
     res = subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate", "default",
-                          "--agents", "risk-averse,tube", "--episodes", "2", "--no-figures",
+                          "--agents", AGENTS, "--episodes", "2", "--no-figures",
                           "--no-progress", "--out", str(out), *extra],
                          env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -58,6 +60,6 @@ def test_cold_cache_warm_cache_serial_and_process_are_bit_identical(tmp_path):
     _evaluate(tmp_path / "warm", cache, "--backend", "serial")   # loads them from the cache
     _evaluate(tmp_path / "process", cache, "--backend", "process", "--workers", "2")
     cold = _untimed(tmp_path / "cold")
-    assert len(cold) == 4 and all(rec["status"] == "ok" for rec, _ in cold.values())
+    assert len(cold) == 16 and all(rec["status"] == "ok" for rec, _ in cold.values())
     _assert_identical(cold, _untimed(tmp_path / "warm"))
     _assert_identical(cold, _untimed(tmp_path / "process"))

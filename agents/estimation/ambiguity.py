@@ -1,8 +1,14 @@
 """The forward-shrinking ambiguity set ``A_k`` of the paper (Section 6.2, eq. (14)).
 
-``A_k = C_k`` if ``C_k`` lies inside ``A_{k-1}`` or ``k = 0``, else ``A_{k-1}``, where
-``C_k`` is the level-``l`` credible region of the posterior at step k. Its radius
+``A_k = C_k`` if ``C_k`` lies inside ``A_{k-1}``, else ``A_{k-1}``, where ``C_k`` is the
+level-``l`` credible region of the posterior at step k and ``A_{-1}`` is the prior support
+(when ``support`` is given; else the first region is accepted). Its radius
 ``eps_k = diameter(A_k) / 2`` is therefore non-increasing.
+
+These regions are built from particles and can never reach the support's boundary, so a
+theta* near a corner is lost at once; the set that keeps theta* at every step at once with
+probability ``>= l`` is the risk-averse agent's default, the confidence sequence of
+:class:`~riskmpc.agents.estimation.GridPosterior`.
 
 The paper's rule (``rule="paper"``, the default) stalls whenever ``C_k`` sticks out of
 ``A_{k-1}`` even slightly, and for good once ``A_{k-1}`` has missed theta* (which a
@@ -22,9 +28,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskmpc.agents.estimation.regions import REGION_KINDS, CredibleRegion, credible_region
+from riskmpc.agents.estimation.regions import (REGION_KINDS, BoxRegion, CredibleRegion,
+                                               credible_region)
 
 SHRINKING_RULES = ("paper", "intersect")
+#: every rule of the risk-averse agent: eq. 14 on particles, or the grid confidence sequence
+AMBIGUITY_RULES = (*SHRINKING_RULES, "confidence-sequence")
 
 
 class AmbiguitySet:
@@ -55,7 +64,8 @@ class AmbiguitySet:
 
     def reset(self) -> None:
         """Forget every region: the next :meth:`update` is step ``k = 0``."""
-        self._region: CredibleRegion | None = None
+        self._region: CredibleRegion | None = (
+            None if self.support is None else BoxRegion(*self.support))  # A_0 = the support
         self._scenarios: tuple[CredibleRegion | None, NDArray[np.float64] | None] = (None, None)
         self.candidate: CredibleRegion | None = None
         self.accepted = False

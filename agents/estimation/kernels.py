@@ -165,6 +165,77 @@ def jitter_and_residuals(params: NDArray[np.float64], particles: NDArray[np.floa
 
 
 @jit
+def accumulate_loglik(params, m, l, transitions, log_z, log_lik, slack):
+    """Replay transitions at fixed parameter points (the grid posterior's and the anytime
+    ambiguity set's kernel).
+
+    For every point ``i`` and transition ``j`` in order: ``log_lik[i] -= d2_ij / 2`` with
+    ``d2_ij = ||y_j - f(x_j, u_j, m_i, l_i)||^2 / sigma_w^2`` (capped at :data:`D2_CAP`),
+    then ``slack[i] = min(slack[i], log_lik[i] - log_z[j])`` (``log_z[j] = -inf`` leaves
+    ``slack`` as it is). In place.
+
+    Args:
+        params: :func:`move_params` (only its model constants are used).
+        m, l: ``(P,)`` points [kg], [m]; any values, also outside the prior box.
+        transitions: ``(K, 9)`` rows ``[x (4), u, y (4)]`` [SI units].
+        log_z: ``(K,)`` the log normaliser each step's slack is measured against.
+        log_lik, slack: ``(P,)`` in/out.
+    """
+    dt, cart_mass, gravity, inv_var = params[7], params[8], params[9], params[10]
+    for j in range(transitions.shape[0]):
+        x0, x1, x2, x3, u, y0, y1, y2, y3 = transitions[j]
+        lz = log_z[j]
+        for i in range(m.shape[0]):
+            p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m[i], l[i], dt, cart_mass,
+                                           gravity, _sin, _cos)
+            r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
+            log_lik[i] -= 0.5 * (r if r <= D2_CAP else D2_CAP)
+            slack[i] = min(slack[i], log_lik[i] - lz)
+
+
+@jit
+def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volume):
+    """What the grid posterior needs after an update, in one pass over its nodes.
+
+    With ``log Z = min(lse(log_lik + log_w), lse(log_lik + log_w2)) - log_volume`` (the
+    trapezoidal rule on all nodes and on every second one, ``log_w2 = -inf`` elsewhere)
+    and the provisional slack ``s_i = min(slack_i, log_lik_i - log Z)``:
+
+    Returns:
+        ``(log Z, |difference of the two rules' logs|, box (4,), n_box, set_box (4,),
+        n_set)``: ``box = [m_lo, l_lo, m_hi, l_hi]`` bounds the nodes with
+        ``log_lik >= max - bulk`` or ``s_i >= threshold``; ``set_box`` those with
+        ``s_i >= threshold``; ``n_*`` count them.
+    """
+    n = log_lik.shape[0]
+    top = -np.inf
+    for i in range(n):
+        top = max(top, log_lik[i])
+    fine = coarse = 0.0
+    for i in range(n):
+        d = log_lik[i] - top
+        if d > -80.0:  # below: < 1e-34 of the peak, left out (Z is under-estimated: safe)
+            fine += math.exp(d + log_w[i])
+            coarse += math.exp(d + log_w2[i])
+    log_fine, log_coarse = top + math.log(fine), top + math.log(coarse)
+    log_z = min(log_fine, log_coarse) - log_volume
+    box = np.array([np.inf, np.inf, -np.inf, -np.inf])
+    set_box = box.copy()
+    n_box = n_set = 0
+    for i in range(n):
+        in_set = min(slack[i], log_lik[i] - log_z) >= threshold
+        if in_set or log_lik[i] >= top - bulk:
+            n_box += 1
+            box[0], box[1] = min(box[0], m[i]), min(box[1], l[i])
+            box[2], box[3] = max(box[2], m[i]), max(box[3], l[i])
+        if in_set:
+            n_set += 1
+            set_box[0], set_box[1] = min(set_box[0], m[i]), min(set_box[1], l[i])
+            set_box[2], set_box[3] = max(set_box[2], m[i]), max(set_box[3], l[i])
+    return log_z, abs(log_fine - log_coarse), box, n_box, set_box, n_set
+
+
+@jit
 def normalise(log_w, d2, beta, out_log_w, out_w):
     """``log w_i' = log w_i - beta d2_i / 2`` normalised (log-sum-exp) into ``out_log_w``
     and ``out_w``; returns ``(ESS, log sum_i exp(log w_i - beta d2_i / 2))``."""

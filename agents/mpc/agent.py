@@ -72,6 +72,8 @@ class MPCAgent(BaseAgent):
             limit_weight: weight of that soft penalty (0: off).
             restarts: in swing-up mode also try the constant plans +-u_max as starts.
             n_particles: particle-filter size (paper: 1000).
+            resample_ess: resample the particles when their ESS falls below this share of
+                ``n_particles``; 1 = every step (the paper).
             level: credible level of the regions (paper: 0.9).
             region: "eti" or "hpd" credible regions.
             n_scenarios: parameter scenarios per solve (ambiguity-set points, tube points,
@@ -94,6 +96,7 @@ class MPCAgent(BaseAgent):
         limit_weight: float = 0.0
         restarts: bool = True
         n_particles: int = 1000
+        resample_ess: float = 0.5
         level: float = 0.9
         region: str = "eti"
         n_scenarios: int = 5
@@ -115,6 +118,8 @@ class MPCAgent(BaseAgent):
                                                 and 0 < self.time_budget < math.inf),
                    f"time_budget must be None or a positive number of seconds, got {self.time_budget!r}")
             _check(0.0 < self.level < 1.0, f"level must lie in (0, 1), got {self.level!r}")
+            _check(isinstance(self.resample_ess, (int, float)) and 0.0 < self.resample_ess <= 1.0,
+                   f"resample_ess must lie in (0, 1], got {self.resample_ess!r}")
             _check(0.0 < self.alpha <= 1.0, f"alpha must lie in (0, 1], got {self.alpha!r}")
             _check(0.0 < self.catch_angle <= math.pi,
                    f"catch_angle must lie in (0, pi], got {self.catch_angle!r}")
@@ -147,6 +152,10 @@ class MPCAgent(BaseAgent):
         """Parameter scenarios ``(S, 2)`` and their aggregator for this step."""
         raise NotImplementedError
 
+    def _observe(self, x_prev: NDArray[np.float64], u_prev: float, x: NDArray[np.float64]) -> None:
+        """Hook: each transition ``x_prev --u_prev--> x`` as it is seen (after the filter's
+        update, before :meth:`_scenarios`); for estimators beside the particle filter."""
+
     def _lqr_terms(self, thetas: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(P (S, 4, 4), K (S, 4))`` for the scenarios (table lookup)."""
         return self._lqr.lookup(thetas)
@@ -161,7 +170,9 @@ class MPCAgent(BaseAgent):
         if self.uses_filter:
             from riskmpc.agents.estimation import ParticleFilter
 
-            self.filter = ParticleFilter(self.model, self.config.n_particles, rng=self.rng)
+            ess = self.config.resample_ess
+            self.filter = ParticleFilter(self.model, self.config.n_particles, rng=self.rng,
+                                         ess_threshold=None if ess >= 1.0 else float(ess))
         self._plan = np.zeros(self.config.horizon)
         self._previous: tuple[NDArray[np.float64], float] | None = None
         self._failures = 0
@@ -172,6 +183,8 @@ class MPCAgent(BaseAgent):
         start = time.perf_counter()
         if self.uses_filter and self._previous is not None:
             self._filter_step = self.filter.update(self._previous[0], self._previous[1], observation)
+        if self._previous is not None:
+            self._observe(self._previous[0], self._previous[1], observation)
         thetas, aggregator = self._scenarios()
         near = abs(observation[2] - self.model.target[2]) < self.config.catch_angle
         solver = self._near if near else self._far

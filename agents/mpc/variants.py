@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES
 from riskmpc.agents.mpc.agent import MPCAgent
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import discrete_lqr
@@ -98,29 +99,84 @@ class CVaRMPC(_PosteriorDraws):
 
 class RiskAverseMPC(MPCAgent):
     """Bayesian risk-averse MPC (paper Algorithm 1): the worst case over ``n_scenarios``
-    points of the forward-shrinking ambiguity set A_k (eq. 14) at credible level ``level``;
-    ``radius`` in :meth:`diagnostics` is eps_k of A_k, ``credible_region`` is C_k."""
+    points (corners and centre) of the ambiguity set A_k at level ``level``.
+
+    ``rule`` says how A_k is built (A_0 = the prior box for every rule):
+
+    - ``"confidence-sequence"`` (default): the time-uniform set
+      ``A_k = A_{k-1} ∩ {theta : pi_k(theta) >= (1 - level) pi_0(theta)}`` on the exact
+      grid likelihood (:class:`~riskmpc.agents.estimation.GridPosterior`, ``grid_nodes``
+      per axis), which holds theta* at every step at once with probability >= ``level``;
+    - ``"paper"``: eq. 14 on the particle filter's level-``level`` credible regions;
+    - ``"intersect"``: eq. 14, restricting a C_k that sticks out of A_{k-1} to it.
+
+    ``radius`` in :meth:`diagnostics` is eps_k of A_k (of its planning box),
+    ``ambiguity_set`` that box, ``credible_region`` the filter's level-``level`` region.
+    """
 
     name = "risk-averse"
 
+    @dataclasses.dataclass(frozen=True)
+    class Config(MPCAgent.Config):
+        """:class:`MPCAgent.Config` plus ``rule`` (see the class) and ``grid_nodes`` (odd,
+        >= 9: nodes per axis of the confidence sequence's grid). ``smoothing`` is 0.05
+        here (0.01 for the others): with 0.01 the paired median cost ratio to nominal at
+        theta* = (0.05, 0.25) was 1.067 over 50 episodes, with 0.05 1.042 (and 1.008 /
+        0.997 / 1.000 / 1.009 at the other corners and (0.2, 0.5))."""
+
+        rule: str = "confidence-sequence"
+        grid_nodes: int = 33
+        smoothing: float = 0.05
+
+        def __post_init__(self) -> None:
+            super().__post_init__()
+            if self.rule not in AMBIGUITY_RULES:
+                raise ValueError(f"rule must be one of {AMBIGUITY_RULES}, got {self.rule!r}")
+            if (not isinstance(self.grid_nodes, (int, np.integer)) or isinstance(self.grid_nodes, bool)
+                    or self.grid_nodes < 9 or self.grid_nodes % 2 == 0):
+                raise ValueError(f"grid_nodes must be an odd integer >= 9, got {self.grid_nodes!r}")
+
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         super()._reset(observation, seed)
-        from riskmpc.agents.estimation import AmbiguitySet
+        from riskmpc.agents.estimation import AmbiguitySet, GridPosterior
 
         c = self.config
-        self.ambiguity = AmbiguitySet(c.level, c.region, c.n_scenarios,
-                                      support=(self.model.prior_low, self.model.prior_high))
+        self.grid = self.ambiguity = None
+        if c.rule == "confidence-sequence":
+            self.grid = GridPosterior(self.model, level=c.level, n_nodes=c.grid_nodes)
+        else:
+            self.ambiguity = AmbiguitySet(c.level, c.region, c.n_scenarios, rule=c.rule,
+                                          support=(self.model.prior_low, self.model.prior_high))
+        self._points: tuple[Any, NDArray[np.float64] | None] = (None, None)
+
+    def _observe(self, x_prev: NDArray[np.float64], u_prev: float, x: NDArray[np.float64]) -> None:
+        if self.grid is not None:
+            self.grid.update(x_prev, u_prev, x)
+
+    @property
+    def ambiguity_region(self) -> Any:
+        """A_k as the planner uses it (a :class:`~riskmpc.agents.estimation.BoxRegion`
+        for the confidence sequence)."""
+        return self.grid.ambiguity_box() if self.grid is not None else self.ambiguity.region
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
-        self.ambiguity.update(self.filter.particles, self.filter.weights)
-        points = self.ambiguity.scenarios().copy()  # the kernels take writeable arrays
+        if self.ambiguity is not None:
+            self.ambiguity.update(self.filter.particles, self.filter.weights)
+        region = self.ambiguity_region
+        if self._points[0] is not region:  # A_k often stays the same for many steps
+            self._points = (region, np.array(region.scenarios(self.config.n_scenarios), dtype=float))
+        points = self._points[1].copy()  # the kernels take writeable arrays
         return points, Aggregator("max", np.full(len(points), 1.0 / len(points)),
                                   smoothing=self.config.smoothing)
 
     def _region_diagnostics(self) -> dict[str, Any]:
-        region = self.ambiguity.candidate or self.ambiguity.region
-        return {"credible_region": region, "radius": float(self.ambiguity.radius),
-                "ambiguity_set": self.ambiguity.region}
+        region = self.ambiguity_region
+        if self.ambiguity is not None:
+            candidate = self.ambiguity.candidate or region
+        else:
+            candidate = self.filter.credible_region(self.config.level, self.config.region)
+        return {"credible_region": candidate, "radius": float(region.radius),
+                "ambiguity_set": region}
 
 
 class OracleMPC(MPCAgent):

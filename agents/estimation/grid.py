@@ -1,0 +1,252 @@
+"""Exact grid posterior over ``theta = (m, l)`` and the time-uniform ambiguity set on it.
+
+The full state is observed, so the likelihood of any theta is exact:
+``log L_k(theta) = -1/2 sum_{j<=k} ||x_j - f(x_{j-1}, u_{j-1}, theta)||^2 / sigma_w^2``
+(+ a constant that cancels everywhere below). :class:`GridPosterior` keeps ``log L_k`` on
+an ``n x n`` grid of nodes over a box ``B_k`` inside the prior support ``Theta`` (a
+point-mass filter: no particles, no resampling, no degeneracy).
+
+**Adaptive box.** After each update the box is fitted to the nodes that matter: those
+within ``bulk`` of the largest log-likelihood, and those still in the ambiguity set.
+When their bounding box (padded by one node spacing, clipped to ``Theta``) is less than
+half the box on an axis, or reaches an edge of the box that is not an edge of
+``Theta``, the grid moves there and every new node replays all stored transitions
+(:func:`~riskmpc.agents.estimation.kernels.accumulate_loglik`): its log-likelihood is
+again exact, whatever grids came before.
+
+**Marginal likelihood.** With the uniform prior,
+``Z_k = mean over Theta of L_k = |Theta|^-1 int_Theta L_k``, by the trapezoidal rule on the
+nodes of ``B_k``. Two approximations, both of which err on the safe side or are
+checked: the mass of ``L_k`` outside ``B_k`` is left out (``B_k`` holds every node within
+``exp(-bulk)`` of the peak, so this under-estimates ``Z_k``), and a likelihood ridge
+narrower than the node spacing makes the rule inaccurate either way; the rule is
+therefore also evaluated on every second node and the smaller of the two values is
+used (on a resolved grid they agree to ~1e-9; ``quadrature_gap`` reports the
+difference of their logs).
+
+**Time-uniform ambiguity set** (Waudby-Smith and Ramdas's prior-posterior-ratio
+confidence sequence; Wasserman, Ramdas and Balakrishnan's universal inference). With
+``C_k = {theta in Theta : pi_k(theta) >= (1 - l) pi_0(theta)}`` =
+``{theta : L_k(theta) >= (1 - l) Z_k}`` and ``A_k = A_{k-1} ∩ C_k``, ``A_0 = Theta``: under
+the true theta*, ``pi_0(theta*) / pi_k(theta*) = Z_k / L_k(theta*)`` is a nonnegative
+martingale with mean 1 (also under inputs chosen in closed loop from the past), so by
+Ville's inequality ``P(theta* in A_k for every k) >= l`` for every theta* in ``Theta``.
+A theta is in ``A_k`` iff its *slack* ``min_{j<=k} (log L_j(theta) - log Z_j)`` is
+``>= log(1 - l)``; the grid tracks the slack of each node, and :meth:`GridPosterior.contains`
+evaluates it exactly at any point by replay. An under-estimated ``Z_j`` only raises the
+slack: the set gets larger, never loses theta*.
+
+The planner needs a box: :meth:`GridPosterior.ambiguity_box` is the bounding box of the
+nodes in ``A_k``, padded by one node spacing (the set may reach that far between
+nodes), clipped to ``Theta`` and intersected with the previous box (so the boxes are
+nested). It can touch ``Theta``'s boundary and corners, since the grid's nodes include
+the edges of its box.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from riskmpc.agents.estimation import kernels
+from riskmpc.agents.estimation.regions import BoxRegion
+from riskmpc.envs.model import CartPoleModel
+
+_NO_Z = np.array([-np.inf])  # accumulate_loglik without a slack update
+
+
+class GridPosterior:
+    """Posterior of ``theta`` on an adaptive grid, and the time-uniform ambiguity set ``A_k``.
+
+    Args:
+        model: the public model (dynamics, ``noise_std > 0``, the prior box ``Theta``).
+        level: ``l`` of ``A_k``: ``P(theta* in A_k for all k) >= l``.
+        n_nodes: nodes per axis (odd, >= 9; the quadrature check uses every second node).
+        bulk: nodes within ``bulk`` nats of the peak log-likelihood define the box.
+        max_regrids: box moves per update at most.
+    """
+
+    def __init__(self, model: CartPoleModel, *, level: float = 0.9, n_nodes: int = 33,
+                 bulk: float = 12.0, max_regrids: int = 4) -> None:
+        if not isinstance(model, CartPoleModel):
+            raise ValueError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
+        if model.noise_std == 0.0:
+            raise ValueError("model.noise_std is 0: the likelihood is a Dirac; the grid "
+                             "posterior needs noise_std > 0")
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must lie in (0, 1), got {level!r}")
+        if int(n_nodes) != n_nodes or n_nodes < 9 or n_nodes % 2 == 0:
+            raise ValueError(f"n_nodes must be an odd integer >= 9, got {n_nodes!r}")
+        if not (math.isfinite(bulk) and bulk > 0.0):
+            raise ValueError(f"bulk must be a positive number of nats, got {bulk!r}")
+        if int(max_regrids) != max_regrids or max_regrids < 0:
+            raise ValueError(f"max_regrids must be an integer >= 0, got {max_regrids!r}")
+        self.model, self.level = model, float(level)
+        self.n_nodes, self.bulk, self.max_regrids = int(n_nodes), float(bulk), int(max_regrids)
+        self._threshold = math.log(1.0 - self.level)
+        self._params = kernels.move_params(model, 1.0, np.zeros(2))
+        self._low, self._high = model.prior_low, model.prior_high
+        self._min_width = 1e-9 * (self._high - self._low)
+        self._log_volume = float(np.log(np.prod(self._high - self._low)))
+        self.reset()
+
+    # --- state -------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every transition: the grid covers ``Theta``, ``A_0 = Theta``."""
+        self._transitions = np.empty((64, 9))
+        self._log_z = np.empty(64)
+        self.n_updates = 0
+        self.n_regrids = 0
+        self.quadrature_gap = 0.0
+        self._set_grid(self._low.copy(), self._high.copy())
+        self._box = BoxRegion(self._low, self._high, self.level)
+
+    def _set_grid(self, low: NDArray[np.float64], high: NDArray[np.float64]) -> None:
+        """Nodes over ``[low, high]``, their log-likelihood and slack replayed from scratch."""
+        n = self.n_nodes
+        self.box_low, self.box_high = low, high
+        a, b = np.linspace(low[0], high[0], n), np.linspace(low[1], high[1], n)
+        self._m, self._l = np.repeat(a, n), np.tile(b, n)
+        self._spacing = (high - low) / (n - 1)
+        k = self.n_updates
+        self._log_lik, self._slack = np.zeros(n * n), np.full(n * n, np.inf)
+        if k:
+            kernels.accumulate_loglik(self._params, self._m, self._l, self._transitions[:k],
+                                      self._log_z[:k], self._log_lik, self._slack)
+        trap = np.ones(n)
+        trap[[0, -1]] = 0.5
+        coarse = np.zeros(n)
+        coarse[::2] = 1.0
+        coarse[[0, -1]] = 0.5
+        with np.errstate(divide="ignore"):  # log 0 = -inf: not a node of the coarse rule
+            cell = np.log(max(float(np.prod(self._spacing)), 1e-300))
+            self._log_w = np.log(np.outer(trap, trap).ravel()) + cell
+            self._log_w2 = np.log(np.outer(coarse, coarse).ravel()) + cell + math.log(4.0)
+
+    # --- updates -------------------------------------------------------------------------
+    def update(self, x_prev: ArrayLike, u_prev: float, x: ArrayLike) -> None:
+        """Assimilate the transition ``x_prev --u_prev--> x`` (states ``(4,)`` [m, m/s,
+        rad, rad/s], force [N]); afterwards ``A_k`` and the posterior are those of step k."""
+        row = np.array([*np.asarray(x_prev, dtype=float), float(u_prev),
+                        *np.asarray(x, dtype=float)])
+        if row.shape != (9,) or not np.all(np.isfinite(row)):
+            raise ValueError("x_prev and x must be 4 finite numbers each and u_prev finite")
+        k = self.n_updates
+        if k == self._transitions.shape[0]:
+            self._transitions = np.vstack([self._transitions, np.empty_like(self._transitions)])
+            self._log_z = np.concatenate([self._log_z, np.empty_like(self._log_z)])
+        self._transitions[k] = row
+        self._log_z[k] = -np.inf
+        self.n_updates = k + 1  # a regrid below replays this transition too
+        kernels.accumulate_loglik(self._params, self._m, self._l, row[None, :], _NO_Z,
+                                  self._log_lik, self._slack)
+        summary = self._summary()
+        for _ in range(self.max_regrids):
+            box = self._next_box(summary[2])
+            if box is None:
+                break
+            self._set_grid(*box)
+            self.n_regrids += 1
+            summary = self._summary()
+        log_z, self.quadrature_gap, _, _, set_box, n_set = summary
+        self._log_z[k] = log_z
+        np.minimum(self._slack, self._log_lik - log_z, out=self._slack)
+        if n_set:  # else no node is left (an under-resolved set): keep A_{k-1}
+            self._update_box(set_box)
+
+    def _summary(self) -> tuple:
+        return kernels.grid_summary(self._m, self._l, self._log_lik, self._slack, self._log_w,
+                                    self._log_w2, self.bulk, self._threshold, self._log_volume)
+
+    def _next_box(self, seen: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The box the grid should move to, or None when it fits; ``seen = [m_lo, l_lo,
+        m_hi, l_hi]`` bounds the nodes that matter (:func:`kernels.grid_summary`)."""
+        low, high, moved = [0.0, 0.0], [0.0, 0.0], False
+        for d in range(2):
+            lo, hi = float(self.box_low[d]), float(self.box_high[d])
+            p_lo, p_hi, h = float(self._low[d]), float(self._high[d]), float(self._spacing[d])
+            width, floor = hi - lo, float(self._min_width[d])
+            new_lo, new_hi = max(float(seen[d]) - h, p_lo), min(float(seen[d + 2]) + h, p_hi)
+            if seen[d] <= lo and lo > p_lo:  # what matters reaches an inner edge: grow there
+                new_lo, moved = max(lo - 0.5 * width, p_lo), True
+            if seen[d + 2] >= hi and hi < p_hi:
+                new_hi, moved = min(hi + 0.5 * width, p_hi), True
+            if new_hi - new_lo < floor:  # one node left: keep a minimal width around it
+                new_lo = max(min(new_lo, p_hi - floor), p_lo)
+                new_hi = min(new_lo + floor, p_hi)
+            moved |= new_hi - new_lo < 0.5 * width and width > 2.0 * floor
+            low[d], high[d] = new_lo, new_hi
+        return (np.array(low), np.array(high)) if moved else None
+
+    def _update_box(self, set_box: NDArray[np.float64]) -> None:
+        """``A_k``'s planning box from the bounding box ``set_box`` of its nodes."""
+        low = np.maximum(np.maximum(set_box[:2] - self._spacing, self._low), self._box.low)
+        high = np.minimum(np.minimum(set_box[2:] + self._spacing, self._high), self._box.high)
+        if low[0] <= high[0] and low[1] <= high[1]:
+            self._box = BoxRegion._from_box(np.array([low, high]), self.level)
+
+    # --- the ambiguity set ---------------------------------------------------------------
+    def ambiguity_box(self) -> BoxRegion:
+        """The box the planner uses for ``A_k`` (see the module docstring); nested in k."""
+        return self._box
+
+    def contains(self, theta: ArrayLike) -> NDArray[np.bool_]:
+        """Whether each ``theta (..., 2)`` [kg, m] lies in ``A_k``, evaluated exactly by
+        replaying every transition (points outside ``Theta`` are never in it)."""
+        theta = np.asarray(theta, dtype=float)
+        slack = self.slack(theta)
+        inside = np.all((theta >= self._low) & (theta <= self._high), axis=-1)
+        return inside & (slack >= self._threshold)
+
+    def slack(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """``min_{j<=k} (log L_j(theta) - log Z_j)`` at each ``theta (..., 2)``; ``+inf`` at k = 0."""
+        return self._replay(theta, self._log_z[:self.n_updates])[1]
+
+    def log_likelihood(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """``log L_k(theta)`` (without the Gaussian's constant) at each ``theta (..., 2)``."""
+        return self._replay(theta, np.full(self.n_updates, -np.inf))[0]
+
+    def _replay(self, theta: ArrayLike, log_z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(log L_k, slack)`` at ``theta (..., 2)`` from every stored transition."""
+        theta = np.asarray(theta, dtype=float)
+        flat = theta.reshape(-1, 2)
+        log_lik, slack = np.zeros(len(flat)), np.full(len(flat), np.inf)
+        kernels.accumulate_loglik(self._params, np.ascontiguousarray(flat[:, 0]),
+                                  np.ascontiguousarray(flat[:, 1]), self._transitions[:self.n_updates],
+                                  log_z, log_lik, slack)
+        return log_lik.reshape(theta.shape[:-1]), slack.reshape(theta.shape[:-1])
+
+    @property
+    def log_marginal(self) -> float:
+        """``log Z_k`` of the last update (0 before any)."""
+        return float(self._log_z[self.n_updates - 1]) if self.n_updates else 0.0
+
+    # --- the posterior -------------------------------------------------------------------
+    @property
+    def nodes(self) -> NDArray[np.float64]:
+        """The grid's nodes ``(n^2, 2)`` [kg, m]."""
+        return np.column_stack([self._m, self._l])
+
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        """Posterior mass of each node ``(n^2,)`` (trapezoidal weights), summing to 1."""
+        a = self._log_lik + self._log_w
+        w = np.exp(a - a.max())
+        return w / w.sum()
+
+    def mean(self) -> NDArray[np.float64]:
+        """Posterior mean ``(2,)`` [kg, m]."""
+        return self.weights @ self.nodes
+
+    def covariance(self) -> NDArray[np.float64]:
+        """Posterior covariance ``(2, 2)``."""
+        w, centred = self.weights, self.nodes - self.mean()
+        return (centred * w[:, None]).T @ centred
+
+    def mass(self, low: ArrayLike, high: ArrayLike) -> float:
+        """Posterior mass of the closed box ``[low, high]`` (nodes inside it)."""
+        nodes = self.nodes
+        inside = np.all((nodes >= np.asarray(low)) & (nodes <= np.asarray(high)), axis=1)
+        return float(self.weights[inside].sum())
