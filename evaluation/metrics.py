@@ -6,10 +6,14 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
 - ``total_cost`` = sum_{k<T} c(x_k, u_k), the env's ``info["stage_cost"]`` (paper's c).
 - ``tracking_error`` = mean_{k=1..T} (q_k - pi)^2 [rad^2], over the post-step states.
 - ``violations`` = #{k = 1..T : |q_k| > pi} (the env's ``info["constraint_violation"]``).
-- ``success`` = 1 if |q_k - pi| < 0.2 rad for the last 20 post-step states, else 0.
+- ``success`` = 1 if the pole is *settled*: |q_k - pi| < 0.2 rad for the last 20
+  post-step states (1 s at dt = 0.05 s), else 0.
+- ``upright`` = 1 if the pole is *held up*: |q_k - pi| < 0.5 rad for the post-step states
+  of the last second (round(1 s / dt) states, 20 at dt = 0.05 s), else 0. A controller
+  that swings the pole up and holds it loosely is upright but not a success.
 - ``time_to_upright`` [s] = dt * k_up, where k_up is the smallest k in 1..T such that
-  |q_j - pi| < 0.2 rad for every j = k .. T (the pole comes up at step k_up and stays);
-  null if |q_T - pi| >= 0.2.
+  |q_j - pi| < 0.5 rad for every j = k .. T (the pole enters the upright band at step
+  k_up and stays in it to the end); null if |q_T - pi| >= 0.5.
 - ``estimation_error`` [-] = ||theta_hat_T - theta*||_2 (final, theta in (kg, m) units);
   ``estimation_error_mean`` = its mean over steps 1..T; ``rel_error_mass`` /
   ``rel_error_length`` = |theta_hat_T - theta*| / theta* per component.
@@ -21,6 +25,10 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
 - ``act_time_median/p95/max`` [s]: wall time of ``agent.act`` per step, measured by the
   harness; ``solve_time_median`` [s]: the agent's own reported solve time per step.
 - ``regret`` = total_cost / the oracle's total_cost on the same episode (see the report).
+
+Each metric's physical range (``low``, ``high`` of :class:`MetricInfo`) and kind
+(``fraction``: a 0/1 outcome per episode; ``count``: steps; ``continuous``) live in
+:data:`METRICS`, the one place the report's intervals and plots take them from.
 
 Agent diagnostics that are missing give NaN here and null in the results file.
 """
@@ -34,34 +42,52 @@ import numpy as np
 
 from riskmpc.evaluation.trajectory import Trajectory
 
-UPRIGHT_TOLERANCE = 0.2   # rad
-SUCCESS_WINDOW = 20       # last post-step states that must be upright
+SUCCESS_TOLERANCE = 0.2   # rad: settled
+SUCCESS_WINDOW = 20       # last post-step states that must be settled
+UPRIGHT_TOLERANCE = 0.5   # rad: held up
+UPRIGHT_SECONDS = 1.0     # s: the last second must be held up
 
 
 @dataclass(frozen=True)
 class MetricInfo:
-    """How a metric is labelled in tables and plots."""
+    """How a metric is labelled in tables and plots, and the range of its values.
+
+    Attributes:
+        label, unit: for tables and axes.
+        kind: ``"fraction"`` (0/1 per episode: Wilson interval), ``"count"`` (steps) or
+            ``"continuous"``.
+        low, high: the physical range of a value (and of any mean or interval of it).
+        timing: wall-clock: varies between runs, excluded from exact comparisons.
+    """
 
     label: str
     unit: str
-    timing: bool = False  # wall-clock: varies between runs, excluded from exact comparisons
+    kind: str = "continuous"
+    low: float = 0.0
+    high: float = math.inf
+    timing: bool = False
+
+
+def _fraction(label: str) -> MetricInfo:
+    return MetricInfo(label, "fraction", kind="fraction", high=1.0)
 
 
 METRICS: dict[str, MetricInfo] = {
     "total_cost": MetricInfo("total cost", ""),
     "tracking_error": MetricInfo("tracking error", "rad^2"),
     "estimation_error": MetricInfo("estimation error (final)", ""),
-    "violations": MetricInfo("angle violations", "steps"),
-    "success": MetricInfo("swing-up success", "fraction"),
-    "time_to_upright": MetricInfo("time to upright", "s"),
+    "violations": MetricInfo("angle violations", "steps", kind="count"),
+    "success": _fraction("success (settled, 0.2 rad)"),
+    "upright": _fraction("upright (held, 0.5 rad)"),
+    "time_to_upright": MetricInfo("time to upright (0.5 rad)", "s"),
     "estimation_error_mean": MetricInfo("estimation error (mean over time)", ""),
     "rel_error_mass": MetricInfo("relative error of m (final)", ""),
     "rel_error_length": MetricInfo("relative error of l (final)", ""),
-    "coverage": MetricInfo("credible region covers theta*", "fraction"),
+    "coverage": _fraction("credible region covers theta*"),
     "final_radius": MetricInfo("final ambiguity radius", ""),
-    "solver_failures": MetricInfo("solver failures", "steps"),
+    "solver_failures": MetricInfo("solver failures", "steps", kind="count"),
     "iterations_mean": MetricInfo("solver iterations per step", ""),
-    "degenerate_steps": MetricInfo("degenerate filter steps", "steps"),
+    "degenerate_steps": MetricInfo("degenerate filter steps", "steps", kind="count"),
     "act_time_median": MetricInfo("act time median", "s", timing=True),
     "act_time_p95": MetricInfo("act time p95", "s", timing=True),
     "act_time_max": MetricInfo("act time max", "s", timing=True),
@@ -71,9 +97,19 @@ METRICS: dict[str, MetricInfo] = {
 REGRET = MetricInfo("regret (cost / oracle cost)", "")
 
 
-def upright(q: np.ndarray) -> np.ndarray:
-    """Whether each angle ``q`` [rad] is within :data:`UPRIGHT_TOLERANCE` of pi."""
-    return np.abs(np.asarray(q) - math.pi) < UPRIGHT_TOLERANCE
+def metric_info(name: str) -> MetricInfo:
+    """The :class:`MetricInfo` of a per-episode metric or of ``"regret"``."""
+    return REGRET if name == "regret" else METRICS[name]
+
+
+def within(q: np.ndarray, tolerance: float) -> np.ndarray:
+    """Whether each angle ``q`` [rad] is within ``tolerance`` [rad] of pi (upright)."""
+    return np.abs(np.asarray(q) - math.pi) < tolerance
+
+
+def _held_to_end(ok: np.ndarray, window: int) -> bool:
+    """Whether the last ``window`` entries of ``ok`` are all true (and there are that many)."""
+    return len(ok) >= window and bool(np.all(ok[-window:]))
 
 
 def estimation_errors(traj: Trajectory) -> np.ndarray:
@@ -84,8 +120,9 @@ def estimation_errors(traj: Trajectory) -> np.ndarray:
 def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
     """All per-episode metrics of :data:`METRICS` (NaN where undefined); ``dt`` [s]."""
     q = traj.states[1:, 2]
-    up = upright(q)
-    # k_up: one past the last step that is not upright (1-based step index)
+    settled = within(q, SUCCESS_TOLERANCE)
+    up = within(q, UPRIGHT_TOLERANCE)
+    # k_up: one past the last step outside the upright band (1-based step index)
     not_up = np.flatnonzero(~up)
     k_up = (int(not_up[-1]) + 2) if not_up.size else 1
     errors = estimation_errors(traj)
@@ -97,7 +134,8 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
         "tracking_error": float(np.mean((q - math.pi) ** 2)),
         "estimation_error": float(errors[-1]) if errors.size else math.nan,
         "violations": float(np.sum(traj.violations)),
-        "success": float(len(up) >= SUCCESS_WINDOW and bool(np.all(up[-SUCCESS_WINDOW:]))),
+        "success": float(_held_to_end(settled, SUCCESS_WINDOW)),
+        "upright": float(_held_to_end(up, max(1, round(UPRIGHT_SECONDS / dt)))),
         "time_to_upright": dt * k_up if k_up <= len(q) else math.nan,
         "estimation_error_mean": _nanmean(errors),
         "rel_error_mass": float(rel[0]),
