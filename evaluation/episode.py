@@ -5,6 +5,10 @@
 failing agent (the error is returned as the result) and builds a fresh agent per episode,
 so no state leaks from one episode to the next; numba-compiled code is compiled once per
 worker process because the pools keep their processes.
+
+A record's ``ambiguity_set`` is true when the agent's diagnostics carry an
+``ambiguity_set`` (the set its planner hedges over, e.g. ``risk-averse``'s A_k): only
+then is its ``radius`` an ambiguity radius, and the report draws it.
 """
 
 from __future__ import annotations
@@ -94,7 +98,8 @@ def run_task(task: Task) -> Outcome:
         kwargs = dict(task.agent_config)
         if oracle:
             kwargs["params"] = tuple(theta_true.tolist())
-        traj = _rollout(cls(model, **kwargs), env, obs, theta_true, seeds.agent)
+        traj, record["ambiguity_set"] = _rollout(cls(model, **kwargs), env, obs, theta_true,
+                                                 seeds.agent)
     except Exception as exc:  # the agent fails alone; its error is the result
         record.update(status="error", error=f"{type(exc).__name__}: {exc}",
                       traceback=traceback.format_exc(limit=-8), metrics=None,
@@ -107,7 +112,8 @@ def run_task(task: Task) -> Outcome:
 
 
 def _rollout(agent: Any, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
-             agent_seed: int) -> Trajectory:
+             agent_seed: int) -> tuple[Trajectory, bool]:
+    """The episode's trajectory and whether the agent reports an ambiguity set."""
     recorder = TrajectoryRecorder(obs, theta_true)
     agent.reset(obs, seed=agent_seed)
     diagnostics: dict[str, Any] = {}
@@ -125,4 +131,4 @@ def _rollout(agent: Any, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
             break
     region = diagnostics.get("credible_region")
     covered = None if region is None else bool(region.contains(theta_true))
-    return recorder.finish(covered)
+    return recorder.finish(covered), "ambiguity_set" in diagnostics

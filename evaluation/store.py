@@ -3,6 +3,8 @@
 Layout of ``DIR``::
 
     config.json              the resolved run config (compared on --resume)
+    provenance.json          versions, commit, CPU, times, resolved agent configs per
+                             writing session (riskmpc.evaluation.provenance)
     results.jsonl            one strict-JSON line per finished (agent, episode), NaN -> null
     trajectories/<agent>/episode-00007.npz   its per-step arrays (riskmpc.evaluation.trajectory)
     summary.md, summary.csv, report.md, *.png   written by riskmpc.evaluation.report
@@ -11,7 +13,8 @@ Each trajectory is written to a temporary file, fsynced and renamed before its J
 is appended, flushed and fsynced; the line is the commit mark. A kill loses only the
 episodes in flight; a truncated last line is dropped (and reported) when the folder is
 reopened, and its episode runs again on ``--resume``. Records are keyed by (agent,
-episode): a second record of a pair (a Dask task that ran twice) is ignored.
+episode): a second record of a pair (a Dask task that ran twice) is ignored. Files are
+created with the permissions the umask gives (0666 & ~umask), as ``open`` would.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from riskmpc.evaluation.provenance import SessionRecorder
 from riskmpc.evaluation.trajectory import Trajectory
 
 CONFIG = "config.json"
@@ -42,15 +46,30 @@ def strict_json(value: Any) -> str:
     return json.dumps(_finite_or_none(value), allow_nan=False, sort_keys=True)
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _finish_temporary(tmp: Any, path: Path) -> None:
+    """Flush and fsync the open temporary file ``tmp``, give it the permissions a plain
+    ``open`` would (tempfile makes it 0600) and rename it to ``path``."""
+    tmp.flush()
+    os.fsync(tmp.fileno())
+    os.chmod(tmp.fileno(), 0o666 & ~_umask())
+    tmp.close()
+    os.replace(tmp.name, path)
+
+
 def write_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
     with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=f".{path.name}.",
                                      delete=False, encoding="utf-8") as tmp:
         tmp.write(text)
-        tmp.flush()
-        os.fsync(tmp.fileno())
-    os.replace(tmp.name, path)
+        _finish_temporary(tmp, path)
 
 
 class ResultsStore:
@@ -62,6 +81,8 @@ class ResultsStore:
         self.config = config
         self.notes = notes
         self._lock = lock  # held by the one writer; None for readers
+        self._session = (SessionRecorder(root, config, write_atomic) if lock is not None
+                         else None)
         self._records: dict[tuple[str, int], dict[str, Any]] = {}
         for rec in records:
             self._records.setdefault((rec["agent"], rec["episode"]), rec)
@@ -103,7 +124,11 @@ class ResultsStore:
         return cls(root, stored, records, notes, lock)
 
     def close(self) -> None:
-        """Release the writer's lock (also released if the process dies)."""
+        """Record the session's end in ``provenance.json`` and release the writer's lock
+        (also released if the process dies)."""
+        if self._session is not None:
+            self._session.finish()
+            self._session = None
         if self._lock is not None:
             self._lock.close()
             self._lock = None
@@ -198,9 +223,7 @@ def _save_npz(path: Path, trajectory: Trajectory) -> None:
     with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz",
                                      delete=False) as tmp:
         tmp.write(buffer.getbuffer())
-        tmp.flush()
-        os.fsync(tmp.fileno())
-    os.replace(tmp.name, path)
+        _finish_temporary(tmp, path)
 
 
 def _safe(name: str) -> str:
