@@ -2,7 +2,10 @@
 
 Each function takes ready data and a path and writes one figure; nothing here reads the
 results folder. ``trajectories`` arguments map an agent name to its episodes'
-:class:`~riskmpc.evaluation.trajectory.Trajectory` objects, in episode order.
+:class:`~riskmpc.evaluation.trajectory.Trajectory` objects, in episode order. Agents keep
+one colour and order in every figure (:mod:`riskmpc.evaluation.style`); the floor agent
+(``random``) is drawn but does not set the scale; an axis is logarithmic when its values
+span more than :data:`LOG_SPAN` (a factor of 100).
 """
 
 from __future__ import annotations
@@ -15,10 +18,13 @@ from typing import Any
 import numpy as np
 
 from riskmpc.evaluation.metrics import METRICS, estimation_errors
+from riskmpc.evaluation.style import FLOOR_AGENTS, color, ordered
 from riskmpc.evaluation.summary import Stat
 from riskmpc.evaluation.trajectory import Trajectory
 
 PANELS = ("total_cost", "tracking_error", "estimation_error", "violations")
+OUTCOMES = ("success", "upright")
+LOG_SPAN = 100.0
 
 
 def _figure(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
@@ -30,42 +36,125 @@ def _figure(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
     return fig, fig.subplots
 
 
-def _colors(agents: list[str]) -> dict[str, Any]:
-    from matplotlib import colormaps
-
-    cmap = colormaps["tab10"]
-    return {a: cmap(i % 10) for i, a in enumerate(agents)}
-
-
 def _save(fig: Any, path: Path) -> None:
     tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
     fig.savefig(tmp, dpi=120)
     os.replace(tmp, path)
 
 
-def plot_metrics(summary: dict[str, dict[str, Stat]], path: Path, n_episodes: int) -> None:
-    """The paper's four-panel figure: mean of each metric per agent, 1-std error bars."""
-    agents = list(summary)
-    colors = _colors(agents)
-    fig, subplots = _figure(figsize=(3.2 * len(PANELS), 3.6))
-    axes = subplots(1, len(PANELS))
-    for ax, metric in zip(axes, PANELS):
-        means = [summary[a][metric].mean for a in agents]
-        stds = [summary[a][metric].std for a in agents]
-        x = np.arange(len(agents))
-        ax.bar(x, np.nan_to_num(means), yerr=np.nan_to_num(stds), capsize=4,
-               color=[colors[a] for a in agents])
-        for xi, m in zip(x, means):
-            if not math.isfinite(m):
-                ax.text(xi, 0, "n/a", ha="center", va="bottom", fontsize=8)
-        info = METRICS[metric]
-        ax.set_title(info.label)
-        if info.unit:
-            ax.set_ylabel(info.unit)
-        ax.set_xticks(x, agents, rotation=35, ha="right")
-        ax.set_ylim(bottom=0)
-        ax.grid(axis="y", alpha=0.3)
-    fig.suptitle(f"mean +- 1 std over {n_episodes} episodes")
+def _wants_log(values: np.ndarray) -> bool:
+    """Whether the finite positive ``values`` span more than :data:`LOG_SPAN`."""
+    v = values[np.isfinite(values) & (values > 0)]
+    return v.size > 1 and float(v.max()) > LOG_SPAN * float(v.min())
+
+
+def _scale_values(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The values that set an axis: those of the non-floor agents (all, if only floors)."""
+    kept = [v for a, v in data.items() if a not in FLOOR_AGENTS and np.isfinite(v).any()]
+    kept = kept or [v for v in data.values() if np.isfinite(v).any()]
+    return np.concatenate(kept) if kept else np.array([])
+
+
+def _distribution_panel(ax: Any, data: dict[str, np.ndarray], metric: str) -> None:
+    """Box (quartiles, whiskers to 1.5 IQR) and every episode as a dot, per agent."""
+    agents = list(data)
+    rng = np.random.default_rng(0)  # jitter only: the same picture every time
+    scale = _scale_values(data)
+    log = _wants_log(scale)
+    for i, agent in enumerate(agents):
+        v = data[agent][np.isfinite(data[agent])]
+        if log and v.size and not np.any(v > 0):
+            v = v[:0]
+            note = "all 0"  # e.g. the oracle's estimation error: no place on a log axis
+        else:
+            v, note = (v[v > 0] if log else v), "n/a"
+        if not v.size:
+            ax.text(i, 0.5, note, ha="center", va="center", fontsize=8, rotation=90,
+                    transform=ax.get_xaxis_transform())
+            continue
+        ax.boxplot([v], positions=[i], widths=0.55, showfliers=False, patch_artist=True,
+                   boxprops={"facecolor": color(agent), "alpha": 0.3},
+                   medianprops={"color": "k"})
+        ax.scatter(i + rng.uniform(-0.18, 0.18, v.size), v, s=9, color=color(agent),
+                   alpha=0.75, zorder=3, linewidths=0)
+    if log:
+        ax.set_yscale("log")
+    finite = scale[np.isfinite(scale) & ((scale > 0) if log else True)]
+    if finite.size:
+        lo, hi = float(finite.min()), float(finite.max())
+        if log:
+            ax.set_ylim(lo / 1.5, hi * 1.5)
+        else:
+            pad = 0.08 * (hi - lo) or 0.5 * abs(hi) or 1.0
+            ax.set_ylim(max(lo - pad, METRICS[metric].low), hi + pad)
+        _mark_off_scale(ax, data, lo, hi)
+    info = METRICS[metric]
+    ax.set_title(info.label + (" (log)" if log else ""), fontsize=10)
+    if info.unit:
+        ax.set_ylabel(info.unit)
+    counts = {int(np.isfinite(data[a]).sum()) for a in agents}
+    names = agents if len(counts) == 1 else [f"{a} ({np.isfinite(data[a]).sum()})" for a in agents]
+    ax.set_xticks(range(len(agents)), names, rotation=40, ha="right", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def _mark_off_scale(ax: Any, data: dict[str, np.ndarray], bottom: float, top: float) -> None:
+    """Name the median of each floor agent whose median lies outside [bottom, top]."""
+    for i, agent in enumerate(data):
+        v = data[agent][np.isfinite(data[agent])]
+        if agent in FLOOR_AGENTS and v.size and not bottom <= float(np.median(v)) <= top:
+            ax.annotate(f"{agent}\noff scale\nmedian\n{float(np.median(v)):.4g}", (i, 0.5),
+                        xycoords=ax.get_xaxis_transform(), ha="center", va="center", fontsize=7,
+                        color=color(agent),
+                        bbox={"boxstyle": "round", "fc": "white", "ec": color(agent)})
+
+
+def plot_distributions(values: dict[str, dict[str, dict[int, float]]], path: Path,
+                       episodes: set[int], metrics: tuple[str, ...] = PANELS) -> None:
+    """The paper's four metrics per episode: box and strip plot per agent over the
+    ``episodes`` (the common set), one panel per metric; ``values`` as
+    :func:`~riskmpc.evaluation.summary.metric_values`."""
+    agents = ordered(list(values))
+    fig, subplots = _figure(figsize=(3.4 * len(metrics), 4.0))
+    axes = subplots(1, len(metrics), squeeze=False)[0]
+    for ax, metric in zip(axes, metrics):
+        data = {a: np.array([x for e, x in values[a][metric].items() if e in episodes], dtype=float)
+                for a in agents}
+        _distribution_panel(ax, data, metric)
+    floors = sorted(FLOOR_AGENTS & set(agents))
+    fig.suptitle(f"per-episode values over {len(episodes)} common episodes (box: quartiles, "
+                 "dots: episodes; in brackets: episodes with a value, where fewer)"
+                 + (f"; {', '.join(floors)} does not set the scale" if floors else ""),
+                 fontsize=10)
+    _save(fig, path)
+
+
+def plot_outcomes(summary: dict[str, dict[str, Stat]], path: Path,
+                  metrics: tuple[str, ...] = OUTCOMES) -> None:
+    """Fraction of episodes per outcome (success, upright) per agent with its 95% Wilson
+    interval, labelled k/n."""
+    agents = ordered(list(summary))
+    fig, subplots = _figure(figsize=(max(6.0, 0.9 * len(agents) + 2), 3.8))
+    ax = subplots()
+    markers, offsets = ("o", "s", "^"), np.linspace(-0.15, 0.15, len(metrics))
+    for j, metric in enumerate(metrics):
+        for i, agent in enumerate(agents):
+            s = summary[agent][metric]
+            if not s.n:
+                continue
+            x = i + offsets[j]
+            err = [[s.mean - s.ci_low], [s.ci_high - s.mean]]
+            ax.errorbar(x, s.mean, yerr=err, fmt=markers[j], color=color(agent), capsize=3,
+                        markersize=6, label=METRICS[metric].label if i == 0 else None,
+                        mfc="white" if j else color(agent))
+            ax.annotate(f"{round(s.mean * s.n)}/{s.n}", (x, s.ci_low), xytext=(0, -4),
+                        textcoords="offset points", ha="center", va="top", fontsize=6.5)
+    ax.set_ylim(-0.12, 1.05)
+    ax.set_xticks(range(len(agents)), agents, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("fraction of episodes")
+    ax.set_title("outcomes with 95% Wilson intervals (label: episodes k/n)", fontsize=10)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.grid(axis="y", alpha=0.3)
     _save(fig, path)
 
 
@@ -84,8 +173,7 @@ def _stack(trajs: list[Trajectory], values: Any) -> np.ndarray:
 def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float) -> None:
     """q(t) per agent: median and 10-90% band over episodes, upright (pi) and the
     constraint |q| = pi dashed."""
-    agents = list(trajectories)
-    colors = _colors(agents)
+    agents = ordered(list(trajectories))
     cols = min(3, len(agents))
     rows = math.ceil(len(agents) / cols)
     fig, subplots = _figure(figsize=(4.2 * cols, 3.0 * rows))
@@ -94,8 +182,8 @@ def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float)
         q = _stack(trajectories[agent], lambda t: t.states[:, 2])
         med, lo, hi = _band(q)
         t = dt * np.arange(q.shape[1])
-        ax.fill_between(t, lo, hi, color=colors[agent], alpha=0.25, label="10-90%")
-        ax.plot(t, med, color=colors[agent], label="median")
+        ax.fill_between(t, lo, hi, color=color(agent), alpha=0.25, label="10-90%")
+        ax.plot(t, med, color=color(agent), label="median")
         ax.axhline(math.pi, color="k", ls="--", lw=0.8, label="pi (upright)")
         ax.axhline(-math.pi, color="k", ls=":", lw=0.8)
         ax.set_title(f"{agent} (n = {q.shape[0]})")
@@ -112,8 +200,8 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
                    episode: int) -> None:
     """Estimates of m and l over time with the credible box, against the truth, for one
     episode: one row per agent that reports an estimate, columns m and l."""
-    colors = _colors(list(trajectories))
-    agents = [a for a, t in trajectories.items() if np.isfinite(t.estimate).any()]
+    agents = [a for a in ordered(list(trajectories))
+              if np.isfinite(trajectories[a].estimate).any()]
     rows = max(1, len(agents))
     fig, subplots = _figure(figsize=(9, 1.9 * rows + 0.8))
     axes = subplots(rows, 2, sharex=True, squeeze=False)
@@ -127,8 +215,8 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
             ax = axes[i, col]
             if np.isfinite(traj.estimate_low[:, col]).any():
                 ax.fill_between(t, traj.estimate_low[:, col], traj.estimate_high[:, col],
-                                color=colors[agent], alpha=0.25, label="credible box")
-            ax.plot(t, traj.estimate[:, col], color=colors[agent], label="estimate")
+                                color=color(agent), alpha=0.25, label="credible box")
+            ax.plot(t, traj.estimate[:, col], color=color(agent), label="estimate")
             ax.axhline(traj.theta_true[col], color="k", ls="--", lw=1.0, label="true")
             ax.set_ylabel(f"{agent}\n{name} [{unit}]")
             ax.grid(alpha=0.3)
@@ -149,23 +237,26 @@ def plot_over_time(trajectories: dict[str, list[Trajectory]], path: Path, dt: fl
     getters = {"radius": (lambda t: t.radius, "ambiguity radius eps_k"),
                "estimation_error": (estimation_errors, "estimation error ||theta_hat - theta*||")}
     values, label = getters[quantity]
-    colors = _colors(list(trajectories))
     fig, subplots = _figure(figsize=(8, 4.2))
     ax = subplots()
-    shown = 0
-    for agent, trajs in trajectories.items():
-        series = _stack(trajs, values)
-        if not np.isfinite(series).any():
-            continue
+    drawn = []
+    for agent in ordered(list(trajectories)):
+        series = _stack(trajectories[agent], values)
+        if not np.isfinite(series).any() or not np.nanmax(series) > 0:
+            continue  # nothing to draw (an oracle's zero error has no place on a log axis)
         med, lo, hi = _band(series)
+        drawn.append(med)
         t = dt * np.arange(1, series.shape[1] + 1)
-        ax.fill_between(t, lo, hi, color=colors[agent], alpha=0.2)
-        ax.plot(t, med, color=colors[agent], label=agent)
-        shown += 1
-    if shown:
+        ax.fill_between(t, lo, hi, color=color(agent), alpha=0.2)
+        ax.plot(t, med, color=color(agent), label=agent)
+    if drawn:
         ax.legend(fontsize=8)
+        if _wants_log(np.concatenate(drawn)):
+            ax.set_yscale("log")
     else:
-        ax.text(0.5, 0.5, f"no agent reports {quantity}", transform=ax.transAxes, ha="center")
+        ax.text(0.5, 0.5, f"no agent reports {quantity}" if quantity != "radius" else
+                "no agent in this run plans over an ambiguity set", transform=ax.transAxes,
+                ha="center")
     ax.set_xlabel("t [s]")
     ax.set_ylabel(label)
     ax.set_title(f"{label}: median and 10-90% band over episodes")

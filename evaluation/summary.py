@@ -1,41 +1,54 @@
-"""Statistics over episodes: mean, std and a 95% interval per (agent, metric), regret
-against the oracle, and paired Wilcoxon signed-rank tests of ``risk-averse`` against each
-baseline."""
+"""Statistics over episodes: per (agent, metric) the mean with a 95% interval inside the
+metric's range, regret against the oracle, and paired Wilcoxon signed-rank tests of
+``risk-averse`` against each baseline with the median paired difference and its interval.
+
+Every comparison between agents is paired: it uses the episodes where both agents have an
+``ok`` record (:func:`common_episodes`), and says how many.
+"""
 
 from __future__ import annotations
 
 import math
-import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from scipy.special import stdtrit
 
-from riskmpc.evaluation.metrics import METRICS
+from riskmpc.evaluation.metrics import METRICS, metric_info
+from riskmpc.evaluation.statistics import (NO_INTERVAL, mean_interval, median_interval,
+                                           signed_rank)
 
 REFERENCE_AGENT = "risk-averse"
 TESTED_METRICS = ("total_cost", "tracking_error", "violations")
-MIN_PAIRS = 6  # below this a two-sided signed-rank test cannot reach p < 0.05
+
+#: ``{agent: {metric: {episode: value}}}`` of the ok episodes (see :func:`metric_values`).
+Values = dict[str, dict[str, dict[int, float]]]
 
 
 @dataclass(frozen=True)
 class Stat:
-    """Mean, sample std (ddof = 1) and the 95% t-interval of the mean over ``n`` episodes."""
+    """Over ``n`` episodes: mean, median, sample std (ddof = 1) and the 95% interval of
+    the mean (``ci_method``: Wilson, BCa bootstrap, t or constant; see
+    :func:`riskmpc.evaluation.statistics.mean_interval`), inside the metric's range."""
 
     n: int
     mean: float
     std: float
     ci_low: float
     ci_high: float
+    median: float = math.nan
+    ci_method: str = "none"
 
 
 @dataclass(frozen=True)
 class PairedTest:
-    """Wilcoxon signed-rank test of ``REFERENCE_AGENT`` vs ``baseline`` on one metric.
+    """Two-sided Wilcoxon signed-rank test of ``REFERENCE_AGENT`` vs ``baseline`` on one
+    metric, over the ``n`` episodes both finished.
 
-    ``median_difference`` is the median of (reference - baseline) over paired episodes;
-    ``p_value``/``statistic`` are None when the test was skipped (see ``note``).
+    ``median_difference`` is the median of (reference - baseline), ``ci_low/ci_high`` its
+    distribution-free 95% interval; ``p_value``/``statistic`` are None when the test was
+    not run (see ``note``); ``p_holm`` is the Holm-adjusted p-value over the report's
+    whole family of tests (set by the report).
     """
 
     baseline: str
@@ -45,20 +58,21 @@ class PairedTest:
     statistic: float | None
     p_value: float | None
     note: str
+    ci_low: float = math.nan
+    ci_high: float = math.nan
+    p_holm: float | None = None
 
 
-def describe(values: list[float]) -> Stat:
-    """:class:`Stat` of the finite ``values`` (null/NaN are left out)."""
+def describe(values: list[float], metric: str = "total_cost") -> Stat:
+    """:class:`Stat` of the finite ``values`` (null/NaN are left out) of ``metric``."""
     x = np.array([v for v in values if v is not None and math.isfinite(v)], dtype=float)
     n = x.size
     if n == 0:
         return Stat(0, math.nan, math.nan, math.nan, math.nan)
-    mean = float(x.mean())
-    if n == 1:
-        return Stat(1, mean, math.nan, math.nan, math.nan)
-    std = float(x.std(ddof=1))
-    half = float(stdtrit(n - 1, 0.975)) * std / math.sqrt(n)  # Student-t quantile
-    return Stat(n, mean, std, mean - half, mean + half)
+    info = metric_info(metric)
+    ci = mean_interval(x, info.kind, info.low, info.high)
+    std = float(x.std(ddof=1)) if n > 1 else math.nan
+    return Stat(n, float(x.mean()), std, ci.low, ci.high, float(np.median(x)), ci.method)
 
 
 def oracle_agent(records: list[dict[str, Any]], agents: list[str]) -> str | None:
@@ -67,11 +81,10 @@ def oracle_agent(records: list[dict[str, Any]], agents: list[str]) -> str | None
     return next((a for a in agents if a in oracles), None)
 
 
-def metric_values(records: list[dict[str, Any]], agents: list[str]
-                  ) -> dict[str, dict[str, dict[int, float]]]:
+def metric_values(records: list[dict[str, Any]], agents: list[str]) -> Values:
     """``{agent: {metric: {episode: value}}}`` of the ok episodes, regret included
     (``total_cost / oracle total_cost`` on the same episode, when an oracle ran)."""
-    out: dict[str, dict[str, dict[int, float]]] = {a: {m: {} for m in METRICS} for a in agents}
+    out: Values = {a: {m: {} for m in METRICS} for a in agents}
     for rec in records:
         if rec["status"] == "ok" and rec["agent"] in out:
             for metric, value in rec["metrics"].items():
@@ -87,14 +100,37 @@ def metric_values(records: list[dict[str, Any]], agents: list[str]
     return out
 
 
-def summarise(values: dict[str, dict[str, dict[int, float]]]) -> dict[str, dict[str, Stat]]:
-    """``{agent: {metric: Stat}}`` from :func:`metric_values`."""
-    return {agent: {m: describe(list(v.values())) for m, v in per.items()}
+def finished_episodes(values: Values) -> dict[str, set[int]]:
+    """The episodes each agent finished ok (those with a total cost)."""
+    return {agent: set(per["total_cost"]) for agent, per in values.items()}
+
+
+def common_episodes(values: Values, agents: list[str] | None = None) -> set[int]:
+    """Episodes that every one of ``agents`` (default: every agent with at least one ok
+    episode) finished ok: the set on which their numbers are comparable."""
+    done = finished_episodes(values)
+    sets = [done[a] for a in (agents if agents is not None else done) if done.get(a)]
+    return set.intersection(*sets) if sets else set()
+
+
+def summarise(values: Values, episodes: set[int] | None = None) -> dict[str, dict[str, Stat]]:
+    """``{agent: {metric: Stat}}`` from :func:`metric_values`, over ``episodes`` only
+    (default: every ok episode of each agent)."""
+    return {agent: {m: describe([x for e, x in v.items() if episodes is None or e in episodes],
+                                m)
+                    for m, v in per.items()}
             for agent, per in values.items()}
 
 
-def paired_tests(values: dict[str, dict[str, dict[int, float]]], baselines: list[str]
-                 ) -> tuple[list[PairedTest], str | None]:
+def paired(values: Values, a: str, b: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(x_a, x_b)`` of ``metric`` over the episodes where both are finite, in episode order."""
+    xa, xb = values[a][metric], values[b][metric]
+    episodes = sorted(e for e in set(xa) & set(xb)
+                      if math.isfinite(xa[e]) and math.isfinite(xb[e]))
+    return np.array([xa[e] for e in episodes]), np.array([xb[e] for e in episodes])
+
+
+def paired_tests(values: Values, baselines: list[str]) -> tuple[list[PairedTest], str | None]:
     """Signed-rank tests of ``risk-averse`` vs each of ``baselines`` on
     :data:`TESTED_METRICS`; returns the tests and a note if they were all skipped."""
     if REFERENCE_AGENT not in values:
@@ -104,26 +140,16 @@ def paired_tests(values: dict[str, dict[str, dict[int, float]]], baselines: list
         if baseline == REFERENCE_AGENT:
             continue
         for metric in TESTED_METRICS:
-            ref, other = values[REFERENCE_AGENT][metric], values[baseline][metric]
-            episodes = sorted(e for e in set(ref) & set(other)
-                              if math.isfinite(ref[e]) and math.isfinite(other[e]))
-            d = np.array([ref[e] - other[e] for e in episodes])
-            tests.append(_signed_rank(baseline, metric, d))
+            ref, other = paired(values, REFERENCE_AGENT, baseline, metric)
+            d = ref - other
+            ci = median_interval(d) if d.size else NO_INTERVAL
+            res = signed_rank(d)
+            tests.append(PairedTest(baseline, metric, int(d.size),
+                                    float(np.median(d)) if d.size else math.nan,
+                                    res.statistic, res.p_value, res.note, ci.low, ci.high))
     return tests, None
 
 
-def _signed_rank(baseline: str, metric: str, d: np.ndarray) -> PairedTest:
-    median = float(np.median(d)) if d.size else math.nan
-    if d.size < MIN_PAIRS:
-        return PairedTest(baseline, metric, int(d.size), median, None, None,
-                          f"skipped: {d.size} paired episodes, need >= {MIN_PAIRS}")
-    if np.all(d == 0):
-        return PairedTest(baseline, metric, int(d.size), median, None, None,
-                          "skipped: identical on every episode")
-    from scipy import stats  # slow to import (~1 s): only when a test runs
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # ties and zeros: scipy falls back to the normal approx.
-        res = stats.wilcoxon(d)
-    return PairedTest(baseline, metric, int(d.size), median, float(res.statistic),
-                      float(res.pvalue), "")
+def with_holm(tests: list[PairedTest], adjusted: list[float | None]) -> list[PairedTest]:
+    """``tests`` with their Holm-adjusted p-values ``adjusted`` (same order)."""
+    return [replace(t, p_holm=p) for t, p in zip(tests, adjusted)]

@@ -481,8 +481,8 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
              backend="serial", progress=False)
     table = write_report(tmp_path)
     assert "total cost" in table and "swingup" in table
-    for name in ("summary.md", "summary.csv", "report.md", "metrics.png", "angle.png",
-                 "estimates.png", "estimation_error.png", "radius.png"):
+    for name in ("summary.md", "summary.csv", "report.md", "metrics.png", "outcomes.png",
+                 "angle.png", "estimates.png", "estimation_error.png", "radius.png"):
         data = (tmp_path / name).read_bytes()
         assert data, name
         if name.endswith(".png"):
@@ -490,7 +490,7 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "Regret reference: `truth`." in report and "![" in report
     csv_rows = (tmp_path / "summary.csv").read_text().splitlines()
-    assert csv_rows[0] == "agent,metric,n,mean,std,ci95_low,ci95_high"
+    assert csv_rows[0] == "agent,metric,n,mean,median,std,ci95_low,ci95_high,ci_method"
     assert any(r.startswith("random,estimation_error,0,,") for r in csv_rows)
     episodes = list(csv.DictReader((tmp_path / "episodes.csv").open()))
     assert len(episodes) == 9

@@ -1,0 +1,167 @@
+"""The report's tables as text: plain, Markdown and CSV (see :mod:`riskmpc.evaluation.report`)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from typing import Any
+
+from riskmpc.evaluation.claims import Claim, verdict
+from riskmpc.evaluation.metrics import METRICS, metric_info
+from riskmpc.evaluation.summary import REFERENCE_AGENT, PairedTest, Stat, Values
+
+HEADER = ["metric", "agent", "n", "mean", "median", "std", "95% CI of the mean", "CI method"]
+SYMBOL = {"less": "<", "greater": ">", "spread": "varies more than", "comparable": "~"}
+TEST = {"less": "Wilcoxon, one-sided", "greater": "Wilcoxon, one-sided",
+        "spread": "Brown-Forsythe, one-sided", "comparable": "Wilcoxon, two-sided + equivalence"}
+
+
+def label(metric: str) -> str:
+    """``label [unit]`` of a metric (or of ``"regret"``)."""
+    info = metric_info(metric)
+    return f"{info.label} [{info.unit}]" if info.unit and info.unit != "fraction" else info.label
+
+
+def fmt(x: float | None) -> str:
+    """A number for a table: 4 significant digits, integers from 1000 on, n/a if missing."""
+    if x is None or not math.isfinite(x):
+        return "n/a"
+    return f"{x:.0f}" if 1e3 <= abs(x) < 1e7 else f"{x:.4g}"
+
+
+def fmt_p(p: float | None) -> str:
+    """A p-value: 2 significant digits, n/a if the test did not run."""
+    return "n/a" if p is None else f"{p:.2g}"
+
+
+def interval(low: float, high: float) -> str:
+    """``[low, high]``, or n/a."""
+    return "n/a" if not (math.isfinite(low) and math.isfinite(high)) else \
+        f"[{fmt(low)}, {fmt(high)}]"
+
+
+def cell(s: Stat, metric: str) -> str:
+    """``mean [95% CI]``, as ``k/n [CI]`` for a fraction."""
+    if s.n == 0:
+        return "n/a"
+    if metric_info(metric).kind == "fraction":
+        return f"{round(s.mean * s.n)}/{s.n} [{s.ci_low:.2f}, {s.ci_high:.2f}]"
+    ci = interval(s.ci_low, s.ci_high)
+    return fmt(s.mean) if ci == "n/a" else f"{fmt(s.mean)} {ci}"
+
+
+def rows(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...]) -> list[list[str]]:
+    """One row per (metric, agent) under :data:`HEADER`."""
+    out = []
+    for metric in metrics:
+        for agent, per in summary.items():
+            s = per[metric]
+            out.append([label(metric), agent, str(s.n), fmt(s.mean), fmt(s.median), fmt(s.std),
+                        interval(s.ci_low, s.ci_high), s.ci_method])
+    return out
+
+
+def plain(header: list[str], body: list[list[str]]) -> str:
+    """Aligned plain text (what ``riskmpc evaluate`` prints)."""
+    table = [header] + body
+    widths = [max(len(r[i]) for r in table) for i in range(len(header))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in table)
+
+
+def markdown(header: list[str], body: list[list[str]]) -> str:
+    """A Markdown table."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(lines)
+
+
+def compact(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...]) -> str:
+    """Agents as rows, ``mean [95% CI]`` per metric."""
+    body = [[f"`{agent}`"] + [cell(per[m], m) for m in metrics] for agent, per in summary.items()]
+    return markdown(["agent"] + [label(m) for m in metrics], body)
+
+
+def tests_markdown(tests: list[PairedTest], note: str | None) -> str:
+    """The paired tests of the reference agent against each baseline."""
+    if note:
+        return note + "."
+    header = ["baseline", "metric", "n pairs", f"median({REFERENCE_AGENT} - baseline) [95% CI]",
+              "W", "p (two-sided)", "p (Holm)", "note"]
+    body = [[t.baseline, label(t.metric), str(t.n),
+             f"{fmt(t.median_difference)} {interval(t.ci_low, t.ci_high)}", fmt(t.statistic),
+             fmt_p(t.p_value), fmt_p(t.p_holm), t.note] for t in tests]
+    return markdown(header, body) if body else "no baselines to test against."
+
+
+def claims_markdown(claims: list[Claim]) -> str:
+    """One row per comparison; the claim and its verdict on its first row."""
+    header = ["claim", "verdict", "comparison", "test", "n", "effect [95% CI]",
+              "p claimed (Holm)", "p opposite (Holm)"]
+    body = []
+    for cl in claims:
+        for i, c in enumerate(cl.comparisons):
+            effect = (f"std diff {fmt(c.effect)}" if c.kind == "spread" else
+                      f"{fmt(c.effect)} {interval(c.ci_low, c.ci_high)}")
+            if c.kind == "comparable":
+                effect += " (equivalent)" if c.equivalent else " (not shown equivalent)"
+            body.append([f"{cl.key}. {cl.text}" if i == 0 else "",
+                         f"**{verdict(cl)}**" if i == 0 else "",
+                         f"`{c.a}` {SYMBOL[c.kind]} `{c.b}`, {label(c.metric)}", TEST[c.kind],
+                         str(c.n), effect if c.n else c.note,
+                         fmt_p(c.p_holm), fmt_p(c.p_opposite_holm)])
+    return markdown(header, body)
+
+
+def summary_csv(summary: dict[str, dict[str, Stat]]) -> str:
+    """Every (agent, metric) statistic, full precision."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["agent", "metric", "n", "mean", "median", "std", "ci95_low", "ci95_high",
+                     "ci_method"])
+    for agent, per in summary.items():
+        for metric, s in per.items():
+            writer.writerow([agent, metric, s.n] + [("" if not math.isfinite(v) else repr(v))
+                                                    for v in (s.mean, s.median, s.std,
+                                                              s.ci_low, s.ci_high)]
+                            + [s.ci_method])
+    return buf.getvalue()
+
+
+def episodes_csv(records: list[dict[str, Any]], values: Values) -> str:
+    """One row per record: status, true theta, every metric and the regret."""
+    names = list(METRICS) + ["regret"]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["agent", "episode", "status", "true_mass", "true_length"] + names)
+    for rec in records:
+        per = values.get(rec["agent"], {})
+        row = [per.get(m, {}).get(rec["episode"], math.nan) for m in names]
+        writer.writerow([rec["agent"], rec["episode"], rec["status"], *rec["theta_true"]]
+                        + [("" if not math.isfinite(v) else repr(v)) for v in row])
+    return buf.getvalue()
+
+
+def provenance_markdown(sessions: list[dict[str, Any]]) -> str:
+    """Sessions (times, commit, versions, CPU) and the last session's resolved configs."""
+    if not sessions:
+        return "No provenance recorded (a run made before riskmpc recorded provenance.json)."
+    header = ["session", "start (UTC)", "end (UTC)", "wall time [s]", "git commit", "CPU"]
+    body = []
+    for i, s in enumerate(sessions, start=1):
+        git = s.get("git")
+        commit = "n/a" if not git else git["commit"][:12] + (" (modified)" if git["dirty"] else "")
+        body.append([str(i), s["start"], s["end"] or "not closed (stopped)",
+                     fmt(s["wall_time_s"]), commit,
+                     f"{s['cpu']['model']} ({s['cpu']['cores']} cores)"])
+    last = sessions[-1]
+    versions = ", ".join(f"{k} {v}" for k, v in last["versions"].items() if v)
+    parts = [markdown(header, body), "", f"Versions: {versions}. Platform: {last['platform']}.",
+             "", "Resolved agent configs (every key, defaults included):", ""]
+    for agent, config in last["agent_configs"].items():
+        parts.append(f"- `{agent}`: `{json.dumps(config, sort_keys=True)}`")
+    if any(s["agent_configs"] != last["agent_configs"] or s["versions"] != last["versions"]
+           for s in sessions):
+        parts += ["", "The sessions differ in agent configs or versions: see provenance.json."]
+    return "\n".join(parts)

@@ -1,0 +1,246 @@
+"""The report: intervals inside each metric's range, Holm, the paper's claims, figures'
+colours, provenance and file permissions, and ``riskmpc report DIR`` on a saved run."""
+
+from __future__ import annotations
+
+import math
+import os
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from riskmpc.evaluation import claims as C
+from riskmpc.evaluation import metrics as M
+from riskmpc.evaluation import provenance, style
+from riskmpc.evaluation.cli import main
+from riskmpc.evaluation.metrics import METRICS
+from riskmpc.evaluation.presets import parse_run_config
+from riskmpc.evaluation.statistics import (holm, median_interval,
+                                           variance_greater)
+from riskmpc.evaluation.store import ResultsStore, write_atomic
+from riskmpc.evaluation.summary import describe
+from riskmpc.evaluation.trajectory import TrajectoryRecorder
+
+
+# --- intervals ---------------------------------------------------------------------------
+@pytest.mark.parametrize("k, n", [(50, 50), (0, 50), (1, 1), (0, 1), (25, 50)])
+def test_fraction_intervals_stay_in_zero_one(k, n):
+    s = describe([1.0] * k + [0.0] * (n - k), "success")
+    assert 0.0 <= s.ci_low <= s.mean <= s.ci_high <= 1.0 and s.ci_method == "Wilson"
+    if k == n:
+        assert s.ci_high == 1.0 and s.ci_low < 1.0  # not the t-interval's [1, 1] or 1.02
+    if k == 0:
+        assert s.ci_low == 0.0 and s.ci_high > 0.0
+
+
+def test_counts_and_costs_stay_non_negative():
+    few = describe([0.0, 0.0, 0.0, 40.0], "violations")  # t-interval would go below 0
+    assert few.ci_low == 0.0 and few.ci_high > few.mean and few.ci_method == "t"
+    skewed = describe([0.0] * 45 + [100.0] * 5, "violations")
+    assert 0.0 <= skewed.ci_low <= skewed.mean <= skewed.ci_high
+    assert skewed.ci_method == "BCa bootstrap"
+    assert describe([7.0] * 20, "total_cost").ci_low == 7.0  # constant: [c, c]
+    again = describe([0.0] * 45 + [100.0] * 5, "violations")
+    assert (again.ci_low, again.ci_high) == (skewed.ci_low, skewed.ci_high)  # seeded
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.sampled_from([0.0, 1.0]), min_size=1, max_size=60),
+       st.lists(st.floats(0, 1e4), min_size=2, max_size=60))
+def test_every_interval_lies_in_the_metric_range(outcomes, costs):
+    for values, metric in ((outcomes, "upright"), (costs, "tracking_error")):
+        info = METRICS[metric]
+        s = describe(values, metric)
+        assert info.low <= s.ci_low <= s.ci_high <= info.high
+        assert s.ci_low <= s.mean + 1e-9 and s.mean - 1e-9 <= s.ci_high
+
+
+def test_median_interval_is_the_sign_test_interval():
+    d = np.arange(50.0)
+    ci = median_interval(d[::-1])
+    assert (ci.low, ci.high) == (17.0, 32.0)  # d_(18), d_(33): coverage 96.7%
+    assert math.isnan(median_interval(np.arange(5.0)).low)  # n < 6: no 95% interval
+
+
+def test_holm_against_a_hand_computed_example():
+    # sorted: 0.005*4 = 0.02, 0.01*3 = 0.03, 0.03*2 = 0.06, max(0.04*1, 0.06) = 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.02, None, 0.9]) == [pytest.approx(0.04), None, pytest.approx(0.9)]
+    assert holm([0.6, 0.7]) == [1.0, 1.0] and holm([]) == []
+
+
+def test_brown_forsythe_direction():
+    rng = np.random.default_rng(1)
+    wide, narrow = rng.normal(0, 10, 40), rng.normal(0, 1, 40)
+    assert variance_greater(wide, narrow).p_value < 1e-6
+    assert variance_greater(narrow, wide).p_value > 0.99
+    assert variance_greater(wide[:3], narrow[:3]).p_value is None
+
+
+# --- claims ------------------------------------------------------------------------------
+def values_of(costs: dict[str, np.ndarray]) -> dict:
+    """Synthetic metric values: every claim metric of agent a equals ``costs[a]``."""
+    names = ("total_cost", "tracking_error", "estimation_error", "violations")
+    return {a: {m: dict(enumerate(x.tolist())) for m in names} for a, x in costs.items()}
+
+
+def test_claim_verdicts_on_synthetic_episodes():
+    rng = np.random.default_rng(0)
+    base = rng.normal(1000, 50, 30)
+    costs = {"risk-averse": base - 100 + rng.normal(0, 1, 30), "nominal": base,
+             "stochastic": base + rng.normal(0, 1, 30), "tube": base + 500}
+    by_key = {cl.key: cl for cl in C.check_claims(values_of(costs))}
+    family = C.p_values(list(by_key.values()))
+    claims = {cl.key: cl for cl in C.with_holm(list(by_key.values()), holm(family))}
+    assert C.verdict(claims["1"]) == "reproduced"        # risk-averse lowest
+    assert C.verdict(claims["3"]) == "reproduced"        # tube highest
+    assert C.verdict(claims["6"]) == "refuted"           # tube has the most, not the fewest
+    assert C.verdict(claims["4a"]) == "reproduced"       # nominal ~ stochastic within 10%
+    assert C.verdict(claims["4b"]) == "not significant"  # same spread
+    first = claims["1"].comparisons[0]
+    assert (first.a, first.b, first.n) == ("risk-averse", "nominal", 30)
+    assert first.ci_low <= first.effect <= first.ci_high < 0
+
+
+def test_claims_not_testable_without_an_agent_or_episodes():
+    rng = np.random.default_rng(0)
+    costs = {a: rng.normal(1000, 50, 30) for a in ("risk-averse", "nominal", "stochastic")}
+    claims = C.check_claims(values_of(costs))
+    claims = C.with_holm(claims, holm(C.p_values(claims)))
+    verdicts = {cl.key: C.verdict(cl) for cl in claims}
+    assert verdicts["1"] == verdicts["3"] == "not testable"
+    assert "tube not in the run" in claims[0].comparisons[1].note
+    assert verdicts["7"] == "not significant"  # noise only
+    few = C.check_claims(values_of({a: x[:4] for a, x in costs.items()}))
+    assert C.verdict(C.with_holm(few, holm(C.p_values(few)))[-1]) == "not testable"
+
+
+# --- style -------------------------------------------------------------------------------
+def test_agent_colours_and_order_are_fixed():
+    assert style.color("risk-averse") == style.PALETTE["risk-averse"]
+    plug_in = style.color("my-agent")
+    assert plug_in == style.color("my-agent") and plug_in.startswith("#") and len(plug_in) == 7
+    assert plug_in != style.color("other-agent")
+    assert style.ordered(["zeta", "random", "nominal", "alpha", "risk-averse"]) == [
+        "risk-averse", "nominal", "random", "alpha", "zeta"]
+
+
+# --- outcome metrics ---------------------------------------------------------------------
+def trajectory(q: np.ndarray, theta=(0.2, 0.5)):
+    """An episode whose pole angles are ``q`` (T,), everything else zero."""
+    rec = TrajectoryRecorder(np.zeros(4), np.array(theta))
+    for qk in q:
+        rec.add(state=np.array([0.0, 0.0, qk, 0.0]),
+                info={"applied_force": 0.0, "stage_cost": 10 * (qk - math.pi) ** 2,
+                      "constraint_violation": abs(qk) > math.pi},
+                diagnostics={}, act_time=1e-3, step_time=1e-4)
+    return rec.finish(None)
+
+
+def test_upright_is_held_loosely_success_is_settled():
+    loose = np.r_[np.zeros(70), np.full(30, math.pi + 0.4)]  # up, 0.4 rad off
+    m = M.episode_metrics(trajectory(loose), dt=0.05)
+    assert (m["upright"], m["success"]) == (1.0, 0.0)
+    assert m["time_to_upright"] == pytest.approx(71 * 0.05)
+    short = np.r_[np.zeros(85), np.full(15, math.pi)]  # up for 0.75 s only
+    m = M.episode_metrics(trajectory(short), dt=0.05)
+    assert (m["upright"], m["success"]) == (0.0, 0.0)
+    assert M.episode_metrics(trajectory(short), dt=0.0625)["upright"] == 0.0  # 16 steps
+
+
+# --- a saved run: provenance, permissions, report --------------------------------------
+AGENTS = ["risk-averse", "nominal", "tube", "stochastic", "random"]
+
+
+def saved_run(root: Path, episodes: int = 8, missing: int = 0) -> Path:
+    """A results folder with synthetic episodes of the real agents (nothing is run);
+    ``risk-averse`` lacks its last ``missing`` episodes (a partial run)."""
+    config, _ = parse_run_config("synthetic", {"agents": AGENTS, "episodes": episodes})
+    store = ResultsStore.create(root, config.to_json())
+    rng = np.random.default_rng(3)
+    offset = {"risk-averse": 0.05, "nominal": 0.1, "tube": 0.45, "stochastic": 0.1,
+              "random": 2.5}
+    for e in range(episodes):
+        for agent in AGENTS:
+            if agent == "risk-averse" and e >= episodes - missing:
+                continue
+            q = np.r_[np.zeros(50), math.pi + offset[agent] + rng.normal(0, 0.02, 50)]
+            traj = trajectory(q)
+            store.add({"agent": agent, "episode": e, "status": "ok", "error": None,
+                       "oracle": False, "ambiguity_set": agent == "risk-averse",
+                       "theta_true": [0.2, 0.5], "seeds": {}, "steps": 100,
+                       "metrics": M.episode_metrics(traj, 0.05), "wall_time": 0.1}, traj)
+    store.close()
+    return root
+
+
+def test_provenance_is_recorded_and_reported(tmp_path):
+    root = saved_run(tmp_path / "run")
+    sessions = provenance.read(root)
+    assert len(sessions) == 1
+    s = sessions[0]
+    assert s["start"] <= s["end"] and s["wall_time_s"] >= 0
+    for lib in ("riskmpc", "python", "numpy", "scipy", "numba", "gymnasium"):
+        assert s["versions"][lib]
+    assert s["cpu"]["cores"] >= 1 and "model" in s["cpu"]
+    assert s["git"] is None or len(s["git"]["commit"]) == 40
+    nominal = s["agent_configs"]["nominal"]
+    assert nominal["horizon"] >= 1 and {"n_particles", "level", "policy"} <= set(nominal)
+    assert s["agent_configs"]["random"] == {}
+    ResultsStore.open(root, writer=True).close()  # a --resume adds a session
+    assert len(provenance.read(root)) == 2
+    main(["report", str(root), "--no-figures"])
+    report = (root / "report.md").read_text()
+    assert "## Provenance" in report and "Resolved agent configs" in report
+    assert '"horizon"' in report
+
+
+def test_git_state_never_fails(monkeypatch):
+    monkeypatch.setenv("PATH", "")
+    assert provenance.git_state() is None
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_files_honour_the_umask(tmp_path, umask, mode):
+    old = os.umask(umask)
+    try:
+        write_atomic(tmp_path / "x.md", "text")
+        root = saved_run(tmp_path / "run", episodes=2)
+        main(["report", str(root), "--no-figures"])
+    finally:
+        os.umask(old)
+    files = [tmp_path / "x.md"] + [root / n for n in ("config.json", "provenance.json",
+                                                      "report.md", "summary.md", "summary.csv",
+                                                      "episodes.csv")]
+    files += list((root / "trajectories").rglob("*.npz"))
+    for f in files:
+        assert stat.S_IMODE(f.stat().st_mode) == mode, f
+
+
+def test_report_rebuilds_everything_from_a_saved_run(tmp_path):
+    root = saved_run(tmp_path / "run", episodes=8, missing=2)
+    assert main(["report", str(root)]) == 0
+    names = ("report.md", "summary.md", "summary.csv", "episodes.csv", "metrics.png",
+             "outcomes.png", "angle.png", "estimates.png", "estimation_error.png", "radius.png")
+    first = {n: (root / n).read_bytes() for n in names}
+    for n in names:
+        (root / n).unlink()
+    assert main(["report", str(root)]) == 0
+    for n in names:
+        assert (root / n).is_file(), n
+    for n in ("report.md", "summary.md", "summary.csv", "episodes.csv"):
+        assert (root / n).read_bytes() == first[n], n  # deterministic: seeded bootstrap
+    report = (root / "report.md").read_text()
+    assert "finished ok: `risk-averse` 6, `nominal` 8" in report
+    assert "Common to every agent with a finished episode: **6** episodes" in report
+    assert "partial run" in report
+    assert "## The paper's claims (Section 7)" in report
+    assert "1. Risk-averse MPC achieves the lowest total cost" in report
+    rows = (root / "summary.csv").read_text().splitlines()
+    assert rows[0] == "agent,metric,n,mean,median,std,ci95_low,ci95_high,ci_method"
+    success = next(r for r in rows if r.startswith("nominal,success,"))
+    assert success.split(",")[2] == "6"  # over the common episodes
