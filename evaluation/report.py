@@ -75,7 +75,9 @@ def write_report(out: Path, *, figures: bool = True) -> str:
     write_atomic(out / "summary.md", "# Summary\n\n" + _episodes_line(config, values, common)
                  + "\n\n" + tables.markdown(tables.HEADER, tables.rows(
                      summary, tuple(METRICS) + ("regret",)))
-                 + "\n\n## Paired Wilcoxon signed-rank tests\n\n" + tests_md + "\n")
+                 + "\n\n## Paired Wilcoxon signed-rank tests\n\n"
+                 + f"p (Holm): adjusted over all {family_size} tests of report.md (these and the "
+                 "claims).\n\n" + tests_md + "\n")
     figure_note = _write_figures(store, values, summary, records, agents, config, common) \
         if figures else "figures not requested"
     parts = _report_md(config, values, common, summary, tests_md, family_size, oracle)
