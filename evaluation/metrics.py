@@ -19,12 +19,17 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
   ``rel_error_length`` = |theta_hat_T - theta*| / theta* per component.
 - ``coverage`` = 1 if the final credible region contains theta*, 0 if not.
 - ``final_radius`` = eps_T, the last ambiguity radius.
+- ``ambiguity_coverage`` = 1 if theta* lies in the (bounding box of the) ambiguity set A_k
+  the planner used at *every* step k = 1..T, 0 if it left it once; null for agents
+  without an ambiguity set. The time-uniform set of ``risk-averse`` promises this with
+  probability >= its level; the paper's eq. 14 does not.
 - ``solver_failures`` = the agent's last reported (cumulative) count of failed solves;
   ``iterations_mean`` = mean reported solver iterations per step; ``degenerate_steps`` =
   steps whose particle filter reported a degenerate weight set.
 - ``act_time_median/p95/max`` [s]: wall time of ``agent.act`` per step, measured by the
   harness; ``solve_time_median`` [s]: the agent's own reported solve time per step.
-- ``regret`` = total_cost / the oracle's total_cost on the same episode (see the report).
+- ``regret`` = total_cost / the oracle's total_cost on the same episode (see the report);
+  ``regret_best`` = total_cost / the lowest total_cost of any agent on that episode.
 
 Each metric's physical range (``low``, ``high`` of :class:`MetricInfo`) and kind
 (``fraction``: a 0/1 outcome per episode; ``count``: steps; ``continuous``) live in
@@ -85,6 +90,7 @@ METRICS: dict[str, MetricInfo] = {
     "rel_error_length": MetricInfo("relative error of l (final)", ""),
     "coverage": _fraction("credible region covers theta*"),
     "final_radius": MetricInfo("final ambiguity radius", ""),
+    "ambiguity_coverage": _fraction("ambiguity set holds theta* at every step"),
     "solver_failures": MetricInfo("solver failures", "steps", kind="count"),
     "iterations_mean": MetricInfo("solver iterations per step", ""),
     "degenerate_steps": MetricInfo("degenerate filter steps", "steps", kind="count"),
@@ -95,11 +101,16 @@ METRICS: dict[str, MetricInfo] = {
 }
 #: Derived across agents in the report, not per episode.
 REGRET = MetricInfo("regret (cost / oracle cost)", "")
+#: ``total_cost`` over the lowest ``total_cost`` of any agent of the run on the same
+#: episode (>= 1; the oracle is local, so a learner can beat it in an episode).
+REGRET_BEST = MetricInfo("regret (cost / best agent's cost)", "", low=1.0)
+#: The metrics derived across agents, after the per-episode ones.
+DERIVED = {"regret": REGRET, "regret_best": REGRET_BEST}
 
 
 def metric_info(name: str) -> MetricInfo:
-    """The :class:`MetricInfo` of a per-episode metric or of ``"regret"``."""
-    return REGRET if name == "regret" else METRICS[name]
+    """The :class:`MetricInfo` of a per-episode or a derived (:data:`DERIVED`) metric."""
+    return DERIVED[name] if name in DERIVED else METRICS[name]
 
 
 def within(q: np.ndarray, tolerance: float) -> np.ndarray:
@@ -142,6 +153,7 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
         "rel_error_length": float(rel[1]),
         "coverage": float(traj.covered),
         "final_radius": float(traj.radius[-1]) if traj.radius.size else math.nan,
+        "ambiguity_coverage": _held_throughout(traj),
         "solver_failures": _last_finite(traj.solver_failures),
         "iterations_mean": _nanmean(traj.iterations),
         "degenerate_steps": _nansum(traj.degenerate),
@@ -170,3 +182,12 @@ def _nanmedian(values: np.ndarray) -> float:
 def _last_finite(values: np.ndarray) -> float:
     finite = values[np.isfinite(values)]
     return float(finite[-1]) if finite.size else math.nan
+
+
+def _held_throughout(traj: Trajectory) -> float:
+    """1.0 / 0.0: theta* in ``[ambiguity_low, ambiguity_high]`` at every step; NaN without a set."""
+    low, high = traj.ambiguity_low, traj.ambiguity_high
+    if low.size == 0 or np.all(np.isnan(low)):
+        return math.nan
+    theta = traj.theta_true
+    return float(np.all((low <= theta) & (theta <= high)))

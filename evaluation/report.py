@@ -16,13 +16,13 @@ from riskmpc.evaluation import claims as claims_module
 from riskmpc.evaluation import metrics as metrics_module
 from riskmpc.evaluation import provenance, style
 from riskmpc.evaluation import report_tables as tables
-from riskmpc.evaluation.metrics import METRICS
+from riskmpc.evaluation.metrics import DERIVED, METRICS
 from riskmpc.evaluation.presets import EnvSpec
 from riskmpc.evaluation.statistics import holm
 from riskmpc.evaluation.store import ResultsStore, write_atomic
-from riskmpc.evaluation.summary import (REFERENCE_AGENT, Stat, Values, common_episodes,
-                                        finished_episodes, metric_values, oracle_agent,
-                                        paired_tests, summarise, with_holm)
+from riskmpc.evaluation.summary import (REFERENCE_AGENT, Stat, Values, beats_oracle,
+                                        common_episodes, finished_episodes, metric_values,
+                                        oracle_agent, paired_tests, summarise, with_holm)
 
 #: Shown in the printed table and report.md; summary.csv/md hold every metric.
 MAIN_METRICS = ("total_cost", "tracking_error", "estimation_error", "violations", "success",
@@ -74,7 +74,7 @@ def write_report(out: Path, *, figures: bool = True) -> str:
     write_atomic(out / "episodes.csv", tables.episodes_csv(records, values))
     write_atomic(out / "summary.md", "# Summary\n\n" + _episodes_line(config, values, common)
                  + "\n\n" + tables.markdown(tables.HEADER, tables.rows(
-                     summary, tuple(METRICS) + ("regret",)))
+                     summary, tuple(METRICS) + tuple(DERIVED)))
                  + "\n\n## Paired Wilcoxon signed-rank tests\n\n"
                  + f"p (Holm): adjusted over all {family_size} tests of report.md (these and the "
                  "claims).\n\n" + tests_md + "\n")
@@ -131,7 +131,8 @@ def _report_md(config: dict[str, Any], values: Values, common: set[int],
             "in episode i (common random numbers).", "",
             _episodes_line(config, values, common), "",
             "Regret reference: " + (f"`{oracle}`." if oracle else "none (no oracle in the run: "
-                                    "regret is n/a)."), "",
+                                    "regret is n/a).") + " `regret_best` divides by the lowest "
+            "cost of any agent in the same episode." + _beats_oracle_line(values, oracle), "",
             "## Summary", "",
             f"Mean over the {len(common)} common episodes with the 95% interval of the mean, "
             "inside each metric's range: Wilson for fractions (success, upright: k/n), a "
@@ -144,6 +145,19 @@ def _report_md(config: dict[str, Any], values: Values, common: set[int],
             "effect: the median paired difference with its distribution-free 95% interval; "
             f"p (Holm): adjusted over the family of all {family_size} tests in this report "
             "(this table and the claims).", "", tests_md, ""]
+
+
+def _beats_oracle_line(values: Values, oracle: str | None) -> str:
+    """How often each agent cost less than the oracle (which is then no lower bound)."""
+    counts = beats_oracle(values, oracle) if oracle else {}
+    flagged = [f"`{a}` {k}/{n}" for a, (k, n) in counts.items() if k]
+    if not oracle:
+        return ""
+    if not flagged:
+        return " No agent cost less than the oracle in any episode."
+    return (" The oracle is a reference, not a lower bound: episodes where an agent cost "
+            "less than it: " + ", ".join(flagged) + " (per episode: `regret` < 1 in "
+            "[episodes.csv](episodes.csv)).")
 
 
 def _problems(records: list[dict[str, Any]], notes: list[str]) -> list[str]:

@@ -9,7 +9,7 @@ import math
 from typing import Any
 
 from riskmpc.evaluation.claims import Claim, verdict
-from riskmpc.evaluation.metrics import METRICS, metric_info
+from riskmpc.evaluation.metrics import DERIVED, METRICS, metric_info
 from riskmpc.evaluation.summary import REFERENCE_AGENT, PairedTest, Stat, Values
 
 HEADER = ["metric", "agent", "n", "mean", "median", "std", "95% CI of the mean", "CI method"]
@@ -131,7 +131,7 @@ def summary_csv(summary: dict[str, dict[str, Stat]]) -> str:
 
 def episodes_csv(records: list[dict[str, Any]], values: Values) -> str:
     """One row per record: status, true theta, every metric and the regret."""
-    names = list(METRICS) + ["regret"]
+    names = list(METRICS) + list(DERIVED)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["agent", "episode", "status", "true_mass", "true_length"] + names)

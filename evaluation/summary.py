@@ -83,7 +83,8 @@ def oracle_agent(records: list[dict[str, Any]], agents: list[str]) -> str | None
 
 def metric_values(records: list[dict[str, Any]], agents: list[str]) -> Values:
     """``{agent: {metric: {episode: value}}}`` of the ok episodes, regret included
-    (``total_cost / oracle total_cost`` on the same episode, when an oracle ran)."""
+    (``total_cost / oracle total_cost`` on the same episode, when an oracle ran) and
+    ``regret_best`` (``total_cost / the lowest total_cost of the episode``)."""
     out: Values = {a: {m: {} for m in METRICS} for a in agents}
     for rec in records:
         if rec["status"] == "ok" and rec["agent"] in out:
@@ -92,12 +93,24 @@ def metric_values(records: list[dict[str, Any]], agents: list[str]) -> Values:
                     out[rec["agent"]][metric][rec["episode"]] = (
                         math.nan if value is None else float(value))
     oracle = oracle_agent(records, agents)
+    best: dict[int, float] = {}
+    for agent in agents:
+        for e, c in out[agent]["total_cost"].items():
+            best[e] = min(best.get(e, math.inf), c)
     for agent in agents:
         costs = out[agent]["total_cost"]
         reference = out[oracle]["total_cost"] if oracle else {}
         out[agent]["regret"] = {e: c / reference[e] for e, c in costs.items()
                                 if e in reference and reference[e] > 0}
+        out[agent]["regret_best"] = {e: c / best[e] for e, c in costs.items() if best[e] > 0}
     return out
+
+
+def beats_oracle(values: Values, oracle: str) -> dict[str, tuple[int, int]]:
+    """Per agent other than ``oracle``: ``(episodes it cost less than the oracle, episodes
+    both finished)``."""
+    return {agent: (sum(r < 1.0 for r in per["regret"].values()), len(per["regret"]))
+            for agent, per in values.items() if agent != oracle and per["regret"]}
 
 
 def finished_episodes(values: Values) -> dict[str, set[int]]:

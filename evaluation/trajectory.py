@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 #: Diagnostics keys copied per step from ``agent.diagnostics()`` (NaN when missing).
-VECTOR_DIAGNOSTICS = ("estimate", "estimate_low", "estimate_high")
+VECTOR_DIAGNOSTICS = ("estimate", "estimate_low", "estimate_high", "ambiguity_low", "ambiguity_high")
 SCALAR_DIAGNOSTICS = ("radius", "solve_time", "iterations", "solver_failures", "ess", "degenerate")
 
 
@@ -25,6 +25,8 @@ class Trajectory:
         violations: ``(T,)`` 1.0 where ``|q_{k+1}| > pi`` (``info["constraint_violation"]``).
         estimate, estimate_low, estimate_high: ``(T, 2)`` theta estimate [kg, m] after
             step k and the bounding box of its credible region.
+        ambiguity_low, ambiguity_high: ``(T, 2)`` the bounding box of the ambiguity set
+            A_k the planner used at step k (NaN for agents without one).
         radius: ``(T,)`` ambiguity radius eps_k. solve_time: ``(T,)`` [s], agent-reported.
         iterations, solver_failures, ess, degenerate: ``(T,)`` agent-reported.
         act_time, step_time: ``(T,)`` wall time of ``agent.act`` and ``env.step`` [s].
@@ -40,6 +42,8 @@ class Trajectory:
     estimate: NDArray[np.float64]
     estimate_low: NDArray[np.float64]
     estimate_high: NDArray[np.float64]
+    ambiguity_low: NDArray[np.float64]
+    ambiguity_high: NDArray[np.float64]
     radius: NDArray[np.float64]
     solve_time: NDArray[np.float64]
     iterations: NDArray[np.float64]
@@ -60,8 +64,12 @@ class Trajectory:
 
     @classmethod
     def from_arrays(cls, arrays: Any) -> "Trajectory":
-        """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``)."""
-        return cls(**{f.name: np.asarray(arrays[f.name]) for f in fields(cls)})
+        """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``). Vector diagnostics
+        missing from a file written before they existed are NaN."""
+        names = set(arrays.files if hasattr(arrays, "files") else arrays)
+        steps = len(np.asarray(arrays["actions"]))
+        return cls(**{f.name: np.asarray(arrays[f.name]) if f.name in names
+                      else np.full((steps, 2), np.nan) for f in fields(cls)})
 
 
 class TrajectoryRecorder:

@@ -120,12 +120,27 @@ def test_tube_plans_over_the_fixed_prior_box():
 
 @pytest.mark.parametrize("name", ["risk-averse", "oracle"])
 def test_failed_solves_fall_back_and_are_counted(name):
-    agent = build(name)
+    agent = build(name) if name != "oracle" else build(name, select_energy_weights=())
     for solver in (agent._far, agent._near):
         solver.weights[0] = math.nan
     _, actions, diags = run(agent, steps=4)
     assert np.all(np.isfinite(actions)) and np.all(np.abs(actions) <= MODEL.force_bound)
     assert diags[-1]["solver_failures"] == 4
+
+
+def test_oracle_runs_the_candidate_of_lowest_simulated_cost():
+    agent = CLASSES["oracle"](MODEL, params=(0.05, 0.25))
+    x0 = np.zeros(4)
+    agent.reset(x0, seed=0)
+    costs = {w: agent._simulated_cost(agent._candidate(w), x0, 0) for w in (5000.0, 2000.0, 20000.0)}
+    agent.reset(x0, seed=0)
+    assert agent.diagnostics()["selected_energy_weight"] == min(costs, key=costs.get)
+    assert len(set(costs.values())) == 3  # the candidates really differ
+    plain = CLASSES["oracle"](MODEL, params=(0.05, 0.25), select_energy_weights=[])
+    plain.reset(x0, seed=0)
+    assert plain.diagnostics()["selected_energy_weight"] == 5000.0
+    with pytest.raises(ValueError, match="select_energy_weights"):
+        CLASSES["oracle"](MODEL, params=(0.2, 0.5), select_energy_weights=[-1.0])
 
 
 def test_oracle_swings_up_and_holds():

@@ -175,8 +175,10 @@ class RiskAverseMPC(MPCAgent):
             candidate = self.ambiguity.candidate or region
         else:
             candidate = self.filter.credible_region(self.config.level, self.config.region)
+        low, high = region.bounding_box()
         return {"credible_region": candidate, "radius": float(region.radius),
-                "ambiguity_set": region}
+                "ambiguity_set": region, "ambiguity_low": np.asarray(low, dtype=float),
+                "ambiguity_high": np.asarray(high, dtype=float)}
 
 
 class OracleMPC(MPCAgent):
@@ -184,6 +186,15 @@ class OracleMPC(MPCAgent):
 
     Its LQR terms are solved exactly for its theta (no table), so it also works outside
     the prior box.
+
+    **Selected swing-up.** The MPC is local: with the true theta, energy weight 5000 and
+    horizon 15, it swings a short pole up in two swings where a learner misled towards a
+    longer pole by its prior needs one (at theta* = (0.05, 0.25), 50 episodes: median cost
+    3611 against nominal's 1302). So at each reset the oracle simulates the noise-free
+    closed loop of ``selection_steps`` steps with its exact theta for ``energy_weight`` and
+    each of ``select_energy_weights``, and runs the one of lowest simulated cost for the
+    episode (``selected_energy_weight`` in :meth:`diagnostics`). Empty
+    ``select_energy_weights`` or ``selection_steps = 0``: no selection.
     """
 
     name = "oracle"
@@ -192,9 +203,13 @@ class OracleMPC(MPCAgent):
 
     @dataclasses.dataclass(frozen=True)
     class Config(MPCAgent.Config):
-        """:class:`MPCAgent.Config` plus ``params``: the true ``(m [kg], l [m])`` (required)."""
+        """:class:`MPCAgent.Config` plus ``params``: the true ``(m [kg], l [m])`` (required),
+        ``select_energy_weights`` (other energy weights to choose from) and
+        ``selection_steps`` (length of the simulated episodes that choose)."""
 
         params: Any = None
+        select_energy_weights: Any = (2000.0, 20000.0)
+        selection_steps: int = 100
 
         def __post_init__(self) -> None:
             super().__post_init__()
@@ -203,12 +218,57 @@ class OracleMPC(MPCAgent):
                                  "make_agent('oracle', model, params=(m, l))")
             params = self.params if isinstance(self.params, CartPoleParams) else CartPoleParams(*self.params)
             object.__setattr__(self, "params", params)
+            weights = self.select_energy_weights
+            if (not isinstance(weights, (list, tuple))
+                    or not all(isinstance(w, (int, float)) and not isinstance(w, bool)
+                               and np.isfinite(w) and w >= 0 for w in weights)):
+                raise ValueError("select_energy_weights must be a list of finite numbers >= 0, "
+                                 f"got {weights!r}")
+            object.__setattr__(self, "select_energy_weights", tuple(float(w) for w in weights))
+            if (not isinstance(self.selection_steps, (int, np.integer))
+                    or isinstance(self.selection_steps, bool) or self.selection_steps < 0):
+                raise ValueError(f"selection_steps must be an integer >= 0, got {self.selection_steps!r}")
 
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
         self._theta = self.config.params.as_array()[None, :]
         p, k = discrete_lqr(self.model, self._theta[0])
         self._exact_lqr = (p[None], k[None])
+        self._candidates: dict[float, OracleMPC] = {}
+        self._delegate: OracleMPC | None = None
+
+    def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
+        super()._reset(observation, seed)
+        c = self.config
+        self._delegate, self.selected_energy_weight = None, c.energy_weight
+        weights = dict.fromkeys((c.energy_weight, *c.select_energy_weights))
+        if len(weights) > 1 and c.selection_steps > 0:
+            costs = {w: self._simulated_cost(self._candidate(w), observation, seed) for w in weights}
+            self.selected_energy_weight = min(costs, key=costs.__getitem__)  # first of ties
+            self._delegate = self._candidate(self.selected_energy_weight)
+            self._delegate.reset(observation, seed=seed)
+
+    def _candidate(self, energy_weight: float) -> OracleMPC:
+        if energy_weight not in self._candidates:
+            config = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)}
+            config.update(energy_weight=energy_weight, select_energy_weights=())
+            self._candidates[energy_weight] = OracleMPC(self.model, **config)
+        return self._candidates[energy_weight]
+
+    def _simulated_cost(self, agent: OracleMPC, x0: NDArray[np.float64], seed: int | None) -> float:
+        """Total stage cost of ``agent`` over ``selection_steps`` noise-free steps from ``x0``."""
+        agent.reset(x0, seed=seed)
+        x, total = x0, 0.0
+        for _ in range(self.config.selection_steps):
+            u = float(agent.act(x)[0])
+            total += self.model.stage_cost_scalar(tuple(x.tolist()), u)
+            x = self.model.step(x, u, self._theta[0])
+        return total
+
+    def _act(self, observation: NDArray[np.float64]) -> float:
+        if self._delegate is not None:
+            return self._delegate._act(observation)
+        return super()._act(observation)
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         return self._theta, Aggregator("mean", _ONE)
@@ -217,5 +277,8 @@ class OracleMPC(MPCAgent):
         return self._exact_lqr
 
     def diagnostics(self) -> dict[str, Any]:
-        """As :meth:`MPCAgent.diagnostics`, with ``estimate`` = the known theta."""
-        return {**super().diagnostics(), "estimate": self._theta[0].copy()}
+        """As :meth:`MPCAgent.diagnostics` (of the selected candidate), with ``estimate`` =
+        the known theta and ``selected_energy_weight``."""
+        base = self._delegate.diagnostics() if self._delegate is not None else super().diagnostics()
+        return {**base, "estimate": self._theta[0].copy(),
+                "selected_energy_weight": self.selected_energy_weight}
