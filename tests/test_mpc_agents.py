@@ -128,6 +128,19 @@ def test_failed_solves_fall_back_and_are_counted(name):
     assert diags[-1]["solver_failures"] == 4
 
 
+@pytest.mark.parametrize("theta", [(0.05, 0.25), (0.5, 0.25)])
+def test_risk_averse_keeps_a_corner_theta_and_swings_up(theta):
+    """The time-uniform set starts at the prior box, holds a corner theta* at every step
+    and shrinks onto it (eq. 14 on particle regions froze at the whole prior here)."""
+    agent = CLASSES["risk-averse"](MODEL)  # the default settings
+    qs, _, diags = run(agent, theta=theta)
+    boxes = [d["ambiguity_set"] for d in diags]
+    assert all(b.contains(np.array(theta)) for b in boxes)
+    assert all(b.is_subset_of(a) for a, b in zip(boxes, boxes[1:]))
+    assert boxes[-1].radius < 0.05 * boxes[0].radius
+    assert np.all(np.abs(qs[-20:] - math.pi) < 0.2)
+
+
 def test_oracle_runs_the_candidate_of_lowest_simulated_cost():
     agent = CLASSES["oracle"](MODEL, params=(0.05, 0.25))
     x0 = np.zeros(4)
