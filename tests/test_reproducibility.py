@@ -22,8 +22,11 @@ AGENTS = "risk-averse,tube,nominal,stochastic,cvar,oracle,sac,random"  # all shi
 
 
 def _evaluate(out: Path, cache: Path, *extra: str) -> None:
+    """The default preset's agents and settings, 2 episodes of 40 steps (swing-up and catch)."""
+    preset = out.parent / "short.toml"
+    preset.write_text("max_steps = 40\n[env]\nparams = [0.2, 0.5]\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
-    res = subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate", "default",
+    res = subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate", str(preset),
                           "--agents", AGENTS, "--episodes", "2", "--no-figures",
                           "--no-progress", "--out", str(out), *extra],
                          env=env, capture_output=True, text=True, timeout=600)
