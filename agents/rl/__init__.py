@@ -8,7 +8,7 @@ or a given SB3 ``.zip``, weights only. stable-baselines3 is imported only when n
 
 from riskmpc.agents.rl.agent import SACAgent, shipped_policy_path
 from riskmpc.agents.rl.features import PolicyFeatures, TrainingCost, policy_features
-from riskmpc.agents.rl.training import TrainSettings, evaluate_episodes, train
+from riskmpc.agents.rl.training import TrainSettings, train
 
-__all__ = ["PolicyFeatures", "SACAgent", "TrainSettings", "TrainingCost", "evaluate_episodes",
-           "policy_features", "shipped_policy_path", "train"]
+__all__ = ["PolicyFeatures", "SACAgent", "TrainSettings", "TrainingCost", "policy_features",
+           "shipped_policy_path", "train"]

@@ -3,6 +3,10 @@
 Used by ``riskmpc train-rl``. Writes into ``out``: ``model.zip`` (latest checkpoint, saved
 at every evaluation), ``best_model.zip`` (best evaluation so far), ``curve.csv``,
 ``curve.png`` and ``settings.json`` (every setting and library version).
+
+This module does not know the evaluation harness: the caller passes the function that
+scores the policy (an :data:`EvaluateFn`, e.g.
+:func:`riskmpc.evaluation.policy_episodes.evaluate_episodes`).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import os
 import platform
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +36,12 @@ from riskmpc.agents.rl.sb3 import import_sb3
 OFF_POLICY = ("sac", "td3", "ddpg")
 CURVE_FIELDS = ("timesteps", "wall_s", "mean_cost", "std_cost", "success_rate",
                 "mean_tracking_error", "mean_violations")
+
+#: ``evaluate(act, seeds)``: one episode per env reset seed with ``act(state) -> force``;
+#: returns per-episode arrays keyed ``total_cost``, ``tracking_error``, ``violations`` and
+#: ``success`` (the curve's columns are their means).
+EvaluateFn = Callable[[Callable[[NDArray[np.float64]], Any], Sequence[int]],
+                      Mapping[str, NDArray[np.float64]]]
 
 
 @dataclass(frozen=True)
@@ -95,48 +105,6 @@ def make_training_env(reward_scale: float, back_swing: float, violation_cost: fl
     return RewardScale(PolicyFeatures(env), reward_scale)
 
 
-def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence[int],
-                      reset: Callable[[NDArray[np.float64], int], None] | None = None
-                      ) -> dict[str, NDArray[np.float64]]:
-    """Run one episode of ``riskmpc/HiddenCartPole-v0`` per reset seed (theta from the prior).
-
-    The metrics are the harness's (:func:`riskmpc.evaluation.metrics.episode_metrics`),
-    computed on the env's true cost, whatever reward the policy was trained on.
-
-    Args:
-        act: state ``(4,)`` -> force [N].
-        seeds: env reset seeds.
-        reset: optional ``reset(first_state, seed)`` called at the start of each episode.
-
-    Returns:
-        Per-episode arrays ``(len(seeds),)`` of ``total_cost``, ``tracking_error``
-        [rad^2], ``violations`` [steps] and ``success`` (see the metrics module).
-    """
-    from riskmpc.evaluation.metrics import episode_metrics
-    from riskmpc.evaluation.trajectory import TrajectoryRecorder
-
-    env = gym.make(riskmpc.envs.ENV_ID)
-    keys = ("total_cost", "tracking_error", "violations", "success")
-    rows = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
-        if reset is not None:
-            reset(obs, int(seed))
-        recorder = TrajectoryRecorder(obs, env.unwrapped.hidden_params.as_array())
-        done = False
-        while not done:
-            start = time.perf_counter()
-            action = act(obs)
-            act_time = time.perf_counter() - start
-            obs, _, terminated, truncated, info = env.step(action)
-            recorder.add(state=obs, info=info, diagnostics={}, act_time=act_time, step_time=0.0)
-            done = terminated or truncated
-        metrics = episode_metrics(recorder.finish(covered=None), env.unwrapped.model.dt)
-        rows.append([metrics[k] for k in keys])
-    env.close()
-    return dict(zip(keys, np.array(rows).T))
-
-
 def _algo_class(name: str) -> Any:
     sb3 = import_sb3()
     cls = getattr(sb3, name.upper(), None)
@@ -194,8 +162,13 @@ def plot_curve(csv_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
-def train(settings: TrainSettings, out: str | os.PathLike, *, progress: bool = True) -> Path:
-    """Train ``settings.algo`` and write the run into directory ``out``; returns ``out/model.zip``."""
+def train(settings: TrainSettings, out: str | os.PathLike, *, evaluate: EvaluateFn,
+          progress: bool = True) -> Path:
+    """Train ``settings.algo`` and write the run into directory ``out``; returns ``out/model.zip``.
+
+    Every ``settings.eval_every`` steps (and at the end) the deterministic policy is scored
+    by ``evaluate(act, settings.eval_seeds)`` and checkpointed.
+    """
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -224,7 +197,7 @@ def train(settings: TrainSettings, out: str | os.PathLike, *, progress: bool = T
         if timesteps == last_eval:
             return
         last_eval = timesteps
-        m = evaluate_episodes(
+        m = evaluate(
             lambda x: model.predict(policy_features(x), deterministic=True)[0], settings.eval_seeds)
         row = (timesteps, round(time.perf_counter() - start, 1), float(np.mean(m["total_cost"])),
                float(np.std(m["total_cost"])), float(np.mean(m["success"])),
