@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Iterable
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -34,13 +35,26 @@ class Agent(Protocol):
         """What the agent knows of itself after the last ``act`` (estimate, radius, solve time, ...)."""
 
 
-def build_config(config_cls: type, agent_name: str, config: dict[str, Any]) -> Any:
-    """Make a ``config_cls`` dataclass from ``config``; unknown keys raise :class:`ConfigError`."""
+def check_config_keys(config_cls: type, agent_name: str, keys: Iterable[str],
+                      ignored: frozenset[str] = frozenset()) -> None:
+    """Raise :class:`ConfigError`, naming the allowed keys, if one of ``keys`` is not a
+    field of the ``config_cls`` dataclass or is in ``ignored`` (a field the agent inherits
+    but never reads)."""
     fields = {f.name for f in dataclasses.fields(config_cls) if f.init}
-    unknown = sorted(set(config) - fields)
-    if unknown:
-        raise ConfigError(f"unknown config key(s) {unknown} for agent {agent_name!r}; "
-                          f"allowed: {sorted(fields)}")
+    given = set(keys)
+    unknown, unused = sorted(given - fields), sorted(given & ignored)
+    if unknown or unused:
+        parts = ([f"unknown config key(s) {unknown}"] if unknown else []) + (
+            [f"config key(s) {unused} that it does not use"] if unused else [])
+        raise ConfigError(f"{' and '.join(parts)} for agent {agent_name!r}; "
+                          f"allowed: {sorted(fields - ignored)}")
+
+
+def build_config(config_cls: type, agent_name: str, config: dict[str, Any],
+                 ignored: frozenset[str] = frozenset()) -> Any:
+    """Make a ``config_cls`` dataclass from ``config``; its keys are checked by
+    :func:`check_config_keys`, its values by the dataclass (both raise :class:`ConfigError`)."""
+    check_config_keys(config_cls, agent_name, config, ignored)
     try:
         return config_cls(**config)
     except ConfigError:
@@ -57,12 +71,15 @@ class BaseAgent:
     :meth:`_act`. ``benchmark_peer = True`` marks another implementation of an existing
     agent kept for speed comparisons (the CasADi/IPOPT peer): a preset's ``agents = "all"``
     leaves it out; name it to run it. ``requires_true_params = True`` marks an agent (the oracle) that the
-    harness must construct with ``params=(m, l)``.
+    harness must construct with ``params=(m, l)``. ``ignored_keys`` names the fields of
+    ``Config`` (inherited from a shared config) that this agent never reads: passing one
+    is a :class:`ConfigError`, like an unknown key.
     """
 
     name: ClassVar[str] = "base"
     requires_true_params: ClassVar[bool] = False
     benchmark_peer: ClassVar[bool] = False
+    ignored_keys: ClassVar[frozenset[str]] = frozenset()
 
     @dataclasses.dataclass(frozen=True)
     class Config:
@@ -72,8 +89,14 @@ class BaseAgent:
         if not isinstance(model, CartPoleModel):
             raise TypeError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
         self.model = model
-        self.config = build_config(type(self).Config, self.name, config)
+        self.config = build_config(type(self).Config, self.name, config, self.ignored_keys)
         self._started = False
+
+    @classmethod
+    def check_config_keys(cls, keys: Iterable[str]) -> None:
+        """Raise :class:`ConfigError` if this agent does not accept one of ``keys`` (without
+        building it: values are checked when it is built)."""
+        check_config_keys(cls.Config, cls.name, keys, cls.ignored_keys)
 
     # --- to implement ---------------------------------------------------------------
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:

@@ -17,11 +17,15 @@ A preset is a TOML file; every key is optional and defaults to the paper's setti
     horizon = 5
 
 Everything is checked before anything runs; errors are :class:`PresetError` with a
-message that says what is wrong and what is allowed.
+message that says what is wrong and what is allowed. Every ``[agent.NAME]`` table is
+checked, whether the run selects the agent or not: a key the agent does not use and a
+NAME one typo away from an installed agent are errors; a table for an agent that is not
+installed (an absent plug-in) is only a warning.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 import sys
 from dataclasses import asdict, dataclass, field
@@ -161,8 +165,7 @@ def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[st
     if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
         raise PresetError("'agent' must hold one table per agent, e.g. [agent.nominal] with "
                           "horizon = 5")
-    warnings = [f"[agent.{a}] ignored: agent {a!r} is not installed (installed: {installed})"
-                for a in tables if a not in installed]
+    warnings = _check_agent_tables(tables, installed)
     configs = {a: _tuples(tables[a]) for a in selected if a in tables}
     return RunConfig(name=name, episodes=episodes, seed=seed, max_steps=max_steps, env=env,
                      agents=tuple(selected), agent_configs=configs), warnings
@@ -196,6 +199,34 @@ def check_agents(config: RunConfig) -> dict[str, str]:
 
 
 # --- helpers -----------------------------------------------------------------------------
+def _check_agent_tables(tables: dict[str, dict[str, Any]], installed: list[str]) -> list[str]:
+    """Check every ``[agent.NAME]`` table, selected or not; returns the warnings.
+
+    A key the agent does not accept is a :class:`PresetError`, and so is a name one typo
+    away from an installed agent's; a table for any other absent agent (a plug-in that is
+    not installed here) is only a warning.
+    """
+    warnings = []
+    for name, table in tables.items():
+        if name not in installed:
+            close = difflib.get_close_matches(name, installed, n=1, cutoff=0.8)
+            if close:
+                raise PresetError(f"[agent.{name}]: no agent {name!r}; did you mean "
+                                  f"[agent.{close[0]}]? (installed: {installed})")
+            warnings.append(f"[agent.{name}] ignored: agent {name!r} is not installed "
+                            f"(installed: {installed})")
+            continue
+        try:
+            check = load_agent_class(name).check_config_keys
+        except (AgentLoadError, DuplicateAgentError, AttributeError):
+            continue  # a broken plug-in fails alone; one that is no BaseAgent: check_agents
+        try:
+            check(table)
+        except ConfigError as exc:
+            raise PresetError(f"[agent.{name}]: {exc}") from None
+    return warnings
+
+
 def _check_keys(where: str, table: Any, allowed: set[str]) -> None:
     if not isinstance(table, dict):
         raise PresetError(f"{where} must be a table with keys {sorted(allowed)}")

@@ -85,8 +85,8 @@ def cpu() -> dict[str, Any]:
 
 
 def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> dict[str, Any]:
-    """Every key of agent ``name``'s ``Config`` dataclass with ``overrides`` applied,
-    defaults included (``params`` of an agent that is given the true theta reads "the
+    """Every key agent ``name`` uses (its ``Config`` dataclass's fields but its
+    ``ignored_keys``) with ``overrides`` applied, defaults included (``params`` of an agent that is given the true theta reads "the
     episode's true theta"); an agent without a ``Config`` dataclass gives its overrides
     and a note; a failure gives ``{"error": ...}``."""
     from riskmpc.agents.base import build_config
@@ -101,7 +101,10 @@ def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> d
         kwargs = dict(overrides)
         if oracle:
             kwargs["params"] = tuple((model.prior_low + model.prior_high) / 2)
-        resolved = dataclasses.asdict(build_config(config_cls, name, kwargs))
+        ignored = frozenset(getattr(cls, "ignored_keys", frozenset()))
+        resolved = dataclasses.asdict(build_config(config_cls, name, kwargs, ignored))
+        for key in ignored:
+            del resolved[key]
         if oracle:
             resolved["params"] = "the episode's true theta"
         return _jsonable(resolved)

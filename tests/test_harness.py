@@ -388,18 +388,30 @@ def test_bad_presets_are_rejected_with_what_is_allowed(raw, message):
         parse_run_config("bad", raw)
 
 
-@pytest.mark.parametrize("table, message", [
-    ({"gian": 2.0}, r"\[agent.swingup\]: unknown config key\(s\) \['gian'\] for agent "
-                    r"'swingup'; allowed: \['delay', 'gain'\]"),
-    ({"gain": -1.0}, r"\[agent.swingup\]: gain must be > 0"),
-])
-def test_bad_agent_configs_are_rejected_before_running(plugins, tmp_path, table, message):
-    config, _ = parse_run_config("bad", {"agents": ["swingup"], "agent": {"swingup": table}})
+def test_bad_agent_values_are_rejected_before_running(plugins, tmp_path):
+    message = r"\[agent.swingup\]: gain must be > 0"
+    config, _ = parse_run_config("bad", {"agents": ["swingup"],
+                                         "agent": {"swingup": {"gain": -1.0}}})
     with pytest.raises(PresetError, match=message):
         check_agents(config)
     with pytest.raises(PresetError, match=message):
         evaluate(config, tmp_path, backend="serial", progress=False)
     assert not (tmp_path / "results.jsonl").exists()  # nothing ran
+
+
+@pytest.mark.parametrize("agents, tables, message", [
+    (["swingup"], {"swingup": {"gian": 2.0}},
+     r"\[agent.swingup\]: unknown config key\(s\) \['gian'\] for agent 'swingup'; "
+     r"allowed: \['delay', 'gain'\]"),
+    # a table of an agent the run does not select is checked too
+    (["random"], {"oracle": {"n_particles": 100}},
+     r"\[agent.oracle\]: config key\(s\) \['n_particles'\] that it does not use"),
+    (["random"], {"risk-avers": {"horizon": 5}},
+     r"no agent 'risk-avers'; did you mean \[agent.risk-averse\]\?"),
+])
+def test_bad_agent_tables_are_rejected_when_read(plugins, agents, tables, message):
+    with pytest.raises(PresetError, match=message):
+        parse_run_config("bad", {"agents": agents, "agent": tables})
 
 
 def test_preset_sources(tmp_path):

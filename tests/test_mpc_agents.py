@@ -22,8 +22,11 @@ CLASSES = {name: load_agent_class(name) for name in ALL}  # the registry scan, o
 
 
 def build(name, **config):
+    """Agent ``name`` with the FAST settings it uses, then ``config``."""
+    cls = CLASSES[name]
+    fast = {k: v for k, v in FAST.items() if k not in cls.ignored_keys}
     extra = {"params": (0.2, 0.5)} if name == "oracle" else {}
-    return CLASSES[name](MODEL, **{**FAST, **config, **extra})
+    return cls(MODEL, **{**fast, **config, **extra})
 
 
 def run(agent, theta=(0.2, 0.5), steps=100, seed=0):
@@ -52,6 +55,24 @@ def test_bad_config_raises_before_any_episode(name, config):
     with pytest.raises(ConfigError) as info:
         build(name, **config)
     assert isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize("name, unused", [
+    ("oracle", {"n_particles": 100}), ("oracle", {"resample_ess": 1.0}), ("oracle", {"level": 0.9}),
+    ("oracle", {"region": "eti"}), ("oracle", {"n_scenarios": 9}), ("risk-averse", {"alpha": 0.2}),
+    ("nominal", {"n_scenarios": 9}), ("nominal", {"alpha": 0.2}), ("stochastic", {"smoothing": 0.1}),
+    ("tube", {"alpha": 0.2})])
+def test_keys_an_agent_does_not_use_are_refused_with_the_allowed_ones(name, unused):
+    with pytest.raises(ConfigError, match=rf"\['{next(iter(unused))}'\] that it does not use.*"
+                                          r"allowed: \[.*'horizon'"):
+        build(name, **unused)
+
+
+def test_keys_an_agent_uses_are_accepted():
+    assert build("cvar", alpha=0.3).config.alpha == 0.3
+    assert build("nominal", level=0.8, region="hpd").config.level == 0.8  # its diagnostics' region
+    assert build("risk-averse", n_scenarios=9, smoothing=0.1).config.n_scenarios == 9
+    assert build("oracle", horizon=5).config.horizon == 5
 
 
 def test_oracle_requires_its_parameters():
@@ -91,7 +112,8 @@ def test_learning_agents_cannot_reach_the_hidden_parameters(name):
 
 @pytest.mark.parametrize("name", ALL)
 def test_actions_are_finite_bounded_and_diagnostics_complete(name):
-    qs, actions, diags = run(build(name), steps=8)
+    agent = build(name)
+    qs, actions, diags = run(agent, steps=8)
     assert actions.shape == (8, 1) and np.all(np.isfinite(actions))
     assert np.all(np.abs(actions) <= MODEL.force_bound)
     d = diags[-1]
@@ -102,7 +124,12 @@ def test_actions_are_finite_bounded_and_diagnostics_complete(name):
         low, high = d["estimate_low"], d["estimate_high"]
         assert low.shape == high.shape == d["estimate"].shape == (2,)
         assert np.all(low <= high) and d["radius"] >= 0
-        assert bool(d["credible_region"].contains(d["estimate"])) in (True, False)
+        # the reported region is the filter's level-0.9 ETI box: each axis holds 90% of the
+        # posterior weight, so the box holds >= 80% (union bound), and nothing off the prior
+        region, level = d["credible_region"], agent.config.level
+        inside = np.asarray(region.contains(agent.filter.particles), dtype=float)
+        assert agent.filter.weights @ inside >= 2 * level - 1 - 1e-9
+        assert not bool(region.contains(2 * MODEL.prior_high))
         assert 0 < d["ess"] <= FAST["n_particles"]
 
 

@@ -110,3 +110,19 @@ def test_non_finite_objective_is_a_failure_returning_the_warm_start():
                           np.zeros((1, 4, 4)))
     assert result.failed
     np.testing.assert_array_equal(result.plan, warm)
+
+
+def test_a_warm_start_or_guess_of_the_wrong_length_raises():
+    solver = PlanSolver(MODEL, 5, PlanningCost("stage"), "optimal", 20, None)
+    agg, p = Aggregator("mean", np.ones(1)), np.zeros((1, 4, 4))
+    with pytest.raises(ValueError, match=r"warm start must have shape \(5,\).*\(4,\)"):
+        solver.solve(np.zeros(4), THETA, agg, np.zeros(4), p)
+    with pytest.raises(ValueError, match=r"guess start must have shape \(5,\)"):
+        solver.solve(np.zeros(4), THETA, agg, np.zeros(5), p, (np.zeros(6),))
+
+
+@pytest.mark.parametrize("kind, alpha, message", [("worst", 1.0, "kind must be one of"),
+                                                  ("cvar", 0.0, "alpha must lie in")])
+def test_aggregator_is_validated_when_built(kind, alpha, message):
+    with pytest.raises(ValueError, match=message):
+        Aggregator(kind, np.ones(1), alpha=alpha)

@@ -190,6 +190,7 @@ def test_provenance_is_recorded_and_reported(tmp_path):
     assert s["git"] is None or len(s["git"]["commit"]) == 40
     nominal = s["agent_configs"]["nominal"]
     assert nominal["horizon"] >= 1 and {"n_particles", "level", "policy"} <= set(nominal)
+    assert not {"n_scenarios", "alpha"} & set(nominal)  # keys nominal does not use
     assert s["agent_configs"]["random"] == {}
     ResultsStore.open(root, writer=True).close()  # a --resume adds a session
     assert len(provenance.read(root)) == 2

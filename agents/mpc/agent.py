@@ -47,10 +47,13 @@ class MPCAgent(BaseAgent):
 
     name = "mpc"
     uses_filter: ClassVar[bool] = True
+    #: only the cvar agent reads ``alpha``; subclasses name what else they ignore
+    ignored_keys: ClassVar[frozenset[str]] = frozenset({"alpha"})
 
     @dataclasses.dataclass(frozen=True)
     class Config:
-        """Config keys of every MPC agent (defaults = the ``default`` preset).
+        """Config keys of the MPC agents (defaults = the ``default`` preset); an agent
+        refuses the keys it does not use (its ``ignored_keys``).
 
         Attributes:
             horizon: N, steps of the plan (paper: 5).

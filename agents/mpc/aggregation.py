@@ -49,6 +49,12 @@ class Aggregator:
     alpha: float = 1.0
     tau: float = 1.0
 
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"Aggregator kind must be one of {tuple(_KINDS)}, got {self.kind!r}")
+        if self.kind == "cvar" and not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"CVaR alpha must lie in (0, 1], got {self.alpha!r}")
+
     def calibrated(self, costs: NDArray[np.float64]) -> Aggregator:
         """This aggregator with ``tau`` fixed from the warm start's costs ``(S,)``."""
         scale = float(np.mean(np.abs(costs))) if np.all(np.isfinite(costs)) else 1.0

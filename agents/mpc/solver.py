@@ -145,9 +145,16 @@ class PlanSolver:
 
         ``warm (N,)`` is the warm start; ``guesses`` are further initial plans (restarts):
         the solve starts from the best of them all. ``terminal_p (S, 4, 4)``.
+
+        Raises:
+            ValueError: a warm start or guess is not of shape ``(N,)``.
         """
         start = time.perf_counter()
         n, bound = self.horizon, self.model.force_bound
+        for name, plan in (("warm", warm), *(("guess", g) for g in guesses)):
+            if np.shape(plan) != (n,):
+                raise ValueError(f"{name} start must have shape ({n},) (the horizon), "
+                                 f"got {np.shape(plan)}")
         grads = np.empty((len(thetas), n))
         best: list = [math.inf, None]
         evaluations = 0

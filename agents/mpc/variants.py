@@ -34,6 +34,8 @@ class NominalMPC(MPCAgent):
     """Certainty-equivalent MPC on the posterior mean (paper Section 7, "Nominal MPC")."""
 
     name = "nominal"
+    #: one scenario, averaged: no scenario count, no smoothing
+    ignored_keys = MPCAgent.ignored_keys | {"n_scenarios", "smoothing"}
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         return self.filter.mean()[None, :], Aggregator("mean", _ONE)
@@ -79,6 +81,7 @@ class StochasticMPC(_PosteriorDraws):
     """Risk-neutral MPC: the expected cost over ``n_scenarios`` posterior draws."""
 
     name = "stochastic"
+    ignored_keys = MPCAgent.ignored_keys | {"smoothing"}  # the mean needs no smoothing
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         draws = self._draws()
@@ -90,6 +93,7 @@ class CVaRMPC(_PosteriorDraws):
     of the paper's framework, Section 3)."""
 
     name = "cvar"
+    ignored_keys: frozenset[str] = frozenset()
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         draws = self._draws()
@@ -200,6 +204,9 @@ class OracleMPC(MPCAgent):
     name = "oracle"
     requires_true_params = True
     uses_filter = False
+    #: no filter, no credible regions, one scenario (the true theta), averaged
+    ignored_keys = MPCAgent.ignored_keys | {"n_particles", "resample_ess", "level", "region",
+                                            "n_scenarios", "smoothing"}
 
     @dataclasses.dataclass(frozen=True)
     class Config(MPCAgent.Config):
@@ -250,7 +257,8 @@ class OracleMPC(MPCAgent):
 
     def _candidate(self, energy_weight: float) -> OracleMPC:
         if energy_weight not in self._candidates:
-            config = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)}
+            config = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)
+                      if f.name not in self.ignored_keys}
             config.update(energy_weight=energy_weight, select_energy_weights=())
             self._candidates[energy_weight] = OracleMPC(self.model, **config)
         return self._candidates[energy_weight]
