@@ -149,3 +149,10 @@ def test_peer_agent_plans_over_the_same_scenarios() -> None:
         assert g_peer == g_ours
     assert peer.diagnostics()["radius"] == ours.diagnostics()["radius"]
     assert peer.diagnostics()["solver_failures"] == 0
+
+
+@pytest.mark.parametrize("key, value", [("max_iterations", 10), ("policy", "optimal"),
+                                        ("smoothing", 0.1)])
+def test_lbfgsb_keys_are_refused(key, value) -> None:
+    with pytest.raises(ConfigError, match=rf"\['{key}'\] that it does not use"):
+        make_agent("risk-averse-ipopt", MODEL, **{key: value})

@@ -208,12 +208,15 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
 
     name = "risk-averse-ipopt"
     benchmark_peer = True  # not in a preset's "all": it is ~14x slower and needs CasADi
+    #: IPOPT solves the exact max in place of L-BFGS-B: these keys of the latter mean nothing
+    ignored_keys = RiskAverseMPC.ignored_keys | {"policy", "max_iterations", "time_budget",
+                                                 "catch_iterations", "smoothing"}
 
     @dataclasses.dataclass(frozen=True)
     class Config(RiskAverseMPC.Config):
         """:class:`MPCAgent.Config` plus IPOPT's ``ipopt_max_iter``, ``ipopt_tol`` and
-        ``ipopt_hessian`` (see :func:`build_epigraph_nlp`); ``policy``, ``max_iterations``
-        and ``time_budget`` are L-BFGS-B's and unused."""
+        ``ipopt_hessian`` (see :func:`build_epigraph_nlp`); ``policy``, ``max_iterations``,
+        ``catch_iterations``, ``time_budget`` and ``smoothing`` are L-BFGS-B's and refused."""
 
         ipopt_max_iter: int = 200
         ipopt_tol: float = 1e-8
