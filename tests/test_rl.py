@@ -1,9 +1,15 @@
-"""The RL baseline: training CLI, the shipped SAC policy, safe loading, the missing extra."""
+"""The RL baseline: training CLI, the shipped SAC policy, safe loading, the missing extra.
+
+The shipped policy acts with NumPy, so the tests of acting, features, evaluation and safe
+loading run without torch and stable-baselines3; only those marked ``needs_sb3`` (training,
+comparisons with SB3/torch) are skipped when the ``rl`` extra is missing.
+"""
 
 from __future__ import annotations
 
 import base64
 import csv
+import importlib
 import io
 import json
 import math
@@ -15,8 +21,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-
-pytest.importorskip("stable_baselines3")
 
 import riskmpc.envs
 from riskmpc.agents import Agent, ConfigError, make_agent
@@ -30,9 +34,22 @@ from riskmpc.evaluation.cli import main
 MODEL = CartPoleModel()
 
 
+def _importable(name: str) -> bool:
+    try:
+        importlib.import_module(name)
+    except ImportError:
+        return False
+    return True
+
+
+needs_sb3 = pytest.mark.skipif(not (_importable("stable_baselines3") and _importable("torch")),
+                               reason='needs the rl extra: pip install "riskmpc[rl]"')
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A few hundred SAC steps through the real CLI."""
+    pytest.importorskip("stable_baselines3")
     out = tmp_path_factory.mktemp("tiny_run")
     code = main(["train-rl", "--timesteps", "300", "--learning-starts", "100", "--eval-every",
                  "150", "--seed", "3", "--out", str(out), "--no-progress"])
@@ -125,8 +142,8 @@ def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
 def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
     import torch
 
-    from riskmpc.agents.rl.weights import (NumpyActor, build_sac_policy, force_space,
-                                           read_policy_arrays, read_policy_state)
+    from riskmpc.agents.rl.policy_archive import (NumpyActor, build_sac_policy, force_space,
+                                                  read_policy_arrays, read_policy_state)
 
     actor = build_sac_policy(read_policy_state(tiny_run / "model.zip"), force_space(10.0)).actor
     fast = NumpyActor(read_policy_arrays(tiny_run / "model.zip"))
@@ -139,6 +156,7 @@ def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
         np.testing.assert_allclose(got_log_std, s, rtol=1e-5, atol=1e-6)
 
 
+@needs_sb3
 def test_unknown_algorithm_is_a_clear_cli_error(tmp_path: Path, capsys):
     assert main(["train-rl", "--algo", "dqn", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "continuous actions" in capsys.readouterr().err
@@ -172,6 +190,7 @@ def test_stochastic_policy_is_reproducible_by_seed():
     assert not np.array_equal(first, _rollout_actions(agent, seed=2))
 
 
+@needs_sb3
 def test_sb3_evaluate_policy_drives_the_agent_and_sees_the_env_reward():
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
@@ -205,6 +224,7 @@ def test_the_payload_is_real(tmp_path: Path):
     assert marker.exists()  # so its absence below means the loader never unpickled it
 
 
+@needs_sb3
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol")  # the raw-pickle case
 def test_malicious_archive_is_refused_without_running_code(tmp_path: Path):
     import torch
@@ -234,6 +254,7 @@ def test_malicious_data_entry_is_never_read(tmp_path: Path):
     assert not marker.exists()
 
 
+@needs_sb3
 def test_model_for_other_spaces_is_refused(tmp_path: Path):
     from stable_baselines3 import SAC, TD3
 
@@ -261,7 +282,7 @@ def test_config_is_validated():
 def test_torch_free_reader_equals_torch_load(tiny_run: Path):
     import torch
 
-    from riskmpc.agents.rl.weights import read_policy_arrays
+    from riskmpc.agents.rl.policy_archive import read_policy_arrays
 
     for path in (shipped_policy_path(), tiny_run / "model.zip"):
         with zipfile.ZipFile(path) as archive:
@@ -275,7 +296,7 @@ def test_torch_free_reader_equals_torch_load(tiny_run: Path):
 
 def test_acting_needs_neither_torch_nor_sb3_but_training_names_the_extra(monkeypatch):
     from riskmpc.agents.rl import agent as sac_module
-    from riskmpc.agents.rl.weights import read_policy_state
+    from riskmpc.agents.rl.policy_archive import read_policy_state
 
     sac_module._load_actor.cache_clear()
     expected = _rollout_actions(make_agent("sac", MODEL), 0)

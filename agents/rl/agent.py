@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.rl.features import policy_features
-from riskmpc.agents.rl.weights import NumpyActor, read_policy_arrays
+from riskmpc.agents.rl.policy_archive import NumpyActor, read_policy_arrays
 from riskmpc.envs.model import CartPoleModel
 
 SHIPPED_POLICY = "policies/sac_hidden_cartpole.zip"
@@ -35,7 +35,7 @@ def _load_actor(path: str, mtime_ns: int, size: int) -> NumpyActor:
 class SACAgent(BaseAgent):
     """Soft actor-critic policy ``u = pi(features(x))``, memoryless (no estimator).
 
-    Loaded weights-only (see :mod:`riskmpc.agents.rl.weights`), so a crafted archive
+    Loaded weights-only (see :mod:`riskmpc.agents.rl.policy_archive`), so a crafted archive
     cannot run code, and without torch or stable-baselines3 (training needs the ``rl``
     extra, acting does not). Inference is a NumPy forward pass of the actor.
     """

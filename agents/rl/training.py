@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 import riskmpc.envs
 from riskmpc.agents.rl.features import (PolicyFeatures, RewardScale, TrainingCost,
                                         policy_features)
-from riskmpc.agents.rl.sb3 import import_sb3
+from riskmpc.agents.rl.sb3_import import import_sb3
 
 OFF_POLICY = ("sac", "td3", "ddpg")
 CURVE_FIELDS = ("timesteps", "wall_s", "mean_cost", "std_cost", "success_rate",

@@ -27,7 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from riskmpc.agents.rl.features import FEATURE_DIM, feature_space
-from riskmpc.agents.rl.sb3 import import_sb3
+from riskmpc.agents.rl.sb3_import import import_sb3
 
 WEIGHTS_ENTRY = "policy.pth"
 #: SB3's clamp of the SAC actor's log standard deviation (``sac.policies.LOG_STD_MIN/MAX``).
