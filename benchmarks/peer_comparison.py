@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from riskmpc.agents.mpc.peer_casadi import HESSIANS
+from riskmpc.agents.mpc.peer_casadi import HESSIANS, RiskAverseIpoptMPC
 from riskmpc.evaluation.bench import machine, step_stats
 from riskmpc.evaluation.episode import run_task, tasks_for
 from riskmpc.evaluation.presets import RunConfig, load_run_config
@@ -42,13 +42,16 @@ METRICS = ("total_cost", "tracking_error", "violations", "success", "solver_fail
 
 
 def paired_config(preset: str, episodes: int, seed: int, theta: str, hessian: str) -> RunConfig:
-    """The preset's run with both agents on the ``risk-averse`` config (the peer with IPOPT's
-    ``hessian``); ``theta`` "prior" draws the true theta per episode."""
+    """The preset's run with both agents on the ``risk-averse`` config (the peer without the
+    L-BFGS-B keys it refuses, with IPOPT's ``hessian``); ``theta`` "prior" draws the true
+    theta per episode."""
     config, _ = load_run_config(preset, agents=list(AGENTS), episodes=episodes, seed=seed)
     ours = dict(config.agent_configs.get(AGENTS[0], {}))
     env = dataclasses.replace(config.env, params=None) if theta == "prior" else config.env
     return dataclasses.replace(config, env=env, agent_configs={
-        AGENTS[0]: ours, AGENTS[1]: {**ours, "ipopt_hessian": hessian}})
+        AGENTS[0]: ours,
+        AGENTS[1]: {**{k: v for k, v in ours.items() if k not in RiskAverseIpoptMPC.ignored_keys},
+                    "ipopt_hessian": hessian}})
 
 
 def summary(records: list[dict[str, Any]], act_times: dict[str, list[float]], dt: float) -> dict:
