@@ -6,11 +6,14 @@ third-party package adds an agent with one entry point::
     [project.entry-points."riskmpc.agents"]
     my-agent = "my_package.module:MyAgent"
 
-The object behind the entry point is called as ``obj(model, **config)``.
+The object behind the entry point is called as ``obj(model, **config)``. A plug-in fails
+alone, whatever it raises, ``SystemExit`` and any other ``BaseException`` too (see
+:func:`is_interrupt`).
 """
 
 from __future__ import annotations
 
+import multiprocessing
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
@@ -40,6 +43,13 @@ class AgentSpec:
     target: str
     distribution: str
     version: str
+
+
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc``, raised by plug-in code, must stop the caller rather than fail the
+    plug-in: only a ``KeyboardInterrupt`` in the main process (Ctrl-C). In a worker
+    process (which ignores Ctrl-C) it is the plug-in's own failure, like ``SystemExit``."""
+    return isinstance(exc, KeyboardInterrupt) and multiprocessing.parent_process() is None
 
 
 def _specs() -> list[AgentSpec]:
@@ -91,7 +101,9 @@ def load_agent_class(name: str) -> Any:
         obj: Any = __import__(module, fromlist=["_"])
         for part in attr.split(".") if attr else ():
             obj = getattr(obj, part)
-    except Exception as exc:  # a broken plug-in must fail alone, with its name
+    except BaseException as exc:  # a broken plug-in must fail alone, with its name
+        if is_interrupt(exc):
+            raise
         raise AgentLoadError(f"agent {name!r} ({spec.target} from {spec.distribution}) "
                              f"failed to load: {type(exc).__name__}: {exc}") from exc
     return obj

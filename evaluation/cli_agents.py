@@ -28,7 +28,8 @@ def run(args: argparse.Namespace) -> int:
                 try:
                     load_agent_class(name)
                 except AgentLoadError as exc:
-                    status = f"BROKEN: {exc.__cause__ or exc}"
+                    cause = exc.__cause__ or exc
+                    status = f"BROKEN: {type(cause).__name__}: {cause}"
                     problems += 1
             rows.append((name, f"{spec.distribution} {spec.version}", spec.target, status))
     header = ("agent", "package", "target", "status")

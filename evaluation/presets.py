@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, list_agents,
-                                     load_agent_class)
+from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, is_interrupt,
+                                     list_agents, load_agent_class)
 from riskmpc.envs.model import CartPoleModel
 
 if sys.version_info >= (3, 11):
@@ -190,7 +190,9 @@ def check_agents(config: RunConfig) -> dict[str, str]:
             cls(model, **kwargs)
         except ConfigError as exc:
             raise PresetError(f"[agent.{name}]: {exc}") from None
-        except Exception as exc:  # a plug-in whose constructor crashes fails alone too
+        except BaseException as exc:  # a plug-in whose constructor crashes fails alone too
+            if is_interrupt(exc):
+                raise
             broken[name] = f"agent {name!r} could not be built: {type(exc).__name__}: {exc}"
     return broken
 

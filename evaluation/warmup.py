@@ -23,7 +23,7 @@ def preload(names: list[str]) -> None:
     for name in names:
         try:
             preload_agent(name)
-        except Exception:
+        except BaseException:  # even SystemExit or KeyboardInterrupt: the server must live
             pass
 
 
