@@ -4,17 +4,26 @@ and ``dask`` (a Dask cluster, from the ``cluster`` extra).
 Every backend runs :func:`riskmpc.evaluation.episode.run_task` and yields its outcomes in
 completion order; the caller writes them, keyed by (agent, episode), so a task that runs
 twice (Dask after a worker loss) is harmless. Results do not depend on the backend: seeds
-come from the task alone.
+come from the task alone. Tasks are taken from the caller's iterable a few at a time
+(a bounded number in flight), so a long run holds neither all tasks nor all outcomes.
+
+The process backend (:mod:`riskmpc.evaluation.workers`) survives a worker that dies and
+leaves no process behind when the run's process is killed. The serial backend runs
+everything in this process: an agent that kills its process (``os._exit``, a segfault)
+ends the run there, and ``--resume`` goes on after it.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import signal
+from collections.abc import Iterable, Iterator
+from multiprocessing.context import BaseContext
+from typing import Any
 
 from riskmpc.evaluation.episode import Outcome, Task, run_task
+from riskmpc.evaluation.workers import DEPTH, run_pool
 
 BACKENDS = ("serial", "process", "dask")
 #: One thread per worker: the workers are the parallelism.
@@ -40,9 +49,12 @@ def check_backend(backend: str, workers: int | None, scheduler: str | None) -> N
         raise ValueError(f"workers must be >= 1, got {workers}")
 
 
-def run_tasks(tasks: list[Task], backend: str = "process", *, workers: int | None = None,
+def run_tasks(tasks: Iterable[Task], backend: str = "process", *, workers: int | None = None,
               scheduler: str | None = None) -> Iterator[Outcome]:
     """Run ``tasks`` on ``backend``; yields each :class:`Outcome` as it finishes.
+
+    The returned iterator is a generator: a caller that stops before the end (an
+    exception, Ctrl-C) should ``close()`` it, which stops the workers at once.
 
     Args:
         workers: processes for ``process`` and for a local Dask cluster (default: cores).
@@ -50,12 +62,10 @@ def run_tasks(tasks: list[Task], backend: str = "process", *, workers: int | Non
             ``dask``. Without it a local cluster of ``workers`` processes is started.
     """
     check_backend(backend, workers, scheduler)
-    if not tasks:
-        return iter(())
     if backend == "serial":
         return (run_task(t) for t in tasks)
     if backend == "process":
-        return _run_process(tasks, workers or default_workers())
+        return run_pool(tasks, fork_context(), workers or default_workers())
     return _run_dask(tasks, workers or default_workers(), scheduler)
 
 
@@ -76,39 +86,40 @@ def start_fork_server(agents: list[str]) -> None:
     """
     if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
         return
-    from multiprocessing import forkserver
-
     from riskmpc.evaluation import warmup
 
-    _limit_threads()  # inherited by the server and the workers
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["riskmpc.evaluation.episode", warmup.__name__])
     os.environ[warmup.VARIABLE] = ",".join(agents)
     try:
-        forkserver.ensure_running()  # the server starts with this environment
+        fork_context([warmup.__name__])  # the server starts with this environment
     finally:
         os.environ.pop(warmup.VARIABLE, None)
 
 
-def _run_process(tasks: list[Task], workers: int) -> Iterator[Outcome]:
-    _limit_threads()  # inherited by the workers, which import numpy afresh
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        context = multiprocessing.get_context("forkserver")
-        # workers fork from a server that has imported the harness once (cheap start);
-        # no effect if start_fork_server already started it
-        context.set_forkserver_preload(["riskmpc.evaluation.episode"])
-    else:  # pragma: no cover - not on Linux
-        context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=context)
+def fork_context(preload: list[str] | None = None) -> BaseContext:
+    """The multiprocessing context of the process backend, its fork server running.
+
+    Workers fork from a server that has imported the harness (and ``preload``) once, for
+    a cheap start; if this process runs a server already, it is kept as it is. The
+    server and the resource tracker start with Ctrl-C blocked (and then ignore it):
+    they stop when this process does, and a Ctrl-C during their start-up makes no
+    traceback of theirs. Without fork servers (not Linux): the ``spawn`` context.
+    """
+    _limit_threads()  # inherited by the server and the workers
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
+        return multiprocessing.get_context("spawn")
+    from multiprocessing import forkserver
+
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["riskmpc.evaluation.episode", *(preload or [])])
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        futures = [pool.submit(run_task, t) for t in tasks]
-        for future in as_completed(futures):
-            yield future.result()
+        forkserver.ensure_running()  # starts the resource tracker too
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+    return context
 
 
-def _run_dask(tasks: list[Task], workers: int, scheduler: str | None) -> Iterator[Outcome]:
+def _run_dask(tasks: Iterable[Task], workers: int, scheduler: str | None) -> Iterator[Outcome]:
     try:
         from dask.distributed import Client, LocalCluster, as_completed as dask_completed
     except ImportError as exc:
@@ -120,12 +131,27 @@ def _run_dask(tasks: list[Task], workers: int, scheduler: str | None) -> Iterato
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None)
     client = Client(scheduler if scheduler is not None else cluster)
+    todo = iter(tasks)
     try:
         # impure: a retried task must run again, not be deduplicated by Dask's key
-        futures = [client.submit(run_task, t, pure=False) for t in tasks]
-        for future in dask_completed(futures):
-            yield future.result()
+        in_flight = dask_completed([client.submit(run_task, t, pure=False)
+                                    for t in _take(todo, DEPTH * max(workers, _cores(client)))])
+        for future in in_flight:
+            outcome = future.result()
+            future.release()  # the cluster may forget it now
+            for task in _take(todo, 1):
+                in_flight.add(client.submit(run_task, task, pure=False))
+            yield outcome
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _cores(client: Any) -> int:
+    """Threads of the cluster behind a Dask ``client``."""
+    return sum(client.nthreads().values())
+
+
+def _take(iterator: Iterator[Task], count: int) -> list[Task]:
+    return [task for _, task in zip(range(count), iterator)]

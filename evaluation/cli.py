@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from importlib import metadata
 
+from riskmpc.evaluation.interrupts import exit_code, handling_signals, signal_name
+
 SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
                                      "riskmpc.evaluation.cli_evaluate",
                                      "riskmpc.evaluation.cli_report",
@@ -33,17 +35,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``riskmpc`` console script; returns the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not hasattr(args, "func"):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    """Entry point of the ``riskmpc`` console script; returns the exit code.
+
+    SIGINT and SIGTERM stop any command with one line and exit code 130 or 143 (see
+    :mod:`riskmpc.evaluation.interrupts`), whenever they arrive, start-up included.
+    """
+    with handling_signals():
+        try:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            if not hasattr(args, "func"):
+                parser.print_help()
+                return 2
+            return int(args.func(args) or 0)
+        except KeyboardInterrupt as exc:
+            print(f"riskmpc: interrupted ({signal_name(exc)})", file=sys.stderr)
+            return exit_code(exc)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,9 +2,11 @@
 
 :func:`run_task` is the unit of work of every backend. It depends only on its
 :class:`Task` (seeds come from the root seed and the episode index), never raises for a
-failing agent (the error is returned as the result) and builds a fresh agent per episode,
-so no state leaks from one episode to the next; numba-compiled code is compiled once per
-worker process because the pools keep their processes.
+failing agent (the error is returned as the result, also for a ``SystemExit`` or another
+``BaseException`` of a plug-in; only a ``KeyboardInterrupt`` in the main process goes
+through) and builds a fresh agent per episode, so no state leaks from one episode to the
+next; numba-compiled code is compiled once per worker process because the pools keep
+their processes.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import functools
 import time
 import traceback
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import riskmpc.envs  # noqa: F401  (registers the environment in this process)
-from riskmpc.agents.registry import load_agent_class
+from riskmpc.agents.registry import is_interrupt, load_agent_class
 from riskmpc.envs import ENV_ID
 from riskmpc.evaluation.metrics import episode_metrics
 from riskmpc.evaluation.presets import EnvSpec, RunConfig
@@ -47,11 +50,17 @@ class Outcome:
     trajectory: Trajectory | None
 
 
-def tasks_for(config: RunConfig, keys: list[tuple[str, int]]) -> list[Task]:
-    """Tasks of the ``(agent, episode)`` pairs ``keys`` of ``config``."""
-    return [Task(agent=a, episode=e, seed=config.seed, max_steps=config.max_steps,
-                 env=config.env, agent_config=dict(config.agent_configs.get(a, {})))
-            for a, e in keys]
+def iter_tasks(config: RunConfig, keys: Iterable[tuple[str, int]]) -> Iterator[Task]:
+    """Tasks of the ``(agent, episode)`` pairs ``keys`` of ``config``, made one at a time
+    (a long run never holds all of them)."""
+    for a, e in keys:
+        yield Task(agent=a, episode=e, seed=config.seed, max_steps=config.max_steps,
+                   env=config.env, agent_config=dict(config.agent_configs.get(a, {})))
+
+
+def tasks_for(config: RunConfig, keys: Iterable[tuple[str, int]]) -> list[Task]:
+    """Tasks of the ``(agent, episode)`` pairs ``keys`` of ``config``, as a list."""
+    return list(iter_tasks(config, keys))
 
 
 @functools.lru_cache(maxsize=4)
@@ -73,13 +82,13 @@ def preload_agent(name: str) -> None:
     _agent_class(name)
 
 
-def run_task(task: Task) -> Outcome:
-    """Run one episode; an exception of the agent becomes an error record."""
+def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]:
+    """The record's fields known before the agent acts, the env reset for the episode,
+    its first observation and the true theta."""
     seeds = episode_seeds(task.seed, task.episode)
     record: dict[str, Any] = {"agent": task.agent, "episode": task.episode,
                               "seeds": {"env": seeds.env, "theta": seeds.theta,
                                         "agent": seeds.agent}, "oracle": False}
-    start = time.perf_counter()
     env = _make_env(task.env, task.max_steps)
     model = env.unwrapped.model
     theta = task.env.params if task.env.params is not None else draw_theta(seeds, model)
@@ -87,6 +96,20 @@ def run_task(task: Task) -> Outcome:
                                                 "initial_state": task.env.initial_state})
     theta_true = env.unwrapped.hidden_params.as_array()
     record["theta_true"] = theta_true.tolist()
+    return record, env, obs, theta_true
+
+
+def _failed(record: dict[str, Any], error: str, trace: str | None, start: float) -> Outcome:
+    record.update(status="error", error=error, traceback=trace, metrics=None,
+                  wall_time=time.perf_counter() - start)
+    return Outcome(record, None)
+
+
+def run_task(task: Task) -> Outcome:
+    """Run one episode; an exception of the agent becomes an error record."""
+    start = time.perf_counter()
+    record, env, obs, theta_true = _start(task)
+    model = env.unwrapped.model
     try:
         cls = _agent_class(task.agent)
         oracle = bool(getattr(cls, "requires_true_params", False))
@@ -94,16 +117,30 @@ def run_task(task: Task) -> Outcome:
         kwargs = dict(task.agent_config)
         if oracle:
             kwargs["params"] = tuple(theta_true.tolist())
-        traj = _rollout(cls(model, **kwargs), env, obs, theta_true, seeds.agent)
-    except Exception as exc:  # the agent fails alone; its error is the result
-        record.update(status="error", error=f"{type(exc).__name__}: {exc}",
-                      traceback=traceback.format_exc(limit=-8), metrics=None,
-                      wall_time=time.perf_counter() - start)
-        return Outcome(record, None)
+        traj = _rollout(cls(model, **kwargs), env, obs, theta_true, record["seeds"]["agent"])
+    except BaseException as exc:  # the agent fails alone, even by SystemExit
+        if is_interrupt(exc):
+            raise  # Ctrl-C in the main process (serial backend) stops the run
+        return _failed(record, f"{type(exc).__name__}: {exc}",
+                       traceback.format_exc(limit=-8), start)
     record.update(status="ok", error=None, steps=len(traj.actions),
                   metrics=episode_metrics(traj, model.dt),
                   wall_time=time.perf_counter() - start)
     return Outcome(record, traj)
+
+
+def failed_outcome(task: Task, error: str) -> Outcome:
+    """The error record of ``task`` when it could not run at all (its worker process
+    died): the same fields as a failure inside :func:`run_task`, without a traceback.
+    ``oracle`` is set as :func:`run_task` sets it, if the agent's class loads here."""
+    start = time.perf_counter()
+    record, _, _, _ = _start(task)
+    try:
+        record["oracle"] = bool(getattr(_agent_class(task.agent), "requires_true_params",
+                                        False))
+    except Exception:  # the class loaded in the worker; here it need not
+        pass
+    return _failed(record, error, None, start)
 
 
 def _rollout(agent: Any, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,

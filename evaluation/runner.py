@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_server
-from riskmpc.evaluation.episode import tasks_for
+from riskmpc.evaluation.episode import iter_tasks
 from riskmpc.evaluation.presets import RunConfig, check_agents
 from riskmpc.evaluation.store import ResultsStore
+from riskmpc.evaluation.trajectory import Trajectory
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,18 @@ class RunResult:
     notes: tuple[str, ...]
 
 
+class RunAborted(RuntimeError):
+    """The run stopped on an OS error (a full disk, a folder made read-only) after its
+    results folder was made: the finished episodes are kept there, and ``--resume``
+    completes the run once the cause is fixed. The message names the path."""
+
+
+def os_error_message(exc: OSError, where: Path | None) -> str:
+    """One line for an OS error: the path it names (else ``where``), then the cause."""
+    path = exc.filename if exc.filename is not None else where
+    return f"{exc.strerror or exc}" if path is None else f"{path}: {exc.strerror or exc}"
+
+
 def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
              workers: int | None = None, scheduler: str | None = None, resume: bool = False,
              progress: bool = True, log: Callable[[str], None] | None = None) -> RunResult:
@@ -43,6 +58,12 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     :class:`~riskmpc.evaluation.presets.PresetError` before anything runs); an agent
     that cannot be loaded fails its own episodes. With ``resume``, ``out`` must exist
     and hold a run of the same config; without it, ``out`` must not hold a run.
+
+    Raises:
+        OSError: ``out`` cannot be made or opened (names a file, a read-only place).
+        RunAborted: an OS error while the run was writing (see there).
+        KeyboardInterrupt: Ctrl-C (or SIGTERM, see :mod:`riskmpc.evaluation.interrupts`);
+            the workers are stopped and the finished episodes are kept.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     check_backend(backend, workers, scheduler)
@@ -55,6 +76,10 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
                            for name, msg in broken.items()]
     try:
         return _run(config, store, notes, backend, workers, scheduler, progress, log)
+    except OSError as exc:
+        raise RunAborted(f"{os_error_message(exc, store.root)}; the finished episodes are "
+                         f"kept in {store.root}: fix that, then complete the run with --resume"
+                         ) from exc
     finally:
         store.close()
 
@@ -65,23 +90,14 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
     for note in notes:
         log(note)
     done = store.done()
-    keys = [(a, e) for e in range(config.episodes) for a in config.agents if (a, e) not in done]
     ran = 0
     failed_agents: dict[str, int] = {}
-    bar = _progress(len(keys), progress)
+    bar = _progress(sum(1 for _ in _missing(config, done)), progress)
     try:
-        for outcome in run_tasks(tasks_for(config, keys), backend, workers=workers,
-                                 scheduler=scheduler):
-            if not store.add(outcome.record, outcome.trajectory):
-                continue
-            ran += 1
-            rec = outcome.record
-            if rec["status"] != "ok":
-                failed_agents[rec["agent"]] = failed_agents.get(rec["agent"], 0) + 1
-                if failed_agents[rec["agent"]] == 1:  # the first error of an agent, not all
-                    bar.write(f"{rec['agent']} episode {rec['episode']} failed: {rec['error']}",
-                              file=sys.stderr)
-            bar.update(1)
+        with closing(run_tasks(iter_tasks(config, _missing(config, done)), backend,
+                               workers=workers, scheduler=scheduler)) as outcomes:
+            for outcome in outcomes:
+                ran += _store(store, outcome.record, outcome.trajectory, failed_agents, bar)
     finally:
         bar.close()
     for agent, count in failed_agents.items():
@@ -89,6 +105,26 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
     failed_total = sum(r["status"] != "ok" for r in store.records())
     return RunResult(out=store.root, ran=ran, failed=sum(failed_agents.values()),
                      skipped=len(done), failed_total=failed_total, notes=tuple(notes))
+
+
+def _missing(config: RunConfig, done: set[tuple[str, int]]) -> Iterator[tuple[str, int]]:
+    """The (agent, episode) pairs of ``config`` without a record, episode by episode."""
+    return ((a, e) for e in range(config.episodes) for a in config.agents if (a, e) not in done)
+
+
+def _store(store: ResultsStore, rec: dict[str, Any], trajectory: Trajectory | None,
+           failed_agents: dict[str, int], bar: Any) -> int:
+    """Store one outcome (1) or skip a duplicate (0); the first error of each agent is
+    written out, not all."""
+    if not store.add(rec, trajectory):
+        return 0
+    if rec["status"] != "ok":
+        failed_agents[rec["agent"]] = failed_agents.get(rec["agent"], 0) + 1
+        if failed_agents[rec["agent"]] == 1:
+            bar.write(f"{rec['agent']} episode {rec['episode']} failed: {rec['error']}",
+                      file=sys.stderr)
+    bar.update(1)
+    return 1
 
 
 def _progress(total: int, enabled: bool):

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -20,6 +22,10 @@ from riskmpc.agents.base import BaseAgent, ConfigError
 TEST_AGENTS = {"swingup": "test_harness_agents:SwingUpAgent",
                "failing": "test_harness_agents:FailingAgent",
                "truth": "test_harness_agents:TruthAgent"}
+#: Agents that end their process or raise SystemExit (``test_crash``).
+CRASHING_AGENTS = {"zero": "test_harness_agents:ZeroForce", "exits": "test_harness_agents:Exits",
+                   "system-exits": "test_harness_agents:SystemExits",
+                   "killed-once": "test_harness_agents:KilledOnce"}
 
 
 def install_distribution(root: Path, name: str, entry_points: dict[str, str],
@@ -113,3 +119,50 @@ class TruthAgent(SwingUpAgent):
 
     def diagnostics(self) -> dict:
         return {"estimate": self.params}
+
+
+class ZeroForce(BaseAgent):
+    """Pushes with 0 N; the reference the crashing agents below are compared with."""
+
+    name = "zero"
+
+    def _reset(self, observation: np.ndarray, seed: int | None) -> None:
+        self._k = 0
+
+    def _act(self, x: np.ndarray) -> float:
+        self._k += 1
+        if self._k == 3:
+            self.third_action()
+        return 0.0
+
+    def third_action(self) -> None:
+        """What the agent does at its 3rd action besides pushing with 0 N: nothing."""
+
+
+class Exits(ZeroForce):
+    """Ends its process at its 3rd action, as a plug-in calling ``os._exit`` would."""
+
+    def third_action(self) -> None:
+        os._exit(3)
+
+
+class SystemExits(ZeroForce):
+    """Raises ``SystemExit(4)`` at its 3rd action."""
+
+    def third_action(self) -> None:
+        raise SystemExit(4)
+
+
+class KilledOnce(ZeroForce):
+    """Its process is killed (SIGKILL, as by the OOM killer) at its 3rd action while the
+    file ``marker`` does not exist, which it creates: once per run."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        marker: str = ""
+
+    def third_action(self) -> None:
+        marker = Path(self.config.marker)
+        if not marker.exists():
+            marker.touch()
+            os.kill(os.getpid(), signal.SIGKILL)

@@ -1,0 +1,240 @@
+"""The process backend's pool of worker processes.
+
+Each worker is a process with its own pipe to the parent and at most :data:`DEPTH` tasks
+sent ahead, so the parent always knows which task a worker was running, and holds only
+``workers x DEPTH`` tasks and no outcome it has handed on (memory stays flat however many
+episodes a run has).
+
+Failures, and what the pool does:
+
+- A worker dies (OOM kill, a segfault in compiled code, a plug-in calling ``os._exit``):
+  the task it was running runs once more in a fresh worker; if that worker dies too, the
+  task becomes an error record ("worker died: signal 9 (SIGKILL)", see
+  :func:`~riskmpc.evaluation.episode.failed_outcome`) and the run goes on. Tasks that were
+  only queued on it are sent elsewhere, not counted as attempts.
+- The parent dies (``kill -9``): nothing of the pool outlives it. Each worker closes its
+  copy of the fork server's "alive" pipe (so the fork server sees the parent go and
+  exits), asks the kernel for SIGKILL when the fork server dies (``PR_SET_PDEATHSIG``,
+  Linux), and runs a watchdog thread on a pipe whose only writer is the parent (every
+  platform). Workers ignore Ctrl-C: the parent decides.
+- The parent stops early (Ctrl-C, SIGTERM, an error while storing): :meth:`WorkerPool.close`
+  terminates the workers and waits at most a second for each before killing it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from multiprocessing.context import BaseContext
+from multiprocessing.process import BaseProcess
+
+from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
+
+#: Tasks sent to a worker before it answers: one running, one waiting in its pipe (the
+#: parent stores an outcome while the worker already runs the next task).
+DEPTH = 2
+#: Attempts of a task whose worker died before it is recorded as failed.
+ATTEMPTS = 2
+#: Seconds :meth:`WorkerPool.close` waits for a worker to exit before killing it.
+GRACE = 1.0
+_PR_SET_PDEATHSIG = 1
+
+
+@dataclass
+class _Worker:
+    process: BaseProcess
+    conn: Connection
+    sent: deque[Task] = field(default_factory=deque)  # oldest first: the one running
+
+
+def describe_exit(exitcode: int | None) -> str:
+    """How a worker process ended, for an error record: ``signal 9 (SIGKILL)``,
+    ``exit code 3``."""
+    if exitcode is None:
+        return "unknown exit status"
+    if exitcode < 0:
+        try:
+            return f"signal {-exitcode} ({signal.Signals(-exitcode).name})"
+        except ValueError:
+            return f"signal {-exitcode}"
+    return f"exit code {exitcode}"
+
+
+class WorkerPool:
+    """Up to ``size`` worker processes of ``context`` running tasks (see the module
+    docstring)."""
+
+    def __init__(self, context: BaseContext, size: int) -> None:
+        self._context = context
+        self._size = size
+        self._alive_r, self._alive_w = context.Pipe(duplex=False)
+        self._workers: list[_Worker] = []
+        self._started = 0
+        self._todo: Iterator[Task] = iter(())
+        self._again: deque[Task] = deque()  # sent before new tasks: requeued or retried
+        self._deaths: dict[tuple[str, int], int] = {}
+
+    def run(self, tasks: Iterable[Task]) -> Iterator[Outcome]:
+        """Run ``tasks``; yields each outcome as it arrives (completion order). At most
+        ``size x DEPTH`` tasks are taken from ``tasks`` ahead of their outcomes."""
+        self._todo = iter(tasks)
+        while True:
+            self._fill()
+            if not any(w.sent for w in self._workers):  # nothing running, nothing left
+                return
+            ready = set(wait([w.conn for w in self._workers]
+                             + [w.process.sentinel for w in self._workers]))
+            for worker in list(self._workers):
+                if worker.conn in ready:
+                    try:
+                        outcome: Outcome | None = worker.conn.recv()
+                    except (EOFError, OSError):  # it died (perhaps while answering)
+                        outcome = None
+                    if outcome is not None:
+                        worker.sent.popleft()
+                        self._send_more(worker)
+                        yield outcome
+                        continue
+                if worker.conn in ready or worker.process.sentinel in ready:
+                    failed = self._bury(worker)
+                    if failed is not None:
+                        yield failed
+
+    def _take(self) -> Task | None:
+        return self._again.popleft() if self._again else next(self._todo, None)
+
+    def _fill(self) -> None:
+        """Start workers while tasks are waiting (one task each first, so that a short
+        run spreads over all of them), then top every worker up to DEPTH tasks."""
+        while len(self._workers) < self._size:
+            task = self._take()
+            if task is None:
+                break
+            self._again.appendleft(task)
+            self._send_more(self._start(), 1)
+        for worker in self._workers:
+            self._send_more(worker)
+
+    def _send_more(self, worker: _Worker, depth: int = DEPTH) -> None:
+        while len(worker.sent) < depth:
+            task = self._take()
+            if task is None:
+                return
+            worker.sent.append(task)
+            try:
+                worker.conn.send(task)
+            except OSError:  # it died meanwhile: _bury sees to what it held
+                return
+
+    def _start(self) -> _Worker:
+        parent_conn, child_conn = self._context.Pipe(duplex=True)
+        self._started += 1
+        process = self._context.Process(target=_worker_main, args=(child_conn, self._alive_r),
+                                        name=f"riskmpc-worker-{self._started}", daemon=True)
+        process.start()
+        child_conn.close()
+        worker = _Worker(process, parent_conn)
+        self._workers.append(worker)
+        return worker
+
+    def _bury(self, worker: _Worker) -> Outcome | None:
+        """Remove a dead worker. The task it was running runs again, or, at its last
+        attempt, becomes the returned error outcome; tasks only queued on it are sent
+        elsewhere (not an attempt)."""
+        self._workers.remove(worker)
+        worker.conn.close()
+        _stop(worker.process)
+        if not worker.sent:
+            return None
+        task = worker.sent.popleft()
+        self._again.extendleft(reversed(worker.sent))
+        key = (task.agent, task.episode)
+        self._deaths[key] = self._deaths.get(key, 0) + 1
+        if self._deaths[key] < ATTEMPTS:
+            self._again.appendleft(task)  # once more, in a fresh worker
+            return None
+        del self._deaths[key]
+        return failed_outcome(task, f"worker died: {describe_exit(worker.process.exitcode)} "
+                                    "(also when rerun in a fresh process)")
+
+    def close(self) -> None:
+        """Stop every worker: idle ones exit at the closed pipe, busy ones are
+        terminated; any still alive after :data:`GRACE` seconds is killed."""
+        for worker in self._workers:
+            worker.conn.close()
+            if worker.sent:
+                worker.process.terminate()
+        deadline = time.monotonic() + GRACE
+        for worker in self._workers:
+            _stop(worker.process, max(0.0, deadline - time.monotonic()))
+        self._workers.clear()
+        self._alive_w.close()
+        self._alive_r.close()
+
+
+def _stop(process: BaseProcess, grace: float = GRACE) -> None:
+    """Wait up to ``grace`` seconds for ``process`` to exit, then kill it."""
+    process.join(grace)
+    if process.exitcode is None:
+        process.kill()
+        process.join(GRACE)
+
+
+def run_pool(tasks: Iterable[Task], context: BaseContext, size: int) -> Iterator[Outcome]:
+    """Run ``tasks`` on a :class:`WorkerPool`; the pool is closed when the iterator is
+    exhausted or closed (a caller that stops early should close it)."""
+    pool = WorkerPool(context, size)
+    try:
+        yield from pool.run(tasks)
+    finally:
+        pool.close()
+
+
+def _worker_main(conn: Connection, alive: Connection) -> None:
+    """A worker: answer each task received on ``conn`` with its outcome, until the
+    parent closes the pipe."""
+    _tie_to_parent(alive)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    while True:
+        try:
+            task = conn.recv()
+        except EOFError:
+            return
+        try:
+            conn.send(run_task(task))
+        except OSError:  # the parent is gone
+            return
+
+
+def _tie_to_parent(alive: Connection) -> None:
+    """Make this worker die with the run (see the module docstring)."""
+    from multiprocessing import forkserver
+
+    server = forkserver._forkserver  # noqa: SLF001 - its alive fd, inherited by children
+    if server._forkserver_alive_fd is not None:
+        os.close(server._forkserver_alive_fd)
+        server._forkserver_alive_fd = None
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        # SIGKILL when the fork server (this process's parent) exits: it does when the
+        # run's process dies, and a worker stuck in compiled code cannot run the watchdog
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    threading.Thread(target=_watch, args=(alive,), name="riskmpc-watchdog", daemon=True).start()
+
+
+def _watch(alive: Connection) -> None:
+    """Exit this process when the run's process is gone: nothing is ever written to
+    ``alive``, so a read returns only at end of file, when its one writer has exited."""
+    try:
+        alive.recv_bytes()
+    except (EOFError, OSError):
+        pass
+    os._exit(1)

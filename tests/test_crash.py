@@ -1,0 +1,276 @@
+"""Processes and the OS failing: dead workers, plug-ins that exit, signals, OS errors.
+
+The crashing agents of ``test_harness_agents`` are installed as a plug-in; runs
+go through the CLI in subprocesses (each in its own session, so that every process of a
+run can be found and counted) or through :func:`riskmpc.evaluation.cli.main` here.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from riskmpc.evaluation.cli import main
+
+TESTS = Path(__file__).parent
+sys.path.insert(0, str(TESTS))
+try:
+    from test_harness_agents import CRASHING_AGENTS, TEST_AGENTS, install_distribution
+finally:
+    sys.path.remove(str(TESTS))
+
+TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
+
+
+@pytest.fixture()
+def site(tmp_path):
+    """A folder with the crashing agents, the harness's test agents and a tiny preset."""
+    install_distribution(tmp_path, "riskmpc-crashing", CRASHING_AGENTS)
+    install_distribution(tmp_path, "riskmpc-exits-on-import", {"exit-import": "riskmpc_eoi:A"},
+                         {"riskmpc_eoi": "raise SystemExit('plug-in says goodbye')\n"})
+    install_distribution(tmp_path, "harness-test-agents", TEST_AGENTS)
+    (tmp_path / "tiny.toml").write_text(TINY)
+    return tmp_path
+
+
+def _env(site: Path) -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(TESTS)]))
+
+
+def riskmpc(site: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", *args], cwd=site,
+                          env=_env(site), capture_output=True, text=True, timeout=180)
+
+
+def records(folder: Path) -> dict[tuple[str, int], dict]:
+    lines = (folder / "results.jsonl").read_text().splitlines()
+    return {(r["agent"], r["episode"]): r for r in map(json.loads, lines)}
+
+
+def session_processes(sid: int) -> list[int]:
+    """Pids of the live processes in session ``sid`` (Linux /proc; zombies, dead and
+    waiting for init to reap them, left out)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if not entry.name.isdigit() or os.getsid(int(entry.name)) != sid:
+                continue
+            state = (entry / "stat").read_text().rpartition(")")[2].split()[0]
+        except (ProcessLookupError, PermissionError, FileNotFoundError):
+            continue
+        if state != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+# --- plug-ins that end their process ----------------------------------------------------
+def test_a_worker_that_dies_fails_its_episodes_alone(site):
+    res = riskmpc(site, "evaluate", "tiny.toml", "--agents", "zero,exits", "--out", "run",
+                  "--workers", "2", "--no-figures", "--no-progress")
+    assert res.returncode == 1, res.stderr
+    assert "Traceback" not in res.stderr and "BrokenProcessPool" not in res.stderr
+    recs = records(site / "run")
+    assert len(recs) == 4 and (site / "run" / "report.md").is_file()
+    assert all(recs["zero", e]["status"] == "ok" for e in range(2))
+    for e in range(2):
+        assert recs["exits", e]["status"] == "error"
+        assert recs["exits", e]["error"].startswith("worker died: exit code 3")
+        assert recs["exits", e]["theta_true"] == recs["zero", e]["theta_true"]
+
+
+def test_a_worker_killed_once_is_rerun_and_the_run_completes(site):
+    (site / "tiny.toml").write_text(TINY + f'[agent.killed-once]\nmarker = "{site / "m"}"\n')
+    res = riskmpc(site, "evaluate", "tiny.toml", "--agents", "zero,killed-once", "--out", "run",
+                  "--workers", "2", "--no-figures", "--no-progress")
+    assert res.returncode == 0, res.stderr
+    assert (site / "m").exists()  # it was killed once
+    recs = records(site / "run")
+    for e in range(2):
+        assert recs["killed-once", e]["status"] == "ok"
+        assert recs["killed-once", e]["metrics"]["total_cost"] == \
+            recs["zero", e]["metrics"]["total_cost"]
+
+
+@pytest.mark.parametrize("backend", ["serial", "process"])
+def test_system_exit_in_act_fails_the_episode(site, backend):
+    res = riskmpc(site, "evaluate", "tiny.toml", "--agents", "zero,system-exits", "--out", "run",
+                  "--backend", backend, "--no-figures", "--no-progress")
+    assert res.returncode == 1, res.stderr
+    recs = records(site / "run")
+    assert {recs["system-exits", e]["error"] for e in range(2)} == {"SystemExit: 4"}
+    assert all(recs["zero", e]["status"] == "ok" for e in range(2))
+
+
+def test_system_exit_at_import_fails_the_plugin_alone(site):
+    res = riskmpc(site, "agents")
+    assert res.returncode == 1
+    line = next(l for l in res.stdout.splitlines() if l.startswith("exit-import"))
+    assert "BROKEN: SystemExit: plug-in says goodbye" in line
+    assert any(l.startswith("random") and l.endswith("ok") for l in res.stdout.splitlines())
+    res = riskmpc(site, "evaluate", "tiny.toml", "--agents", "zero,exit-import", "--out", "run",
+                  "--no-figures", "--no-progress")
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    recs = records(site / "run")
+    assert "SystemExit: plug-in says goodbye" in recs["exit-import", 0]["error"]
+    assert recs["zero", 0]["status"] == "ok"
+
+
+def test_keyboard_interrupt_of_a_plugin_fails_it_only_in_a_worker(monkeypatch):
+    from riskmpc.agents.registry import is_interrupt
+    from riskmpc.evaluation import workers
+
+    assert is_interrupt(KeyboardInterrupt()) and not is_interrupt(SystemExit(1))
+    monkeypatch.setattr("multiprocessing.parent_process", lambda: object())  # as in a worker
+    assert not is_interrupt(KeyboardInterrupt())
+    assert workers.describe_exit(-9) == "signal 9 (SIGKILL)"
+    assert workers.describe_exit(3) == "exit code 3"
+
+
+# --- the pool ---------------------------------------------------------------------------
+def test_the_pool_takes_few_tasks_ahead():
+    from riskmpc.evaluation.backends import fork_context
+    from riskmpc.evaluation.episode import iter_tasks
+    from riskmpc.evaluation.presets import parse_run_config
+    from riskmpc.evaluation.workers import DEPTH, run_pool
+
+    config, _ = parse_run_config("t", {"episodes": 40, "max_steps": 5, "agents": ["random"]})
+    taken = []
+
+    def tasks():
+        for task in iter_tasks(config, (("random", e) for e in range(40))):
+            taken.append(task.episode)
+            yield task
+
+    ahead = []
+    for n, outcome in enumerate(run_pool(tasks(), fork_context(), 2), start=1):
+        assert outcome.record["status"] == "ok"
+        ahead.append(len(taken) - n)
+    assert len(ahead) == 40 and max(ahead) <= 2 * DEPTH
+
+
+# --- signals ----------------------------------------------------------------------------
+def _start_run(site: Path, out: str, *extra: str) -> subprocess.Popen:
+    """A process-backend run of slow episodes, in a session of its own."""
+    (site / "slow.toml").write_text('episodes = 6\nagents = ["swingup", "random"]\n[env]\n'
+                                    'params = "prior"\n[agent.swingup]\ndelay = 0.01\n')
+    return subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
+                             "slow.toml", "--out", out, "--workers", "2", "--no-progress",
+                             "--no-figures", *extra], cwd=site, env=_env(site),
+                            start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_results(path: Path, count: int, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists() and len(path.read_bytes().splitlines()) >= count:
+            return
+        time.sleep(0.02)
+    raise AssertionError("the run did not get going")
+
+
+@pytest.mark.parametrize("signum, code, group", [(signal.SIGTERM, 143, False),
+                                                 (signal.SIGINT, 130, True)])
+def test_sigterm_and_sigint_stop_cleanly(site, signum, code, group):
+    """SIGTERM to the run's process (as ``timeout`` sends it) and SIGINT to its process
+    group (Ctrl-C): one line, the code, within 2 s, no process left, results kept
+    (``--resume`` after a kill is tested in ``test_harness``)."""
+    proc = _start_run(site, "run")
+    _wait_for_results(site / "run" / "results.jsonl", 1, proc)
+    sent = time.monotonic()
+    (os.killpg if group else os.kill)(proc.pid, signum)
+    out, err = proc.communicate(timeout=10)  # returns once no process holds the pipes
+    assert time.monotonic() - sent < 2.0
+    assert proc.returncode == code, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"interrupted ({signal.Signals(signum).name})" in err and "--resume" in err
+    time.sleep(0.5)
+    assert session_processes(proc.pid) == []
+    assert len(records(site / "run")) >= 1
+
+
+@pytest.mark.parametrize("delay", [0.6])
+def test_ctrl_c_during_start_up_is_one_line(site, delay):
+    proc = _start_run(site, "run")
+    time.sleep(delay)  # the parent imports, the fork server preloads the agents
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 130, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    time.sleep(0.5)
+    assert session_processes(proc.pid) == []
+
+
+@pytest.mark.slow
+def test_kill_9_of_the_parent_leaves_no_process(site):
+    """``kill -9`` of the run's process mid-run: its workers, fork server and resource
+    tracker exit too, and the pipes it shared with them close (``| cat`` returns)."""
+    for trial in range(3):
+        proc = _start_run(site, f"run{trial}")
+        _wait_for_results(site / f"run{trial}" / "results.jsonl", 1 + 2 * trial, proc)
+        assert len(session_processes(proc.pid)) >= 4  # parent, tracker, server, workers
+        proc.kill()
+        sent = time.monotonic()
+        proc.communicate(timeout=10)
+        assert time.monotonic() - sent < 5.0
+        time.sleep(1.0)
+        assert session_processes(proc.pid) == []
+
+
+# --- OS errors and exit codes -------------------------------------------------------------
+def test_out_naming_a_file_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    assert main(["evaluate", "--agents", "random", "--episodes", "1", "--out", "afile/run",
+                 "--backend", "serial", "--no-figures", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "afile" in err and "Traceback" not in err
+
+
+def test_a_full_disk_during_the_run_exits_3_and_resume_completes(tmp_path, monkeypatch,
+                                                                 capsys):
+    from riskmpc.evaluation.store import ResultsStore
+
+    monkeypatch.chdir(tmp_path)
+    original = ResultsStore.add
+    calls = []
+
+    def add(self, record, trajectory):
+        calls.append(record["episode"])
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return original(self, record, trajectory)
+
+    monkeypatch.setattr(ResultsStore, "add", add)
+    args = ["evaluate", "--agents", "random", "--episodes", "3", "--out", "run", "--backend",
+            "serial", "--no-figures", "--no-progress"]
+    assert main(args) == 3
+    err = capsys.readouterr().err
+    assert "run: No space left on device" in err and "--resume" in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert main(args + ["--resume"]) == 0
+    assert len(records(tmp_path / "run")) == 3
+
+
+def test_debug_shows_the_traceback(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OSError):
+        main(["evaluate", "--agents", "random", "--out", "afile/run", "--debug"])
+
+
+def test_exit_codes_are_documented(capsys):
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for code in ("0 every episode ran", "1 some episode failed", "2 invalid input",
+                 "3 stopped by an OS error", "130 Ctrl-C (SIGINT), 143 SIGTERM"):
+        assert code in text
