@@ -10,7 +10,7 @@ come from the task alone. Tasks are taken from the caller's iterable a few at a 
 The process backend (:mod:`riskmpc.evaluation.workers`) survives a worker that dies and
 leaves no process behind when the run's process is killed. The serial backend runs
 everything in this process: an agent that kills its process (``os._exit``, a segfault)
-ends the run there, and ``--resume`` goes on after it.
+ends the run there (the finished episodes are kept).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from collections.abc import Iterable, Iterator
 from multiprocessing.context import BaseContext
 from typing import Any
 
+from riskmpc.evaluation import lifeline
 from riskmpc.evaluation.episode import Outcome, Task, run_task
 from riskmpc.evaluation.workers import DEPTH, run_pool
 
@@ -101,20 +102,26 @@ def fork_context(preload: list[str] | None = None) -> BaseContext:
     Workers fork from a server that has imported the harness (and ``preload``) once, for
     a cheap start; if this process runs a server already, it is kept as it is. The
     server and the resource tracker start with Ctrl-C blocked (and then ignore it):
-    they stop when this process does, and a Ctrl-C during their start-up makes no
-    traceback of theirs. Without fork servers (not Linux): the ``spawn`` context.
+    they stop when this process does (the server through :mod:`~riskmpc.evaluation.
+    lifeline`, the tracker when its pipe closes), and a Ctrl-C during their start-up
+    makes no traceback of theirs. Without fork servers (not Linux): ``spawn``.
     """
     _limit_threads()  # inherited by the server and the workers
     if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
         return multiprocessing.get_context("spawn")
-    from multiprocessing import forkserver
+    from multiprocessing import forkserver, resource_tracker
 
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["riskmpc.evaluation.episode", *(preload or [])])
+    context.set_forkserver_preload([lifeline.__name__, "riskmpc.evaluation.episode",
+                                    *(preload or [])])
+    # first the tracker: it blocks SIGINT for its own start, then *unblocks* it
+    resource_tracker.ensure_running()
     blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    os.environ[lifeline.VARIABLE] = str(os.getpid())
     try:
-        forkserver.ensure_running()  # starts the resource tracker too
+        forkserver.ensure_running()  # the server inherits the mask and the variable
     finally:
+        os.environ.pop(lifeline.VARIABLE, None)
         signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     return context
 

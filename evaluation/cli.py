@@ -10,7 +10,6 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
-from importlib import metadata
 
 from riskmpc.evaluation.interrupts import exit_code, handling_signals, signal_name
 
@@ -23,6 +22,8 @@ SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
 
 def build_parser() -> argparse.ArgumentParser:
     """The full ``riskmpc`` parser with every subcommand."""
+    from importlib import metadata  # here, not at import: main() guards Ctrl-C sooner
+
     parser = argparse.ArgumentParser(
         prog="riskmpc",
         description="Learning-based, risk-averse MPC on a cart-pole with hidden mass and length.")

@@ -4,8 +4,8 @@
 so SIGTERM (what ``timeout``, Slurm, systemd and ``docker stop`` send) runs the same
 clean-up as Ctrl-C: the workers are stopped, the finished episodes stay, and the exit
 code is 128 + the signal number (130, 143). The first signal makes the process ignore
-both from then on, so a second Ctrl-C cannot break the clean-up, which is bounded
-(:data:`riskmpc.evaluation.workers.GRACE`).
+both from then on, to its exit, so a second Ctrl-C can break neither the clean-up, which
+is bounded (:data:`riskmpc.evaluation.workers.GRACE`), nor the exit.
 """
 
 from __future__ import annotations
@@ -40,13 +40,15 @@ def signal_name(exc: KeyboardInterrupt) -> str:
 @contextmanager
 def handling_signals() -> Iterator[None]:
     """Within the block, SIGINT and SIGTERM raise :class:`Interrupted` (see the module
-    docstring); the previous handlers are restored at its end."""
+    docstring). At its end the previous handlers are restored, unless a signal came:
+    then both stay ignored (the process is on its way out)."""
     previous = {sig: signal.signal(sig, _interrupt) for sig in SIGNALS}
     try:
         yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if signal.getsignal(signal.SIGINT) is _interrupt:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:

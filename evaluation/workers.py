@@ -12,21 +12,20 @@ Failures, and what the pool does:
   task becomes an error record ("worker died: signal 9 (SIGKILL)", see
   :func:`~riskmpc.evaluation.episode.failed_outcome`) and the run goes on. Tasks that were
   only queued on it are sent elsewhere, not counted as attempts.
-- The parent dies (``kill -9``): nothing of the pool outlives it. Each worker closes its
-  copy of the fork server's "alive" pipe (so the fork server sees the parent go and
-  exits), asks the kernel for SIGKILL when the fork server dies (``PR_SET_PDEATHSIG``,
-  Linux), and runs a watchdog thread on a pipe whose only writer is the parent (every
-  platform). Workers ignore Ctrl-C: the parent decides.
+- The parent dies (``kill -9``): nothing of the pool outlives it. The fork server and
+  the workers ask the kernel for SIGKILL when their parent dies (``PR_SET_PDEATHSIG``,
+  Linux, :mod:`~riskmpc.evaluation.lifeline`); each worker also closes its copy of the
+  fork server's "alive" pipe (so the fork server sees the parent go and exits) and runs a
+  watchdog thread on a pipe whose only writer is the parent (every platform). Workers
+  ignore Ctrl-C: the parent decides.
 - The parent stops early (Ctrl-C, SIGTERM, an error while storing): :meth:`WorkerPool.close`
   terminates the workers and waits at most a second for each before killing it.
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
-import sys
 import threading
 import time
 from collections import deque
@@ -37,6 +36,7 @@ from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 
 from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
+from riskmpc.evaluation.lifeline import die_with_parent
 
 #: Tasks sent to a worker before it answers: one running, one waiting in its pipe (the
 #: parent stores an outcome while the worker already runs the next task).
@@ -45,7 +45,6 @@ DEPTH = 2
 ATTEMPTS = 2
 #: Seconds :meth:`WorkerPool.close` waits for a worker to exit before killing it.
 GRACE = 1.0
-_PR_SET_PDEATHSIG = 1
 
 
 @dataclass
@@ -222,11 +221,9 @@ def _tie_to_parent(alive: Connection) -> None:
     if server._forkserver_alive_fd is not None:
         os.close(server._forkserver_alive_fd)
         server._forkserver_alive_fd = None
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(None, use_errno=True)
-        # SIGKILL when the fork server (this process's parent) exits: it does when the
-        # run's process dies, and a worker stuck in compiled code cannot run the watchdog
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    # SIGKILL when the fork server (this process's parent) exits, as it does with the
+    # run's process: a worker stuck in compiled code cannot run the watchdog
+    die_with_parent()
     threading.Thread(target=_watch, args=(alive,), name="riskmpc-watchdog", daemon=True).start()
 
 

@@ -209,6 +209,20 @@ def test_ctrl_c_during_start_up_is_one_line(site, delay):
     assert session_processes(proc.pid) == []
 
 
+def test_lifeline_exits_a_process_whose_parent_is_already_gone():
+    code = ("from riskmpc.evaluation.lifeline import die_with_parent; die_with_parent(1); "
+            "print('alive')")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1 and res.stdout == ""
+
+
+def test_signal_handlers_are_restored_after_a_command(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    assert main(["evaluate", "nopreset"]) == 2
+    assert {sig: signal.getsignal(sig) for sig in before} == before
+
+
 @pytest.mark.slow
 def test_kill_9_of_the_parent_leaves_no_process(site):
     """``kill -9`` of the run's process mid-run: its workers, fork server and resource
