@@ -1,0 +1,340 @@
+"""Stress test of the process backend's process management; prints its figures.
+
+    python benchmarks/stress_processes.py                      # 10/5/5/10 trials
+    python benchmarks/stress_processes.py --parent-kills 20 --worker-kills 10 \\
+        --sigterms 5 --sigints 20 --memory-episodes 10000
+
+Every trial runs ``riskmpc evaluate default --agents random,nominal,risk-averse
+--episodes 4 --workers 2`` (a few seconds) in a session of its own, with its stdout and
+stderr on pipes (as ``subprocess.run(capture_output=True)`` or ``| cat`` hold them), and
+hits it at a random moment:
+
+- ``kill -9`` of the parent (every other trial at any moment, the others once a random
+  number of records is stored): how long until the pipes close (every process that held
+  them has exited), how many processes of the session are alive 5 s after the kill, and
+  whether ``--resume`` completes the folder to exactly the records of an uninterrupted
+  run (every field but the wall-clock ones, trajectories included, bit for bit).
+- ``kill -9`` of one worker: the run must finish by itself (exit 0) with exactly the
+  uninterrupted run's records (the killed episode is rerun in a fresh worker).
+- SIGTERM, to the parent (as ``timeout`` sends it) or to the whole group (systemd,
+  Slurm): exit 143 within 2 s, one line on stderr, no traceback, no process left.
+- SIGINT at any moment from :data:`EARLIEST` on (the fork server's start-up included),
+  to the group (Ctrl-C in a terminal) or to the parent (``timeout -s INT``), half of the
+  trials followed by a second one 0.1-0.4 s later: exit 130 within 2 s of the first, one
+  line, no traceback. A SIGINT that ends the process by the signal itself, silently
+  (return code -2, which a shell shows as 130), is counted apart.
+
+``--memory-episodes N`` adds a run of N ``random`` episodes, sampling the parent's VmRSS
+from its first stored record to its last. Linux only (``/proc``). Trials run one at a
+time; the whole default set takes about 5 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import random
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from riskmpc.evaluation.metrics import METRICS
+from riskmpc.evaluation.store import ResultsStore
+from riskmpc.evaluation.trajectory import Trajectory
+
+RUN = ["default", "--agents", "random,nominal,risk-averse", "--episodes", "4", "--workers",
+       "2", "--no-figures", "--no-progress"]
+#: Seconds allowed from a signal to the exit, and before orphans are counted.
+EXIT_WITHIN, ORPHANS_AFTER = 2.0, 5.0
+#: The earliest SIGINT, in seconds after the launch: before about 0.1 s it lands in
+#: Python's own start-up (site, the import of the package), where Python prints a
+#: KeyboardInterrupt traceback or dies by the signal before any riskmpc code runs.
+EARLIEST = 0.15
+
+
+@dataclass
+class Tally:
+    """Figures of one kind of trial."""
+
+    name: str
+    trials: int = 0
+    failures: list[str] = field(default_factory=list)
+    times: list[float] = field(default_factory=list)
+    left: list[int] = field(default_factory=list)
+    notes: dict[str, int] = field(default_factory=dict)
+
+    def fail(self, trial: int, why: str) -> None:
+        self.failures.append(f"trial {trial}: {why}")
+
+    def note(self, what: str) -> None:
+        self.notes[what] = self.notes.get(what, 0) + 1
+
+    def report(self, timed: str) -> str:
+        times = (f"{timed}: median {statistics.median(self.times):.2f} s, max "
+                 f"{max(self.times):.2f} s; " if self.times else "")
+        notes = "".join(f"; {v} {k}" for k, v in sorted(self.notes.items()))
+        lines = [f"{self.name}: {self.trials} trials, {self.trials - len(self.failures)} ok; "
+                 f"{times}processes left: {sum(self.left)} in all{notes}"]
+        return "\n".join(lines + [f"  FAILED {f}" for f in self.failures])
+
+
+def start(out: Path, *extra: str) -> subprocess.Popen:
+    """``riskmpc evaluate`` of :data:`RUN` into ``out``, in a new session, on pipes."""
+    return subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate", *RUN,
+                             "--out", str(out), *extra], start_new_session=True,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def alive_in_session(sid: int) -> list[int]:
+    """Pids of the live (not zombie) processes of session ``sid``."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if os.getsid(int(entry.name)) != sid:
+                continue
+            stat = (entry / "stat").read_text().rpartition(")")[2].split()
+        except (OSError, ProcessLookupError):
+            continue
+        if stat[0] != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+def workers_of(parent: int) -> list[int]:
+    """The worker processes of a run: the children of its fork server."""
+    children: dict[int, list[int]] = {}
+    for pid in alive_in_session(parent):
+        try:
+            ppid = int((Path("/proc") / str(pid) / "stat").read_text().rpartition(")")[2]
+                       .split()[1])
+        except OSError:
+            continue
+        children.setdefault(ppid, []).append(pid)
+    return [w for server in children.get(parent, []) for w in children.get(server, [])]
+
+
+def fingerprint(folder: Path) -> dict[tuple[str, int], str]:
+    """A digest per (agent, episode) of everything but the wall-clock fields."""
+    store = ResultsStore.open(folder)
+    out = {}
+    for rec in store.records():
+        rec = {k: v for k, v in rec.items() if k not in ("wall_time", "traceback")}
+        if rec["metrics"]:
+            rec["metrics"] = {k: v for k, v in rec["metrics"].items() if not METRICS[k].timing}
+        digest = hashlib.sha256(json.dumps(rec, sort_keys=True).encode())
+        if rec["status"] == "ok":
+            for name, array in sorted(store.trajectory(rec).to_arrays().items()):
+                if name not in Trajectory.TIMING:
+                    digest.update(name.encode() + np.ascontiguousarray(array).tobytes())
+        out[(rec["agent"], rec["episode"])] = digest.hexdigest()
+    return out
+
+
+def finish(proc: subprocess.Popen, since: float) -> tuple[float, str]:
+    """Wait until every holder of the run's pipes is gone: (seconds since ``since``,
+    stderr). Raises ``subprocess.TimeoutExpired`` after 60 s."""
+    _, err = proc.communicate(timeout=60)
+    return time.monotonic() - since, err
+
+
+def wait_for_records(out: Path, count: int, proc: subprocess.Popen) -> None:
+    """Return once ``out`` holds ``count`` records (or the run has ended)."""
+    results = out / "results.jsonl"
+    while proc.poll() is None:
+        if results.exists() and len(results.read_bytes().splitlines()) >= count:
+            return
+        time.sleep(0.01)
+
+
+def run_reference(work: Path) -> tuple[dict[tuple[str, int], str], float]:
+    out = work / "reference"
+    t0 = time.monotonic()
+    proc = start(out)
+    _, err = proc.communicate()
+    if proc.returncode != 0:
+        sys.exit(f"the reference run failed ({proc.returncode}):\n{err}")
+    return fingerprint(out), time.monotonic() - t0
+
+
+def parent_kills(tally: Tally, work: Path, n: int, duration: float,
+                 reference: dict[tuple[str, int], str], rng: random.Random) -> None:
+    for trial in range(n):
+        out = work / f"parent-{trial}"
+        proc = start(out)
+        if trial % 2:  # at any moment, start-up included
+            time.sleep(rng.uniform(0.3, 0.9 * duration))
+        else:  # mid-run: once some records are stored
+            wait_for_records(out, rng.randrange(len(reference) - 1), proc)
+            time.sleep(rng.uniform(0.0, 0.3))
+        proc.kill()
+        sent = time.monotonic()
+        closed, _ = finish(proc, sent)
+        tally.times.append(closed)
+        time.sleep(max(0.0, ORPHANS_AFTER - (time.monotonic() - sent)))
+        left = alive_in_session(proc.pid)
+        tally.left.append(len(left))
+        tally.trials += 1
+        if left:
+            tally.fail(trial, f"{len(left)} processes alive 5 s after the kill: {left}")
+        if not (out / "config.json").exists():
+            tally.note("killed before the folder existed")
+            continue
+        kept = len((out / "results.jsonl").read_bytes().splitlines())
+        tally.note("killed before the first record" if kept == 0 else "killed mid-run"
+                   if kept < len(reference) else "killed after the last record")
+        resumed = start(out, "--resume")
+        _, err = resumed.communicate()
+        if resumed.returncode != 0:
+            tally.fail(trial, f"--resume exited {resumed.returncode}: {err.strip()[-300:]}")
+        elif fingerprint(out) != reference:
+            tally.fail(trial, "resumed records differ from the uninterrupted run")
+        else:
+            tally.note("resumed to the uninterrupted run's records")
+
+
+def worker_kills(tally: Tally, work: Path, n: int, reference: dict[tuple[str, int], str],
+                 rng: random.Random) -> None:
+    for trial in range(n):
+        out = work / f"worker-{trial}"
+        proc = start(out)
+        deadline = time.monotonic() + 60
+        while not workers_of(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(rng.uniform(0.0, 2.0))
+        victims = workers_of(proc.pid)
+        tally.trials += 1
+        if not victims:
+            tally.fail(trial, "no worker to kill (the run finished first)")
+            finish(proc, time.monotonic())
+            continue
+        os.kill(rng.choice(victims), signal.SIGKILL)
+        took, err = finish(proc, time.monotonic())
+        tally.times.append(took)
+        time.sleep(1.0)
+        tally.left.append(len(alive_in_session(proc.pid)))
+        if proc.returncode != 0:
+            tally.fail(trial, f"exit {proc.returncode}: {err.strip()[-300:]}")
+        elif fingerprint(out) != reference:
+            tally.fail(trial, "records differ from the uninterrupted run")
+        if tally.left[-1]:
+            tally.fail(trial, f"{tally.left[-1]} processes left")
+
+
+def signals(tally: Tally, work: Path, n: int, signum: int, duration: float, earliest: float,
+            rng: random.Random) -> None:
+    code = 128 + signum
+    for trial in range(n):
+        proc = start(work / f"{signal.Signals(signum).name}-{trial}")
+        group = trial % 2 == 0
+        time.sleep(rng.uniform(earliest, 0.9 * duration))
+        sent = time.monotonic()
+        (os.killpg if group else os.kill)(proc.pid, signum)
+        if signum == signal.SIGINT and trial % 4 in (1, 2):  # a second Ctrl-C
+            time.sleep(rng.uniform(0.1, 0.4))
+            try:
+                (os.killpg if group else os.kill)(proc.pid, signum)
+            except ProcessLookupError:
+                pass
+            tally.note("with a second SIGINT")
+        took, err = finish(proc, sent)
+        tally.times.append(took)
+        time.sleep(1.0)
+        left = alive_in_session(proc.pid)
+        tally.left.append(len(left))
+        tally.trials += 1
+        lines = err.strip().splitlines()
+        if proc.returncode == 0:
+            tally.note("finished before the signal")
+        elif proc.returncode == -signum and not err.strip():
+            tally.note("ended by the signal itself (before Python's handlers)")
+        elif proc.returncode != code:
+            tally.fail(trial, f"exit {proc.returncode}: {err.strip()[-300:]}")
+        elif len(lines) != 1 or "Traceback" in err:
+            tally.fail(trial, f"{len(lines)} lines on stderr: {err.strip()[-300:]}")
+        if took > EXIT_WITHIN:
+            tally.fail(trial, f"pipes closed {took:.2f} s after the signal")
+        if left:
+            tally.fail(trial, f"{len(left)} processes left: {left}")
+        tally.note("to the process group" if group else "to the parent only")
+
+
+def memory(work: Path, episodes: int) -> str:
+    out = work / "memory"
+    proc = subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
+                             "default", "--agents", "random", "--episodes", str(episodes),
+                             "--no-figures", "--no-progress", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    results = out / "results.jsonl"
+    samples: list[tuple[int, int]] = []  # (records stored, VmRSS kB)
+    while proc.poll() is None:
+        try:
+            stored = len(results.read_bytes().splitlines()) if results.exists() else 0
+            status = (Path("/proc") / str(proc.pid) / "status").read_text()
+        except OSError:
+            break
+        rss = int(status.split("VmRSS:")[1].split()[0])
+        if 0 < stored < episodes:
+            samples.append((stored, rss))
+        time.sleep(0.5)
+    proc.wait()
+    if proc.returncode != 0 or len(samples) < 2:
+        return f"memory: the run failed or was too short ({proc.returncode})"
+    (n0, r0), (n1, r1) = samples[0], samples[-1]
+    return (f"memory: {episodes} random episodes, parent VmRSS {r0 / 1024:.1f} MB at record "
+            f"{n0} -> {r1 / 1024:.1f} MB at record {n1}: +{(r1 - r0) / 1024:.1f} MB, "
+            f"{(r1 - r0) * 1024 / max(1, n1 - n0):.0f} bytes per episode "
+            f"(peak {max(r for _, r in samples) / 1024:.1f} MB)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--parent-kills", type=int, default=10)
+    parser.add_argument("--worker-kills", type=int, default=5)
+    parser.add_argument("--sigterms", type=int, default=5)
+    parser.add_argument("--sigints", type=int, default=10)
+    parser.add_argument("--memory-episodes", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random moments")
+    parser.add_argument("--keep", action="store_true", help="keep the run folders")
+    args = parser.parse_args()
+    rng = random.Random(args.seed)
+    work = Path(tempfile.mkdtemp(prefix="riskmpc-stress-"))
+    try:
+        reference, duration = run_reference(work)
+        print(f"reference run: {len(reference)} records in {duration:.1f} s "
+              f"({' '.join(RUN)})", flush=True)
+        parent = Tally("kill -9 of the parent")
+        parent_kills(parent, work, args.parent_kills, duration, reference, rng)
+        print(parent.report("pipes closed after the kill"), flush=True)
+        worker = Tally("kill -9 of one worker")
+        worker_kills(worker, work, args.worker_kills, reference, rng)
+        print(worker.report("run finished after the kill"), flush=True)
+        term = Tally("SIGTERM")
+        signals(term, work, args.sigterms, signal.SIGTERM, duration, 0.3, rng)
+        print(term.report("exit after the signal"), flush=True)
+        sigint = Tally("SIGINT")
+        signals(sigint, work, args.sigints, signal.SIGINT, duration, EARLIEST, rng)
+        print(sigint.report("exit after the (first) signal"), flush=True)
+        if args.memory_episodes:
+            print(memory(work, args.memory_episodes), flush=True)
+    finally:
+        if args.keep:
+            print(f"run folders kept in {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
