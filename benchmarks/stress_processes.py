@@ -143,11 +143,26 @@ def fingerprint(folder: Path) -> dict[tuple[str, int], str]:
     return out
 
 
-def finish(proc: subprocess.Popen, since: float) -> tuple[float, str]:
+def finish(proc: subprocess.Popen, since: float, tally: Tally | None = None,
+           trial: int = 0) -> tuple[float, str]:
     """Wait until every holder of the run's pipes is gone: (seconds since ``since``,
-    stderr). Raises ``subprocess.TimeoutExpired`` after 60 s."""
-    _, err = proc.communicate(timeout=60)
+    stderr). With ``tally``, a wait past :data:`EXIT_WITHIN` is a failure naming the
+    processes alive at that moment."""
+    try:
+        _, err = proc.communicate(timeout=None if tally is None else EXIT_WITHIN)
+    except subprocess.TimeoutExpired:
+        alive = [f"{pid} {_cmdline(pid)}" for pid in alive_in_session(proc.pid)]
+        _, err = proc.communicate(timeout=60)
+        tally.fail(trial, f"pipes still open {EXIT_WITHIN} s after the signal, held by "
+                          f"{alive} (parent exit code then: {proc.returncode})")
     return time.monotonic() - since, err
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes()[:80].replace(b"\0", b" ").decode()
+    except OSError:
+        return "?"
 
 
 def wait_for_records(out: Path, count: int, proc: subprocess.Popen) -> None:
@@ -249,7 +264,7 @@ def signals(tally: Tally, work: Path, n: int, signum: int, duration: float, earl
             except ProcessLookupError:
                 pass
             tally.note("with a second SIGINT")
-        took, err = finish(proc, sent)
+        took, err = finish(proc, sent, tally, trial)
         tally.times.append(took)
         time.sleep(1.0)
         left = alive_in_session(proc.pid)
@@ -264,8 +279,6 @@ def signals(tally: Tally, work: Path, n: int, signum: int, duration: float, earl
             tally.fail(trial, f"exit {proc.returncode}: {err.strip()[-300:]}")
         elif len(lines) != 1 or "Traceback" in err:
             tally.fail(trial, f"{len(lines)} lines on stderr: {err.strip()[-300:]}")
-        if took > EXIT_WITHIN:
-            tally.fail(trial, f"pipes closed {took:.2f} s after the signal")
         if left:
             tally.fail(trial, f"{len(left)} processes left: {left}")
         tally.note("to the process group" if group else "to the parent only")

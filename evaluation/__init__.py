@@ -7,9 +7,10 @@
 
 Modules: ``presets`` (run configs, TOML), ``seeding`` (common random numbers),
 ``episode`` (one (agent, episode) task), ``trajectory`` and ``metrics`` (what an episode
-records and scores), ``backends`` (serial / process / dask), ``store`` (the results
-folder), ``runner`` (:func:`evaluate`), ``summary``, ``plots`` and ``report``, and the
-``cli_*`` subcommands. Names below are imported on first use, so ``riskmpc agents``
+records and scores), ``backends`` (serial / process / dask; ``workers`` and ``lifeline``:
+the process pool), ``store`` (the results folder), ``interrupts`` (SIGINT, SIGTERM),
+``runner`` (:func:`evaluate`), ``summary``, ``plots`` and ``report``, and the ``cli_*``
+subcommands. Names below are imported on first use, so ``riskmpc agents``
 stays quick to start.
 """
 

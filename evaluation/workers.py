@@ -1,9 +1,9 @@
 """The process backend's pool of worker processes.
 
 Each worker is a process with its own pipe to the parent and at most :data:`DEPTH` tasks
-sent ahead, so the parent always knows which task a worker was running, and holds only
-``workers x DEPTH`` tasks and no outcome it has handed on (memory stays flat however many
-episodes a run has).
+sent ahead, so the parent always knows which task a worker was running, and the pool
+holds only ``workers x DEPTH`` tasks and no outcome it has handed on: its memory does not
+grow with the number of episodes.
 
 Failures, and what the pool does:
 
@@ -217,7 +217,7 @@ def _tie_to_parent(alive: Connection) -> None:
     """Make this worker die with the run (see the module docstring)."""
     from multiprocessing import forkserver
 
-    server = forkserver._forkserver  # noqa: SLF001 - its alive fd, inherited by children
+    server = forkserver._forkserver  # private: its alive fd, inherited by every child
     if server._forkserver_alive_fd is not None:
         os.close(server._forkserver_alive_fd)
         server._forkserver_alive_fd = None
