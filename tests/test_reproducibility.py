@@ -56,8 +56,12 @@ def _assert_identical(a: dict, b: dict) -> None:
 
 
 def test_cold_cache_warm_cache_serial_and_process_are_bit_identical(tmp_path):
-    cache = tmp_path / "numba-cache"
-    cache.mkdir()
+    # the session's cache (tests/conftest.py) while it is still empty, so that the suite
+    # compiles once; else a fresh folder of this test
+    cache = Path(os.environ.get("NUMBA_CACHE_DIR", tmp_path / "numba-cache"))
+    if not cache.is_dir() or any(cache.iterdir()):
+        cache = tmp_path / "numba-cache"
+        cache.mkdir()
     _evaluate(tmp_path / "cold", cache, "--backend", "serial")   # compiles every kernel
     assert any(cache.rglob("*.nbi")), "the run left no numba cache: the warm run would not be warm"
     _evaluate(tmp_path / "warm", cache, "--backend", "serial")   # loads them from the cache
