@@ -14,6 +14,7 @@ from riskmpc.evaluation.bench import step_stats
 from riskmpc.evaluation.cli import main
 
 
+@pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)
 def test_bench_writes_positive_finite_figures(tmp_path):
     out = tmp_path / "bench.json"
     res = subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", "bench", "--episodes",

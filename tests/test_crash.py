@@ -109,6 +109,7 @@ def test_system_exit_in_act_fails_the_episode(site, backend):
     assert all(recs["zero", e]["status"] == "ok" for e in range(2))
 
 
+@pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)
 def test_system_exit_at_import_fails_the_plugin_alone(site):
     res = riskmpc(site, "agents")
     assert res.returncode == 1

@@ -314,6 +314,7 @@ def test_serial_and_process_backends_are_bit_identical(plugins, tmp_path):
                      _run_on("process", tmp_path, plugins, workers=2))
 
 
+@pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)
 def test_dask_cluster_is_bit_identical(plugins, tmp_path):
     """``--scheduler ADDRESS``: join a running 2-worker cluster of processes."""
     distributed = pytest.importorskip("dask.distributed")

@@ -222,6 +222,7 @@ def test_files_honour_the_umask(tmp_path, umask, mode):
         assert stat.S_IMODE(f.stat().st_mode) == mode, f
 
 
+@pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)
 def test_report_rebuilds_everything_from_a_saved_run(tmp_path):
     root = saved_run(tmp_path / "run", episodes=8, missing=2)
     assert main(["report", str(root)]) == 0

@@ -59,7 +59,7 @@ def test_cold_cache_warm_cache_serial_and_process_are_bit_identical(tmp_path):
     # the session's cache (tests/conftest.py) while it is still empty, so that the suite
     # compiles once; else a fresh folder of this test
     cache = Path(os.environ.get("NUMBA_CACHE_DIR", tmp_path / "numba-cache"))
-    if not cache.is_dir() or any(cache.iterdir()):
+    if not cache.is_dir() or any(cache.rglob("*.nb[ic]")):  # (numba makes empty folders at import)
         cache = tmp_path / "numba-cache"
         cache.mkdir()
     _evaluate(tmp_path / "cold", cache, "--backend", "serial")   # compiles every kernel

@@ -120,6 +120,7 @@ def test_evaluation_reports_the_true_cost():
 
 
 # --- training ----------------------------------------------------------------------------
+@pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)
 def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
     from stable_baselines3 import SAC
 
@@ -139,6 +140,7 @@ def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
         np.testing.assert_allclose(agent.act(x), expected, atol=1e-5)
 
 
+@pytest.mark.slow  # needs the tiny training run (slow)
 def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
     import torch
 
@@ -279,6 +281,7 @@ def test_config_is_validated():
         make_agent("sac", MODEL, deterministic="yes")
 
 
+@pytest.mark.slow  # needs the tiny training run (slow)
 def test_torch_free_reader_equals_torch_load(tiny_run: Path):
     import torch
 
