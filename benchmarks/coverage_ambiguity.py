@@ -41,14 +41,14 @@ MODEL = CartPoleModel()
 STEPS, CHECKS = 100, (10, 50, 100)
 
 
-def episode(theta: np.ndarray, seed: int, forcing: str, agent_name: str = "nominal",
-            **agent_config) -> tuple[list[tuple[np.ndarray, float, np.ndarray]], object]:
-    """One episode's transitions ``(x, u as applied, x_next)`` and the agent (or None)."""
+def episode(theta: np.ndarray, seed: int, forcing: str) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """One episode's transitions ``(x, u as applied, x_next)``: the nominal MPC acting
+    (``"closed-loop"``), u uniform in [-10, 10] N (``"random"``) or u = 0 (``"zero"``)."""
     env = gym.make("riskmpc/HiddenCartPole-v0")
     x, _ = env.reset(seed=seed, options={"params": tuple(theta)})
     agent = None
     if forcing == "closed-loop":
-        agent = make_agent(agent_name, MODEL, **agent_config)
+        agent = make_agent("nominal", MODEL)
         agent.reset(x, seed=seed)
     rng = np.random.default_rng(seed)
     out = []
@@ -61,7 +61,7 @@ def episode(theta: np.ndarray, seed: int, forcing: str, agent_name: str = "nomin
         y, *_ = env.step(np.array([u], dtype=np.float32))
         out.append((x, u, y))
         x = y
-    return out, agent
+    return out
 
 
 def coverage(episodes: int, level: float, seed: int) -> dict:
@@ -85,7 +85,7 @@ def coverage(episodes: int, level: float, seed: int) -> dict:
                     pf = agent.filter
                     final = agent.ambiguity_region
                 else:
-                    steps, _ = episode(theta, seed + e, "random")
+                    steps = episode(theta, seed + e, "random")
                     pf = ParticleFilter(MODEL, 1000, rng=np.random.default_rng(seed + e),
                                         ess_threshold=0.5)
                     grid = GridPosterior(MODEL, level=level) if rule == "confidence-sequence" else None
@@ -125,7 +125,7 @@ def calibration(trajectories: int, seed: int) -> dict:
         per = {key: [] for key in masses}
         for t in range(trajectories):
             theta = MODEL.sample_prior(rng, 1)[0]
-            steps, _ = episode(theta, seed + 1000 + t, forcing)
+            steps = episode(theta, seed + 1000 + t, forcing)
             grid = GridPosterior(MODEL, n_nodes=129, bulk=30.0)
             filters = {"every step": ParticleFilter(MODEL, 1000, rng=np.random.default_rng(t)),
                        "ess < N/2": ParticleFilter(MODEL, 1000, rng=np.random.default_rng(t),

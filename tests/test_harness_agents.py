@@ -92,21 +92,6 @@ class SwingUpAgent(BaseAgent):
                 "radius": r, "credible_region": Box(est - r, est + r), "iterations": 3}
 
 
-class FailingAgent(BaseAgent):
-    """Raises at its 5th action."""
-
-    name = "failing"
-
-    def _reset(self, observation: np.ndarray, seed: int | None) -> None:
-        self._k = 0
-
-    def _act(self, x: np.ndarray) -> float:
-        self._k += 1
-        if self._k == 5:
-            raise RuntimeError("boom at step 5")
-        return 0.0
-
-
 class TruthAgent(SwingUpAgent):
     """An oracle: built with the true theta, which it reports as its estimate."""
 
@@ -122,34 +107,46 @@ class TruthAgent(SwingUpAgent):
 
 
 class ZeroForce(BaseAgent):
-    """Pushes with 0 N; the reference the crashing agents below are compared with."""
+    """Pushes with 0 N; the reference the misbehaving agents below are compared with. At its
+    ``event_step``-th action it also calls :meth:`event`."""
 
     name = "zero"
+    event_step = 3
 
     def _reset(self, observation: np.ndarray, seed: int | None) -> None:
         self._k = 0
 
     def _act(self, x: np.ndarray) -> float:
         self._k += 1
-        if self._k == 3:
-            self.third_action()
+        if self._k == self.event_step:
+            self.event()
         return 0.0
 
-    def third_action(self) -> None:
-        """What the agent does at its 3rd action besides pushing with 0 N: nothing."""
+    def event(self) -> None:
+        """What the agent does at that action besides pushing with 0 N: nothing."""
+
+
+class FailingAgent(ZeroForce):
+    """Raises at its 5th action."""
+
+    name = "failing"
+    event_step = 5
+
+    def event(self) -> None:
+        raise RuntimeError("boom at step 5")
 
 
 class Exits(ZeroForce):
     """Ends its process at its 3rd action, as a plug-in calling ``os._exit`` would."""
 
-    def third_action(self) -> None:
+    def event(self) -> None:
         os._exit(3)
 
 
 class SystemExits(ZeroForce):
     """Raises ``SystemExit(4)`` at its 3rd action."""
 
-    def third_action(self) -> None:
+    def event(self) -> None:
         raise SystemExit(4)
 
 
@@ -161,7 +158,7 @@ class KilledOnce(ZeroForce):
     class Config:
         marker: str = ""
 
-    def third_action(self) -> None:
+    def event(self) -> None:
         marker = Path(self.config.marker)
         if not marker.exists():
             marker.touch()
