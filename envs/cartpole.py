@@ -11,7 +11,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from riskmpc.envs.dynamics import rk4_step_scalar
-from riskmpc.envs.model import CartPoleModel, CartPoleParams
+from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, _positive
 
 
 class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
@@ -80,12 +80,24 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     ## Episode End
 
-    Never terminates; truncated after 100 steps by the registration's ``TimeLimit``.
+    Truncated after 100 steps by the registration's ``TimeLimit``. Terminates only with
+    ``terminate_on_track_limit=True``, when the cart leaves the track (``|p| > track_limit``).
 
     ## Info
 
     ``stage_cost`` (float), ``constraint_violation`` (bool, ``|q| > pi`` for the new state),
-    ``action_clipped`` (bool), ``applied_force`` (float, N).
+    ``track_violation`` (bool, ``|p| > track_limit`` for the new state; always False
+    without a track limit), ``action_clipped`` (bool), ``applied_force`` (float, N).
+
+    ## Task settings
+
+    The paper's task is the default. ``track_limit`` gives the cart a finite track
+    (|p| <= p_max); ``force_limit`` changes the actuator's bound (the action space
+    follows); both are in the public ``model``, so controllers know them.
+    ``param_schedule`` changes the hidden theta during the episode, e.g. a payload
+    picked up at t = 2.5 s: ``param_schedule=[(2.5, (0.4, 0.5))]`` (m from the episode's
+    theta to 0.4 kg, l to 0.5 m). The schedule is hidden like theta: it is never in the
+    model, the observation or ``info``.
 
     ## Arguments
 
@@ -95,8 +107,12 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     | mass_bounds    | (0.05, 0.5)    | prior support of m [kg]                           |
     | length_bounds  | (0.25, 1.0)    | prior support of l [m]                            |
     | noise_std      | 0.01           | sigma_w of the process noise                      |
+    | force_limit    | 10.0           | actuator bound abs(u) <= force_limit [N]          |
+    | track_limit    | None           | track abs(p) <= track_limit [m]; None: unbounded  |
+    | terminate_on_track_limit | False | end the episode when the cart leaves the track  |
     | params         | None           | fix theta = (m, l) for every reset                |
-    | model          | None           | a whole :class:`CartPoleModel` (excludes the above three model kwargs) |
+    | param_schedule | None           | ``[(time [s], (m, l)), ...]``: theta changes at these times |
+    | model          | None           | a whole :class:`CartPoleModel` (excludes the five model kwargs above) |
 
     ```python
     import gymnasium as gym
@@ -106,7 +122,9 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     ## Version History
 
-    * v0: initial version, the paper's settings.
+    * v0: initial version, the paper's settings; task settings ``force_limit``,
+      ``track_limit``, ``terminate_on_track_limit`` and ``param_schedule`` added with
+      defaults that keep the paper's task.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
@@ -115,45 +133,77 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
                  mass_bounds: tuple[float, float] | None = None,
                  length_bounds: tuple[float, float] | None = None,
                  noise_std: float | None = None,
+                 force_limit: float | None = None,
+                 track_limit: float | None = None,
+                 terminate_on_track_limit: bool = False,
                  params: tuple[float, float] | CartPoleParams | None = None,
+                 param_schedule: Any = None,
                  model: CartPoleModel | None = None) -> None:
+        if force_limit is not None:
+            force_limit = _positive("force_limit", force_limit)
         overrides = {k: v for k, v in (("mass_bounds", mass_bounds),
                                        ("length_bounds", length_bounds),
-                                       ("noise_std", noise_std)) if v is not None}
+                                       ("noise_std", noise_std),
+                                       ("force_bound", force_limit),
+                                       ("track_limit", track_limit)) if v is not None}
         if model is not None and overrides:
-            raise ValueError(f"give either model or {sorted(overrides)}, not both")
+            names = sorted("force_limit" if k == "force_bound" else k for k in overrides)
+            raise ValueError(f"give either model or {names}, not both")
         self.model: CartPoleModel = model if model is not None else CartPoleModel(**overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} "
                              f"or None, got {render_mode!r}")
+        if not isinstance(terminate_on_track_limit, (bool, np.bool_)):
+            raise ValueError("terminate_on_track_limit must be True or False, got "
+                             f"{terminate_on_track_limit!r}")
+        if terminate_on_track_limit and self.model.track_limit is None:
+            raise ValueError("terminate_on_track_limit needs a track_limit [m]")
         self.render_mode = render_mode
+        self.terminate_on_track_limit = bool(terminate_on_track_limit)
         self._fixed_params = None if params is None else _as_params(params, "params")
+        self.param_schedule = None if param_schedule is None else ParamSchedule.parse(param_schedule)
         bound = np.float32(self.model.force_bound)
         self.action_space = spaces.Box(-bound, bound, shape=(1,), dtype=np.float32)
         big = np.finfo(np.float64).max  # unbounded state; finite bounds keep the checkers quiet
         self.observation_space = spaces.Box(-big, big, shape=(4,), dtype=np.float64)
         self._state: tuple[float, float, float, float] | None = None
         self._params: CartPoleParams | None = None
+        self._initial_params: CartPoleParams | None = None
+        self._steps = 0
         self._renderer = None
 
     # --- ground truth, for harnesses and oracles only --------------------------------
     @property
     def hidden_params(self) -> CartPoleParams:
-        """The true ``theta = (m, l)`` of the current episode (evaluation only)."""
+        """The true ``theta = (m, l)`` in force now (evaluation only); with a
+        ``param_schedule`` it changes during the episode."""
         if self._params is None:
             raise RuntimeError("hidden_params is set by reset(); call env.reset() first")
         return self._params
 
     @property
+    def initial_params(self) -> CartPoleParams:
+        """The true ``theta`` the episode started with (evaluation only)."""
+        if self._initial_params is None:
+            raise RuntimeError("initial_params is set by reset(); call env.reset() first")
+        return self._initial_params
+
+    @property
     def params_in_prior(self) -> bool:
-        """Whether the current true theta lies inside the model's prior support."""
-        return bool(self.model.in_support(self.hidden_params.as_array()))
+        """Whether every true theta of the episode (the schedule's too) lies inside the
+        model's prior support."""
+        thetas = [self.initial_params.as_array()]
+        if self.param_schedule is not None:
+            thetas += [p.as_array() for _, p in self.param_schedule.changes]
+        return bool(np.all(self.model.in_support(np.array(thetas))))
 
     # --- Gymnasium API ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Start an episode; ``options`` may hold ``params`` (m, l) and ``initial_state`` (4,)."""
         if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+                raise ValueError(f"seed must be an integer or None, got {seed!r}")
             seed = int(seed)
         super().reset(seed=seed)
         options = dict(options or {})
@@ -176,7 +226,8 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             if arr.shape != (4,) or not np.all(np.isfinite(arr)):
                 raise ValueError(f"options['initial_state'] must be 4 finite numbers, got {x0!r}")
             state = tuple(float(v) for v in arr)
-        self._params, self._state = params, state
+        self._params = self._initial_params = params
+        self._state, self._steps = state, 0
         if self.render_mode == "human":
             self.render()
         return np.array(state), {}
@@ -188,6 +239,8 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         u_raw = _as_force(action)
         bound = self.model.force_bound
         u = min(max(u_raw, -bound), bound)
+        if self.param_schedule is not None:
+            self._params = self.param_schedule.at(self._steps * self.model.dt) or self._initial_params
         m, l = self._params.mass, self._params.length
         model = self.model
         cost = model.stage_cost_scalar(self._state, u)
@@ -198,13 +251,17 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         if not np.all(np.isfinite(obs)):  # cannot happen for bounded forces; never hide it
             raise FloatingPointError(f"the state became non-finite: {obs}")
         self._state = tuple(obs.tolist())
+        self._steps += 1
+        track = model.track_limit
+        off_track = track is not None and abs(self._state[0]) > track
         info = {"stage_cost": float(cost),
                 "constraint_violation": bool(abs(self._state[2]) > math.pi),
+                "track_violation": off_track,
                 "action_clipped": u != u_raw,
                 "applied_force": u}
         if self.render_mode == "human":
             self.render()
-        return obs, -float(cost), False, False, info
+        return obs, -float(cost), off_track and self.terminate_on_track_limit, False, info
 
     def render(self) -> NDArray[np.uint8] | None:
         """Draw the cart-pole: an RGB array ``(400, 600, 3)`` or a pygame window."""
@@ -241,6 +298,8 @@ def _as_params(value: Any, name: str) -> CartPoleParams:
 
 def _as_force(action: Any) -> float:
     try:
+        if np.iscomplexobj(action):
+            raise TypeError("complex")
         arr = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"action must be a number or an array of shape (1,), got {action!r}") from None

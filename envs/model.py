@@ -12,7 +12,12 @@ from riskmpc.envs import dynamics
 
 
 def _positive(name: str, value: float) -> float:
-    value = float(value)
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}") from None
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name} must be a finite positive number, got {value!r}")
     return value
@@ -52,6 +57,58 @@ class CartPoleParams:
 
 
 @dataclass(frozen=True)
+class ParamSchedule:
+    """Hidden parameters that change during an episode (e.g. a payload picked up).
+
+    ``changes`` is a tuple of ``(time [s], CartPoleParams)`` pairs with strictly
+    increasing times > 0: from the step whose start time ``k * dt`` reaches a pair's time
+    on, the plant runs with its parameters. Build it with :meth:`parse`.
+    """
+
+    changes: tuple[tuple[float, CartPoleParams], ...]
+
+    @classmethod
+    def parse(cls, value: object) -> ParamSchedule:
+        """From ``[(time [s], (m [kg], l [m])), ...]``; ``ValueError`` naming the bad entry."""
+        if isinstance(value, ParamSchedule):
+            return value
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+            raise ValueError("param_schedule must be a list of (time [s], (m, l)) pairs, "
+                             f"got {value!r}")
+        changes: list[tuple[float, CartPoleParams]] = []
+        for i, entry in enumerate(value):  # type: ignore[attr-defined]
+            try:
+                t, (m, l) = entry
+                time_s = float(t)
+                params = CartPoleParams(m, l)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"param_schedule[{i}] must be (time [s], (m [kg], l [m])), "
+                                 f"got {entry!r}: {exc}") from None
+            if isinstance(t, bool) or not math.isfinite(time_s) or time_s <= 0.0:
+                raise ValueError(f"param_schedule[{i}]: the time must be a finite number of "
+                                 f"seconds > 0, got {t!r}")
+            if changes and time_s <= changes[-1][0]:
+                raise ValueError(f"param_schedule[{i}]: times must increase strictly, "
+                                 f"{time_s} follows {changes[-1][0]}")
+            changes.append((time_s, params))
+        if not changes:
+            raise ValueError("param_schedule is empty; leave it out (None) for constant parameters")
+        return cls(tuple(changes))
+
+    def at(self, time_s: float) -> CartPoleParams | None:
+        """The parameters in force at ``time_s`` [s], or None before the first change."""
+        current = None
+        for t, params in self.changes:
+            if time_s + 1e-9 >= t:  # k * dt in floats: 50 * 0.05 may be 2.4999999
+                current = params
+        return current
+
+    def to_list(self) -> list[list[object]]:
+        """Plain-JSON form ``[[time, [m, l]], ...]``."""
+        return [[t, [p.mass, p.length]] for t, p in self.changes]
+
+
+@dataclass(frozen=True)
 class CartPoleModel:
     """The public model: known structure, constants, noise level, prior and cost.
 
@@ -64,7 +121,11 @@ class CartPoleModel:
         dt: sampling time of the RK4 discretisation [s] (paper: 0.05).
         noise_std: sigma_w, std of the additive Gaussian process noise on each state
             component after every step (paper: 0.01).
-        force_bound: |u| <= force_bound [N] (paper: 10).
+        force_bound: |u| <= force_bound [N] (paper: 10); the env's ``force_limit``.
+        track_limit: the cart's track, ``|p| <= track_limit`` [m], or None (the paper: an
+            unbounded track). A controller may know it; leaving the track is counted
+            as a violation by the env (and may end the episode, see the env's
+            ``terminate_on_track_limit``).
         mass_bounds: prior support of m [kg] (uniform prior), default (0.05, 0.5).
         length_bounds: prior support of l [m], default (0.25, 1.0).
         state_weights: diagonal of Q (paper: 1, 0.1, 10, 0.1).
@@ -77,6 +138,7 @@ class CartPoleModel:
     dt: float = 0.05
     noise_std: float = 0.01
     force_bound: float = 10.0
+    track_limit: float | None = None
     mass_bounds: tuple[float, float] = (0.05, 0.5)
     length_bounds: tuple[float, float] = (0.25, 1.0)
     state_weights: tuple[float, float, float, float] = (1.0, 0.1, 10.0, 0.1)
@@ -86,6 +148,8 @@ class CartPoleModel:
     def __post_init__(self) -> None:
         for name in ("cart_mass", "gravity", "dt", "force_bound"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        if self.track_limit is not None:
+            object.__setattr__(self, "track_limit", _positive("track_limit", self.track_limit))
         noise = float(self.noise_std)
         if not math.isfinite(noise) or noise < 0.0:
             raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std!r}")

@@ -71,7 +71,7 @@ def tasks_for(config: RunConfig, keys: Iterable[tuple[str, int]]) -> list[Task]:
 def _make_env(env: EnvSpec, max_steps: int) -> gym.Env:
     # reset(seed=...) restarts every random stream, so one env per process is reused
     return gym.make(ENV_ID, model=env.model(), max_episode_steps=max_steps,
-                    disable_env_checker=True)
+                    disable_env_checker=True, **env.env_kwargs())
 
 
 @functools.lru_cache(maxsize=None)
@@ -100,6 +100,7 @@ def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]
                                                 "initial_state": task.env.initial_state})
     theta_true = env.unwrapped.hidden_params.as_array()
     record["theta_true"] = theta_true.tolist()
+    record["theta_in_prior"] = env.unwrapped.params_in_prior
     return record, env, obs, theta_true
 
 
@@ -121,6 +122,8 @@ def run_task(task: Task) -> Outcome:
         kwargs = dict(task.agent_config)
         if oracle:
             kwargs["params"] = tuple(theta_true.tolist())
+            if task.env.param_schedule is not None:
+                kwargs["param_schedule"] = task.env.param_schedule
         traj, record["ambiguity_set"] = _rollout(cls(model, **kwargs), env, obs, theta_true,
                                                  record["seeds"]["agent"])
     except BaseException as exc:  # the agent fails alone, even by SystemExit
@@ -166,6 +169,7 @@ def _rollout(agent: Any, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
                      step_time=t2 - t1)
         if terminated or truncated:
             break
+    theta_final = env.unwrapped.hidden_params.as_array()  # differs with a param_schedule
     region = diagnostics.get("credible_region")
-    covered = None if region is None else bool(region.contains(theta_true))
-    return recorder.finish(covered), "ambiguity_set" in diagnostics
+    covered = None if region is None else bool(region.contains(theta_final))
+    return recorder.finish(covered, theta_final), "ambiguity_set" in diagnostics

@@ -6,6 +6,8 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
 - ``total_cost`` = sum_{k<T} c(x_k, u_k), the env's ``info["stage_cost"]`` (paper's c).
 - ``tracking_error`` = mean_{k=1..T} (q_k - pi)^2 [rad^2], over the post-step states.
 - ``violations`` = #{k = 1..T : |q_k| > pi} (the env's ``info["constraint_violation"]``).
+- ``track_violations`` = #{k = 1..T : |p_k| > track_limit} (``info["track_violation"]``;
+  0 on an unbounded track); ``max_cart_position`` [m] = max_{k=1..T} |p_k|.
 - ``success`` = 1 if the pole is *settled*: |q_k - pi| < 0.2 rad for the last 20
   post-step states (1 s at dt = 0.05 s), else 0.
 - ``upright`` = 1 if the pole is *held up*: |q_k - pi| < 0.5 rad for the post-step states
@@ -14,15 +16,20 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
 - ``time_to_upright`` [s] = dt * k_up, where k_up is the smallest k in 1..T such that
   |q_j - pi| < 0.5 rad for every j = k .. T (the pole enters the upright band at step
   k_up and stays in it to the end); null if |q_T - pi| >= 0.5.
-- ``estimation_error`` [-] = ||theta_hat_T - theta*||_2 (final, theta in (kg, m) units);
-  ``estimation_error_mean`` = its mean over steps 1..T; ``rel_error_mass`` /
-  ``rel_error_length`` = |theta_hat_T - theta*| / theta* per component.
+- ``estimation_error`` [-] = ||theta_hat_T - theta*_T||_2 (final, theta in (kg, m) units,
+  against the theta in force at the end: with a ``param_schedule``, the last one);
+  ``estimation_error_mean`` = ||theta_hat_k - theta*||_2 averaged over steps 1..T against
+  the episode's initial theta*; ``rel_error_mass`` / ``rel_error_length`` =
+  |theta_hat_T - theta*_T| / theta*_T per component.
 - ``coverage`` = 1 if the final credible region contains theta*, 0 if not.
 - ``final_radius`` = eps_T, the last ambiguity radius.
 - ``ambiguity_coverage`` = 1 if theta* lies in the (bounding box of the) ambiguity set A_k
   the planner used at *every* step k = 1..T, 0 if it left it once; null for agents
   without an ambiguity set. The time-uniform set of ``risk-averse`` promises this with
   probability >= its level; the paper's eq. 14 does not.
+- ``misspecification_detected`` = 1 if the agent's misspecification test rejected at some
+  step, 0 if never; null for agents without the test; ``detection_time`` [s] = dt * the
+  first such step (null if none).
 - ``solver_failures`` = the agent's last reported (cumulative) count of failed solves;
   ``iterations_mean`` = mean reported solver iterations per step; ``degenerate_steps`` =
   steps whose particle filter reported a degenerate weight set.
@@ -82,6 +89,8 @@ METRICS: dict[str, MetricInfo] = {
     "tracking_error": MetricInfo("tracking error", "rad^2"),
     "estimation_error": MetricInfo("estimation error (final)", ""),
     "violations": MetricInfo("angle violations", "steps", kind="count"),
+    "track_violations": MetricInfo("track violations", "steps", kind="count"),
+    "max_cart_position": MetricInfo("largest |p|", "m"),
     "success": _fraction("success (settled, 0.2 rad)"),
     "upright": _fraction("upright (held, 0.5 rad)"),
     "time_to_upright": MetricInfo("time to upright (0.5 rad)", "s"),
@@ -94,6 +103,8 @@ METRICS: dict[str, MetricInfo] = {
     "solver_failures": MetricInfo("solver failures", "steps", kind="count"),
     "iterations_mean": MetricInfo("solver iterations per step", ""),
     "degenerate_steps": MetricInfo("degenerate filter steps", "steps", kind="count"),
+    "misspecification_detected": _fraction("misspecification detected"),
+    "detection_time": MetricInfo("time to detection", "s"),
     "act_time_median": MetricInfo("act time median", "s", timing=True),
     "act_time_p95": MetricInfo("act time p95", "s", timing=True),
     "act_time_max": MetricInfo("act time max", "s", timing=True),
@@ -138,13 +149,19 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
     k_up = (int(not_up[-1]) + 2) if not_up.size else 1
     errors = estimation_errors(traj)
     final_est = traj.estimate[-1] if len(traj.estimate) else np.full(2, np.nan)
-    rel = np.abs(final_est - traj.theta_true) / traj.theta_true
+    rel = np.abs(final_est - traj.theta_final) / traj.theta_final
+    flagged = traj.misspecified
+    known = np.isfinite(flagged)
+    first = np.flatnonzero(flagged[known] > 0.5)
     act = traj.act_time
     return {
         "total_cost": float(np.sum(traj.stage_costs)),
         "tracking_error": float(np.mean((q - math.pi) ** 2)),
-        "estimation_error": float(errors[-1]) if errors.size else math.nan,
+        "estimation_error": (float(np.linalg.norm(final_est - traj.theta_final))
+                             if errors.size else math.nan),
         "violations": float(np.sum(traj.violations)),
+        "track_violations": float(np.sum(traj.track_violations)),
+        "max_cart_position": float(np.max(np.abs(traj.states[1:, 0]))),
         "success": float(_held_to_end(settled, SUCCESS_WINDOW)),
         "upright": float(_held_to_end(up, max(1, round(UPRIGHT_SECONDS / dt)))),
         "time_to_upright": dt * k_up if k_up <= len(q) else math.nan,
@@ -157,6 +174,8 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
         "solver_failures": _last_finite(traj.solver_failures),
         "iterations_mean": _nanmean(traj.iterations),
         "degenerate_steps": _nansum(traj.degenerate),
+        "misspecification_detected": float(first.size > 0) if known.any() else math.nan,
+        "detection_time": dt * (int(first[0]) + 1) if first.size else math.nan,
         "act_time_median": float(np.median(act)),
         "act_time_p95": float(np.percentile(act, 95)),
         "act_time_max": float(np.max(act)),

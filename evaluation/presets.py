@@ -13,6 +13,10 @@ A preset is a TOML file; every key is optional and defaults to the paper's setti
     mass_bounds = [0.05, 0.5]     # prior support of m [kg]
     length_bounds = [0.25, 1.0]   # prior support of l [m]
     initial_state = [0, 0, 0, 0]  # x0 [m, m/s, rad, rad/s]
+    force_limit = 10.0            # |u| <= force_limit [N]
+    track_limit = 0.6             # |p| <= track_limit [m] (absent: an unbounded track)
+    terminate_on_track_limit = false  # end an episode when the cart leaves the track
+    param_schedule = [[2.5, [0.4, 0.5]]]  # theta changes: [[time s, [m, l]], ...]
     [agent.risk-averse]           # keyword config of one agent (its Config fields)
     horizon = 5
 
@@ -36,7 +40,7 @@ from typing import Any
 from riskmpc.agents.base import ConfigError
 from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, is_interrupt,
                                      list_agents, load_agent_class)
-from riskmpc.envs.model import CartPoleModel
+from riskmpc.envs.model import CartPoleModel, ParamSchedule
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -45,7 +49,8 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 PAPER_THETA = (0.2, 0.5)
 _TOP_KEYS = {"description", "episodes", "seed", "max_steps", "agents", "env", "agent"}
-_ENV_KEYS = {"params", "noise_std", "mass_bounds", "length_bounds", "initial_state"}
+_ENV_KEYS = {"params", "noise_std", "mass_bounds", "length_bounds", "initial_state",
+             "force_limit", "track_limit", "terminate_on_track_limit", "param_schedule"}
 
 
 class PresetError(ValueError):
@@ -62,6 +67,11 @@ class EnvSpec:
         noise_std: sigma_w of the process noise.
         mass_bounds, length_bounds: prior support of m [kg] and l [m].
         initial_state: x0 ``(4,)`` [m, m/s, rad, rad/s].
+        force_limit: |u| <= force_limit [N].
+        track_limit: |p| <= track_limit [m], or None (unbounded).
+        terminate_on_track_limit: end an episode when the cart leaves the track.
+        param_schedule: ``((time [s], (m, l)), ...)``: hidden theta changes during an
+            episode (see the env), or None.
     """
 
     params: tuple[float, float] | None = PAPER_THETA
@@ -69,11 +79,22 @@ class EnvSpec:
     mass_bounds: tuple[float, float] = (0.05, 0.5)
     length_bounds: tuple[float, float] = (0.25, 1.0)
     initial_state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    force_limit: float = 10.0
+    track_limit: float | None = None
+    terminate_on_track_limit: bool = False
+    param_schedule: tuple[tuple[float, tuple[float, float]], ...] | None = None
 
     def model(self) -> CartPoleModel:
-        """The public :class:`CartPoleModel` every agent of the run is built from."""
+        """The public :class:`CartPoleModel` every agent of the run is built from (the
+        limits a controller may know; never theta or the schedule)."""
         return CartPoleModel(noise_std=self.noise_std, mass_bounds=self.mass_bounds,
-                             length_bounds=self.length_bounds)
+                             length_bounds=self.length_bounds, force_bound=self.force_limit,
+                             track_limit=self.track_limit)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of the env besides its ``model``."""
+        return {"terminate_on_track_limit": self.terminate_on_track_limit,
+                "param_schedule": self.param_schedule}
 
 
 @dataclass(frozen=True)
@@ -268,6 +289,11 @@ def _parse_env(table: Any) -> EnvSpec:
     if isinstance(noise, bool) or not isinstance(noise, (int, float)):
         raise PresetError(f"env.noise_std must be a number >= 0, got {noise!r}")
     spec = EnvSpec(params=theta, noise_std=float(noise),
+                   force_limit=_positive_number(table, "force_limit", defaults.force_limit),
+                   track_limit=(None if "track_limit" not in table
+                                else _positive_number(table, "track_limit", 1.0)),
+                   terminate_on_track_limit=_flag(table, "terminate_on_track_limit"),
+                   param_schedule=_schedule(table.get("param_schedule")),
                    mass_bounds=_numbers(table.get("mass_bounds", defaults.mass_bounds),
                                         "mass_bounds", 2),
                    length_bounds=_numbers(table.get("length_bounds", defaults.length_bounds),
@@ -275,10 +301,37 @@ def _parse_env(table: Any) -> EnvSpec:
                    initial_state=_numbers(table.get("initial_state", defaults.initial_state),
                                           "initial_state", 4))
     try:
-        spec.model()
+        model = spec.model()
+        if spec.terminate_on_track_limit and model.track_limit is None:
+            raise ValueError("terminate_on_track_limit needs a track_limit [m]")
     except ValueError as exc:
         raise PresetError(f"[env]: {exc}") from None
     return spec
+
+
+def _positive_number(table: dict[str, Any], key: str, default: float) -> float:
+    value = table.get(key, default)
+    if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+            or value <= 0):
+        raise PresetError(f"env.{key} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def _flag(table: dict[str, Any], key: str) -> bool:
+    value = table.get(key, False)
+    if not isinstance(value, bool):
+        raise PresetError(f"env.{key} must be true or false, got {value!r}")
+    return value
+
+
+def _schedule(value: Any) -> tuple[tuple[float, tuple[float, float]], ...] | None:
+    if value is None:
+        return None
+    try:
+        schedule = ParamSchedule.parse(value)
+    except ValueError as exc:
+        raise PresetError(f"env.{exc} (e.g. param_schedule = [[2.5, [0.4, 0.5]]])") from None
+    return tuple((t, (p.mass, p.length)) for t, p in schedule.changes)
 
 
 def _all_agents(installed: list[str]) -> list[str]:

@@ -9,6 +9,8 @@ report says how many episodes are present, not how many were planned.
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +132,7 @@ def _report_md(config: dict[str, Any], values: Values, common: set[int],
             f"{', '.join(config['agents'])}. Every agent meets the same true theta and noise "
             "in episode i (common random numbers).", "",
             _episodes_line(config, values, common), "",
+            *_task_lines(env, values),
             "Regret reference: " + (f"`{oracle}`." if oracle else "none (no oracle in the run: "
                                     "regret is n/a).") + " `regret_best` divides by the lowest "
             "cost of any agent in the same episode." + _beats_oracle_line(values, oracle), "",
@@ -145,6 +148,37 @@ def _report_md(config: dict[str, Any], values: Values, common: set[int],
             "effect: the median paired difference with its distribution-free 95% interval; "
             f"p (Holm): adjusted over the family of all {family_size} tests in this report "
             "(this table and the claims).", "", tests_md, ""]
+
+
+def _task_lines(env: dict[str, Any], values: Values) -> list[str]:
+    """The task settings that differ from the paper's, whether theta* lies outside the
+    prior, and how often each agent's misspecification test fired."""
+    parts = []
+    if env.get("track_limit") is not None:
+        end = ", episodes end when the cart leaves it" if env.get("terminate_on_track_limit") else ""
+        parts.append(f"a track |p| <= {env['track_limit']} m (leaving it is counted per step "
+                     f"as a track violation{end})")
+    if env.get("force_limit", 10.0) != 10.0:
+        parts.append(f"the force limit |u| <= {env['force_limit']} N")
+    schedule = env.get("param_schedule")
+    if schedule:
+        parts.append("theta changes during the episode: " + ", ".join(
+            f"to m = {m} kg, l = {l} m at t = {t} s" for t, (m, l) in schedule))
+    thetas = ([] if env["params"] is None else [env["params"]]) + [p for _, p in schedule or ()]
+    outside = [t for t in thetas if not (env["mass_bounds"][0] <= t[0] <= env["mass_bounds"][1]
+                                         and env["length_bounds"][0] <= t[1] <= env["length_bounds"][1])]
+    lines = ["Task: the paper's, with " + "; ".join(parts) + ".", ""] if parts else []
+    if outside:
+        lines += [f"**The true theta lies outside the prior box** (m in {env['mass_bounds']} kg, "
+                  f"l in {env['length_bounds']} m): {outside}. Learners that keep to their "
+                  "prior cannot learn it.", ""]
+    detected = [f"`{a}` {int(sum(v.values()))}/{len(v)}" for a, metrics in values.items()
+                if (v := {e: x for e, x in metrics.get("misspecification_detected", {}).items()
+                          if not math.isnan(x)})]
+    if detected:
+        lines += ["Misspecification detected (the agent's test rejected every theta of its "
+                  "support at some step; episodes): " + ", ".join(detected) + ".", ""]
+    return lines
 
 
 def _beats_oracle_line(values: Values, oracle: str | None) -> str:

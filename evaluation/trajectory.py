@@ -11,7 +11,8 @@ from numpy.typing import NDArray
 
 #: Diagnostics keys copied per step from ``agent.diagnostics()`` (NaN when missing).
 VECTOR_DIAGNOSTICS = ("estimate", "estimate_low", "estimate_high", "ambiguity_low", "ambiguity_high")
-SCALAR_DIAGNOSTICS = ("radius", "solve_time", "iterations", "solver_failures", "ess", "degenerate")
+SCALAR_DIAGNOSTICS = ("radius", "solve_time", "iterations", "solver_failures", "ess", "degenerate",
+                      "misspecified")
 
 
 @dataclass
@@ -23,14 +24,19 @@ class Trajectory:
         actions: ``(T,)`` applied force u_k [N] (after the env's clipping).
         stage_costs: ``(T,)`` c(x_k, u_k) from the env's ``info["stage_cost"]``.
         violations: ``(T,)`` 1.0 where ``|q_{k+1}| > pi`` (``info["constraint_violation"]``).
+        track_violations: ``(T,)`` 1.0 where the cart is off its track after step k
+            (``info["track_violation"]``; always 0.0 on an unbounded track).
         estimate, estimate_low, estimate_high: ``(T, 2)`` theta estimate [kg, m] after
             step k and the bounding box of its credible region.
         ambiguity_low, ambiguity_high: ``(T, 2)`` the bounding box of the ambiguity set
             A_k the planner used at step k (NaN for agents without one).
         radius: ``(T,)`` ambiguity radius eps_k. solve_time: ``(T,)`` [s], agent-reported.
         iterations, solver_failures, ess, degenerate: ``(T,)`` agent-reported.
+        misspecified: ``(T,)`` 1.0 once the agent's misspecification test has rejected
+            (agent-reported; NaN for agents without the test).
         act_time, step_time: ``(T,)`` wall time of ``agent.act`` and ``env.step`` [s].
-        theta_true: ``(2,)`` the episode's true (m [kg], l [m]).
+        theta_true: ``(2,)`` the episode's true (m [kg], l [m]) at its start.
+        theta_final: ``(2,)`` the true theta at its end (differs with a ``param_schedule``).
         covered: ``()`` 1.0 / 0.0 whether the final credible region contains theta_true,
             NaN if the agent has none.
     """
@@ -39,6 +45,7 @@ class Trajectory:
     actions: NDArray[np.float64]
     stage_costs: NDArray[np.float64]
     violations: NDArray[np.float64]
+    track_violations: NDArray[np.float64]
     estimate: NDArray[np.float64]
     estimate_low: NDArray[np.float64]
     estimate_high: NDArray[np.float64]
@@ -50,9 +57,11 @@ class Trajectory:
     solver_failures: NDArray[np.float64]
     ess: NDArray[np.float64]
     degenerate: NDArray[np.float64]
+    misspecified: NDArray[np.float64]
     act_time: NDArray[np.float64]
     step_time: NDArray[np.float64]
     theta_true: NDArray[np.float64]
+    theta_final: NDArray[np.float64]
     covered: NDArray[np.float64]
 
     #: Arrays that hold wall-clock times: they differ between runs, nothing else may.
@@ -64,12 +73,16 @@ class Trajectory:
 
     @classmethod
     def from_arrays(cls, arrays: Any) -> "Trajectory":
-        """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``). Vector diagnostics
-        missing from a file written before they existed are NaN."""
+        """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``). Fields missing from
+        a file written before they existed are NaN (``theta_final``: ``theta_true``)."""
         names = set(arrays.files if hasattr(arrays, "files") else arrays)
         steps = len(np.asarray(arrays["actions"]))
+        missing = {"theta_final": lambda: np.asarray(arrays["theta_true"]),
+                   **{k: lambda: np.full(steps, np.nan)
+                      for k in ("track_violations", *SCALAR_DIAGNOSTICS)}}
         return cls(**{f.name: np.asarray(arrays[f.name]) if f.name in names
-                      else np.full((steps, 2), np.nan) for f in fields(cls)})
+                      else missing.get(f.name, lambda: np.full((steps, 2), np.nan))()
+                      for f in fields(cls)})
 
 
 class TrajectoryRecorder:
@@ -79,7 +92,7 @@ class TrajectoryRecorder:
         self._states = [np.array(x0, dtype=float)]
         self._theta = np.asarray(theta_true, dtype=float)
         self._rows: dict[str, list[Any]] = {k: [] for k in (
-            "actions", "stage_costs", "violations", "act_time", "step_time",
+            "actions", "stage_costs", "violations", "track_violations", "act_time", "step_time",
             *VECTOR_DIAGNOSTICS, *SCALAR_DIAGNOSTICS)}
 
     def add(self, *, state: NDArray[np.float64], info: dict[str, Any],
@@ -90,6 +103,7 @@ class TrajectoryRecorder:
         rows["actions"].append(float(info["applied_force"]))
         rows["stage_costs"].append(float(info["stage_cost"]))
         rows["violations"].append(float(bool(info["constraint_violation"])))
+        rows["track_violations"].append(float(bool(info.get("track_violation", False))))
         rows["act_time"].append(act_time)
         rows["step_time"].append(step_time)
         for key in VECTOR_DIAGNOSTICS:
@@ -97,13 +111,16 @@ class TrajectoryRecorder:
         for key in SCALAR_DIAGNOSTICS:
             rows[key].append(_scalar(diagnostics.get(key)))
 
-    def finish(self, covered: bool | None) -> Trajectory:
+    def finish(self, covered: bool | None,
+               theta_final: NDArray[np.float64] | None = None) -> Trajectory:
         """The recorded episode; ``covered``: whether the final credible region holds
-        theta* (None: the agent has no region)."""
+        theta* (None: the agent has no region); ``theta_final``: the true theta at the
+        end (None: the one it started with)."""
         arrays = {k: np.array(v, dtype=float) for k, v in self._rows.items()}
         for key in VECTOR_DIAGNOSTICS:
             arrays[key] = arrays[key].reshape(-1, 2)
-        return Trajectory(states=np.array(self._states), theta_true=self._theta,
+        final = self._theta if theta_final is None else np.asarray(theta_final, dtype=float)
+        return Trajectory(states=np.array(self._states), theta_true=self._theta, theta_final=final,
                           covered=np.array(np.nan if covered is None else float(covered)),
                           **arrays)
 

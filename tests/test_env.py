@@ -76,7 +76,8 @@ def test_spaces_and_types():
     obs, reward, terminated, truncated, info = env.step(np.array([1.0], dtype=np.float32))
     assert type(reward) is float and type(terminated) is bool and type(truncated) is bool
     assert obs.dtype == np.float64
-    assert set(info) == {"stage_cost", "constraint_violation", "action_clipped", "applied_force"}
+    assert set(info) == {"stage_cost", "constraint_violation", "track_violation", "action_clipped",
+                         "applied_force"}
 
 
 def test_reward_is_minus_the_papers_stage_cost_of_the_pre_step_state():

@@ -14,13 +14,13 @@ from riskmpc.agents.mpc.lqr import discrete_lqr
 from riskmpc.agents.mpc.solver import PlanningCost
 from riskmpc.envs.model import CartPoleModel
 
-MODEL = CartPoleModel()
+MODEL = CartPoleModel(track_limit=0.2)  # a track the random plans leave: its penalty is tested
 NO_GRAD = np.zeros((0, 0))
 
 
 def weights(terminal: str = "energy") -> np.ndarray:
     cost = PlanningCost(terminal, energy_weight=50.0, angle_backoff=0.05, angle_margin=0.2,
-                        limit_weight=30.0, cart_weight=3.0)
+                        limit_weight=30.0, cart_weight=3.0, track_margin=0.05, track_weight=80.0)
     return cost.weights(MODEL)
 
 
@@ -38,7 +38,8 @@ def reference_cost(x0, u, theta, w, p):
     ref, q, qf = w[kernels.W_REF:kernels.W_REF + 4], w[kernels.W_Q:kernels.W_Q + 4], w[kernels.W_QF:kernels.W_QF + 4]
 
     def limit(x):
-        return w[kernels.W_LIM] * max(0.0, abs(x[2]) - w[kernels.W_QLIM]) ** 2
+        return (w[kernels.W_LIM] * max(0.0, abs(x[2]) - w[kernels.W_QLIM]) ** 2
+                + w[kernels.W_TRACK] * max(0.0, abs(x[0]) - w[kernels.W_PLIM]) ** 2)
 
     x, total = np.array(x0), 0.0
     for ui in u:
@@ -57,6 +58,20 @@ def test_rollout_equals_numpy_dynamics(seed):
     for i, ui in enumerate(u):
         x = MODEL.step(x, ui, thetas[0])
         np.testing.assert_allclose(xs[i + 1], x, rtol=1e-12, atol=1e-12)
+
+
+def test_the_track_penalty_is_active_in_these_problems_and_off_without_a_track():
+    x0, u, thetas, p = problem(0)
+    xs = kernels.rollout(x0, u, thetas[0], weights())
+    assert np.max(np.abs(xs[:, 0])) > 0.15 > np.min(np.abs(xs[:, 0]))  # both sides of its start
+    w = weights()
+    assert w[kernels.W_PLIM] == pytest.approx(0.15) and w[kernels.W_TRACK] == 80.0
+    free = PlanningCost("energy", track_weight=80.0).weights(CartPoleModel())
+    assert free[kernels.W_TRACK] == 0.0  # an unbounded track: no penalty
+    off = w.copy()
+    off[kernels.W_TRACK] = 0.0
+    assert np.all(kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD)
+                  > kernels.plan_costs(x0, u, thetas, off, p, NO_GRAD))
 
 
 @pytest.mark.parametrize("terminal", ["stage", "energy", "lqr"])

@@ -39,7 +39,8 @@ slack: the set gets larger, never loses theta*.
 The planner needs a box: :meth:`GridPosterior.ambiguity_box` is the bounding box of the
 nodes in ``A_k``, padded by one node spacing (the set may reach that far between
 nodes), clipped to ``Theta`` and intersected with the previous box (so the boxes are
-nested). It can touch ``Theta``'s boundary and corners, since the grid's nodes include
+nested, except when a node of the set lies outside the previous box, which was then
+under-resolved: see :meth:`GridPosterior._update_box`). It can touch ``Theta``'s boundary and corners, since the grid's nodes include
 the edges of its box.
 """
 
@@ -181,9 +182,16 @@ class GridPosterior:
         return (np.array(low), np.array(high)) if moved else None
 
     def _update_box(self, set_box: NDArray[np.float64]) -> None:
-        """``A_k``'s planning box from the bounding box ``set_box`` of its nodes."""
-        low = np.maximum(np.maximum(set_box[:2] - self._spacing, self._low), self._box.low)
-        high = np.minimum(np.minimum(set_box[2:] + self._spacing, self._high), self._box.high)
+        """``A_k``'s planning box from the bounding box ``set_box`` of its nodes.
+
+        ``A_k`` is a subset of ``A_{k-1}``, so the new box is intersected with the previous
+        one, unless a node of ``A_k`` lies outside it: then the previous box missed part
+        of ``A_{k-1}`` (its set was narrower than the node spacing of that grid, e.g. after
+        one transition) and the new box replaces it."""
+        low = np.maximum(set_box[:2] - self._spacing, self._low)
+        high = np.minimum(set_box[2:] + self._spacing, self._high)
+        if np.all(set_box[:2] >= self._box.low) and np.all(set_box[2:] <= self._box.high):
+            low, high = np.maximum(low, self._box.low), np.minimum(high, self._box.high)
         if low[0] <= high[0] and low[1] <= high[1]:
             self._box = BoxRegion._from_box(np.array([low, high]), self.level)
 

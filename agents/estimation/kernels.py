@@ -217,7 +217,11 @@ def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volum
         if d > -80.0:  # below: < 1e-34 of the peak, left out (Z is under-estimated: safe)
             fine += math.exp(d + log_w[i])
             coarse += math.exp(d + log_w2[i])
-    log_fine, log_coarse = top + math.log(fine), top + math.log(coarse)
+    log_fine = top + math.log(fine)
+    # a peak narrower than two node spacings can miss every second node: the coarse rule
+    # then sees nothing (log 0) and cannot check the fine one, which is used alone (the
+    # set is then the few nodes at the peak, and the box zooms onto them)
+    log_coarse = top + math.log(coarse) if coarse > 0.0 else log_fine
     log_z = min(log_fine, log_coarse) - log_volume
     box = np.array([np.inf, np.inf, -np.inf, -np.inf])
     set_box = box.copy()

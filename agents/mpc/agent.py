@@ -34,6 +34,12 @@ from riskmpc.agents.mpc.solver import POLICIES, PlanningCost, PlanSolver
 from riskmpc.envs.model import CartPoleModel
 
 TERMINAL_COSTS = ("stage", "energy", "lqr", "hybrid")
+MISSPECIFICATION = ("recover", "detect", "off")
+#: keys of the misspecification test (ignored by agents that do not learn theta)
+MISSPECIFICATION_KEYS = frozenset({"misspecification", "misspecification_alpha",
+                                   "forget_window", "search_factor"})
+#: a widened support reaches this factor beyond the thetas that explain the data
+SUPPORT_PAD = 1.2
 REGIONS = ("eti", "hpd")
 
 
@@ -47,6 +53,9 @@ class MPCAgent(BaseAgent):
 
     name = "mpc"
     uses_filter: ClassVar[bool] = True
+    #: whether the agent plans with what its filter learned (then it runs the
+    #: misspecification test); the tube and the oracle do not
+    learns: ClassVar[bool] = True
     #: only the cvar agent reads ``alpha``; subclasses name what else they ignore
     ignored_keys: ClassVar[frozenset[str]] = frozenset({"alpha"})
 
@@ -73,6 +82,10 @@ class MPCAgent(BaseAgent):
                 cost stays the paper's).
             angle_margin: the soft ``|q| <= pi`` penalty starts at ``pi - angle_margin``.
             limit_weight: weight of that soft penalty (0: off).
+            track_margin: on a finite track (the model's ``track_limit``), the soft
+                ``|p| <= track_limit`` penalty starts at ``track_limit - track_margin`` [m].
+            track_weight: weight of that soft penalty [1/m^2] (0: ignore the track); no
+                effect without a track limit.
             restarts: in swing-up mode also try the constant plans +-u_max as starts.
             n_particles: particle-filter size (paper: 1000).
             resample_ess: resample the particles when their ESS falls below this share of
@@ -83,6 +96,14 @@ class MPCAgent(BaseAgent):
                 posterior draws for stochastic and cvar).
             alpha: CVaR tail fraction in (0, 1] (cvar agent).
             smoothing: relative temperature of the smooth max / smooth CVaR.
+            misspecification: "recover" (test, then widen the support or forget, see
+                :meth:`MPCAgent._recover`), "detect" (test and report only) or "off";
+                the test is :class:`~riskmpc.agents.estimation.MisspecificationTest`.
+            misspecification_alpha: the test's false-alarm probability per episode
+                (per segment after a recovery).
+            forget_window: transitions kept when forgetting (after a parameter change).
+            search_factor: recovery looks for a theta in the support box scaled by this
+                factor outwards (``[low / f, high * f]``).
         """
 
         horizon: int = 15
@@ -97,6 +118,8 @@ class MPCAgent(BaseAgent):
         angle_backoff: float = 0.0
         angle_margin: float = 0.0
         limit_weight: float = 0.0
+        track_margin: float = 0.05
+        track_weight: float = 1.0e6
         restarts: bool = True
         n_particles: int = 1000
         resample_ess: float = 0.5
@@ -105,10 +128,14 @@ class MPCAgent(BaseAgent):
         n_scenarios: int = 5
         alpha: float = 0.2
         smoothing: float = 0.01
+        misspecification: str = "recover"
+        misspecification_alpha: float = 0.01
+        forget_window: int = 20
+        search_factor: float = 10.0
 
         def __post_init__(self) -> None:
             for key in ("horizon", "max_iterations", "catch_iterations", "n_particles",
-                        "n_scenarios"):
+                        "n_scenarios", "forget_window"):
                 value = getattr(self, key)
                 _check(isinstance(value, (int, np.integer)) and not isinstance(value, bool)
                        and value >= 1, f"{key} must be an integer >= 1, got {value!r}")
@@ -128,17 +155,25 @@ class MPCAgent(BaseAgent):
                    f"catch_angle must lie in (0, pi], got {self.catch_angle!r}")
             _check(isinstance(self.restarts, bool), f"restarts must be True or False, got {self.restarts!r}")
             for key in ("energy_weight", "cart_weight", "angle_backoff", "angle_margin",
-                        "limit_weight", "smoothing"):
+                        "limit_weight", "track_margin", "track_weight", "smoothing"):
                 value = getattr(self, key)
                 _check(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
                        f"{key} must be a finite number >= 0, got {value!r}")
             _check(self.smoothing > 0, f"smoothing must be > 0, got {self.smoothing!r}")
+            _check(self.misspecification in MISSPECIFICATION,
+                   f"misspecification must be one of {MISSPECIFICATION}, got {self.misspecification!r}")
+            _check(isinstance(self.misspecification_alpha, float)
+                   and 0.0 < self.misspecification_alpha < 1.0,
+                   f"misspecification_alpha must lie in (0, 1), got {self.misspecification_alpha!r}")
+            _check(isinstance(self.search_factor, (int, float)) and 1.0 <= self.search_factor < math.inf,
+                   f"search_factor must be a finite number >= 1, got {self.search_factor!r}")
 
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
         c = self.config
         limits = dict(angle_backoff=c.angle_backoff, angle_margin=c.angle_margin,
-                      limit_weight=c.limit_weight)
+                      limit_weight=c.limit_weight, track_margin=c.track_margin,
+                      track_weight=c.track_weight)
         swing = PlanningCost("energy", c.energy_weight, cart_weight=c.cart_weight, **limits)
         modes = {"hybrid": (swing, PlanningCost("lqr", **limits)),
                  "energy": (swing, swing)}
@@ -148,7 +183,8 @@ class MPCAgent(BaseAgent):
         self._far = PlanSolver(self.model, cost=far, **solver)
         self._near = self._far if near is far else PlanSolver(
             self.model, cost=near, **{**solver, "max_iterations": c.catch_iterations})
-        self._lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
+        self._prior_lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
+        self._lqr = self._prior_lqr
 
     # --- strategy -------------------------------------------------------------------------
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
@@ -171,16 +207,76 @@ class MPCAgent(BaseAgent):
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
         if self.uses_filter:
-            from riskmpc.agents.estimation import ParticleFilter
-
-            ess = self.config.resample_ess
-            self.filter = ParticleFilter(self.model, self.config.n_particles, rng=self.rng,
-                                         ess_threshold=None if ess >= 1.0 else float(ess))
+            self.filter = self._new_filter(self.model)
         self._plan = np.zeros(self.config.horizon)
         self._previous: tuple[NDArray[np.float64], float] | None = None
         self._failures = 0
         self._filter_step = None
         self._diag: dict[str, Any] = {}
+        self._lqr = self._prior_lqr
+        self.support = self.model  # the estimators' model: the prior box, or a widened one
+        self._test = None
+        self._detected_at: int | None = None
+        self._n_seen = self._recoveries = 0
+        if self.learns and self.config.misspecification != "off":
+            from riskmpc.agents.estimation import MisspecificationTest
+
+            self._test = MisspecificationTest(self.model, alpha=self.config.misspecification_alpha)
+
+    def _new_filter(self, support: CartPoleModel) -> Any:
+        from riskmpc.agents.estimation import ParticleFilter
+
+        ess = self.config.resample_ess
+        return ParticleFilter(support, self.config.n_particles, rng=self.rng,
+                              ess_threshold=None if ess >= 1.0 else float(ess))
+
+    # --- misspecification ------------------------------------------------------------------
+    def _check_misspecification(self, x_prev: NDArray[np.float64], u_prev: float,
+                                x: NDArray[np.float64]) -> None:
+        """Add the transition to the test; on a rejection note the step and recover."""
+        test = self._test
+        test.add(x_prev, u_prev, x)
+        self._n_seen += 1
+        support = self.support
+        if not test.rejects(self.filter.mean(), support.prior_low, support.prior_high):
+            return
+        if self._detected_at is None:
+            self._detected_at = self._n_seen
+        if self.config.misspecification == "recover":
+            self._recover()
+
+    def _recover(self) -> None:
+        """The test rejected every theta of the support. If some theta of the support
+        scaled by ``search_factor`` explains all stored transitions (a truth outside the
+        prior), widen the support to cover every theta there that the test does not
+        reject; if none does, the parameters changed: forget all but the last
+        ``forget_window`` transitions (and widen to what explains those, if needed). The
+        estimators restart on the new support from the kept transitions
+        (:meth:`_restart_estimators`)."""
+        c, test = self.config, self._test
+        low = self.support.prior_low / c.search_factor
+        high = self.support.prior_high * c.search_factor
+        box = test.consistent_box(low, high)
+        if box is None:
+            test.reset(test.transitions[-c.forget_window:])
+            box = test.consistent_box(low, high)
+        if box is not None:
+            lo = np.minimum(self.support.prior_low, box[0] / SUPPORT_PAD)
+            hi = np.maximum(self.support.prior_high, box[1] * SUPPORT_PAD)
+            if np.any(lo < self.support.prior_low) or np.any(hi > self.support.prior_high):
+                self.support = dataclasses.replace(self.model, mass_bounds=(lo[0], hi[0]),
+                                                   length_bounds=(lo[1], hi[1]))
+                if self._lqr is not None:
+                    self._lqr = lqr_table(self.support)
+        self._recoveries += 1
+        self._restart_estimators(test.transitions)
+
+    def _restart_estimators(self, transitions: NDArray[np.float64]) -> None:
+        """Rebuild the estimators on ``self.support`` and replay ``transitions (n, 9)``
+        (rows ``x_prev, u, x``); subclasses with more estimators extend this."""
+        self.filter = self._new_filter(self.support)
+        for row in transitions:
+            self._filter_step = self.filter.update(row[:4], float(row[4]), row[5:])
 
     def _act(self, observation: NDArray[np.float64]) -> float:
         start = time.perf_counter()
@@ -188,6 +284,8 @@ class MPCAgent(BaseAgent):
             self._filter_step = self.filter.update(self._previous[0], self._previous[1], observation)
         if self._previous is not None:
             self._observe(self._previous[0], self._previous[1], observation)
+            if self._test is not None:
+                self._check_misspecification(self._previous[0], self._previous[1], observation)
         thetas, aggregator = self._scenarios()
         near = abs(observation[2] - self.model.target[2]) < self.config.catch_angle
         solver = self._near if near else self._far
@@ -237,7 +335,10 @@ class MPCAgent(BaseAgent):
         learning agents also estimate (2,) posterior mean, estimate_low/high (2,) the
         bounding box of the level-``level`` credible region, credible_region (object with
         ``.contains``), radius (eps of the set the planner used, see the subclass), ess,
-        degenerate."""
+        degenerate; with the misspecification test also misspecified (bool: the test has
+        rejected at some step so far), misspecification_step (the first such step, counted
+        in transitions, or None), recoveries (how often the support was widened or
+        transitions forgotten) and support_low/support_high (2,) the estimators' box."""
         out = dict(self._diag)
         if self.uses_filter and self._started:
             out["estimate"] = self.filter.mean()
@@ -247,4 +348,8 @@ class MPCAgent(BaseAgent):
             if self._filter_step is not None:
                 out["ess"] = float(self._filter_step.ess)
                 out["degenerate"] = bool(self._filter_step.degenerate)
+        if self._test is not None and self._started:
+            out.update(misspecified=self._detected_at is not None,
+                       misspecification_step=self._detected_at, recoveries=self._recoveries,
+                       support_low=self.support.prior_low, support_high=self.support.prior_high)
         return out

@@ -13,10 +13,11 @@ the exact gradients ``dJ_s/du (S, N)``. The accelerations are
 partial derivatives are written here (tested against finite differences).
 
 The planning stage cost ``l`` is the paper's ``(x - x_ref)^T Q (x - x_ref) + R u^2`` plus a
-soft angle-constraint penalty ``w_lim * max(0, |q| - q_lim)^2``; the terminal cost is
+soft angle-constraint penalty ``w_lim * max(0, |q| - q_lim)^2`` and, on a finite track, a
+soft track penalty ``w_track * max(0, |p| - p_lim)^2``; the terminal cost is
 
     V_f(x) = (x - x_ref)^T Q_f (x - x_ref) + w_e * (e(x) - 1)^2
-             + (x - x_ref)^T P_s (x - x_ref) + w_lim * max(0, |q| - q_lim)^2,
+             + (x - x_ref)^T P_s (x - x_ref) + (the same two soft penalties),
 
 with ``e = l q_dot^2 / (2 g) - cos q`` the pole's energy normalised by ``m g l`` (1 upright
 at rest) and ``P_s (S, 4, 4)`` an optional per-scenario quadratic (an LQR cost-to-go).
@@ -42,7 +43,9 @@ W_CART = 12      # M [kg]
 W_GRAV = 13      # g [m/s^2]
 W_DT = 14        # dt [s]
 W_QF = 15        # 4 entries: diagonal of the terminal state weight Q_f
-N_WEIGHTS = 19
+W_PLIM = 19      # p_lim [m]: the soft track constraint starts here
+W_TRACK = 20     # w_track: penalty weight of |p| beyond p_lim (0: no track)
+N_WEIGHTS = 21
 
 _acc = jit(inline=True)(dynamics._accelerations)
 
@@ -137,6 +140,11 @@ def _state_cost(x, w, xbar, diag):
     if over > 0.0:
         cost += w[W_LIM] * over * over
         xbar[2] += 2.0 * w[W_LIM] * over * (1.0 if x[2] > 0.0 else -1.0)
+    if w[W_TRACK] > 0.0:
+        off = abs(x[0]) - w[W_PLIM]
+        if off > 0.0:
+            cost += w[W_TRACK] * off * off
+            xbar[0] += 2.0 * w[W_TRACK] * off * (1.0 if x[0] > 0.0 else -1.0)
     return cost
 
 

@@ -51,7 +51,8 @@ def _state_cost(ca: Any, x: Any, w: Any, diag: int) -> Any:
     cost = 0
     for n in range(4):
         cost += w[diag + n] * (x[n] - w[kernels.W_REF + n]) ** 2
-    return cost + w[kernels.W_LIM] * ca.fmax(0, ca.fabs(x[2]) - w[kernels.W_QLIM]) ** 2
+    cost += w[kernels.W_LIM] * ca.fmax(0, ca.fabs(x[2]) - w[kernels.W_QLIM]) ** 2
+    return cost + w[kernels.W_TRACK] * ca.fmax(0, ca.fabs(x[0]) - w[kernels.W_PLIM]) ** 2
 
 
 def scenario_cost(ca: Any, x0: Any, u: Any, theta: Any, w: Any, p: Any) -> Any:

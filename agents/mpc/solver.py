@@ -44,6 +44,10 @@ class PlanningCost:
         limit_weight: weight of the squared excess of ``|q|`` over that start.
         cart_weight: "energy" only: the terminal weights of p and p_dot are the stage
             cost's times this factor (keeps the cart from running away while pumping).
+        track_margin: on a finite track (``model.track_limit``), the soft constraint
+            ``|p| <= track_limit`` starts at ``track_limit - track_margin`` [m].
+        track_weight: weight of the squared excess of ``|p|`` over that start [1/m^2];
+            unused without a track limit.
     """
 
     terminal: str = "energy"
@@ -52,6 +56,8 @@ class PlanningCost:
     angle_margin: float = 0.0
     limit_weight: float = 0.0
     cart_weight: float = 1.0
+    track_margin: float = 0.0
+    track_weight: float = 0.0
 
     def weights(self, model: CartPoleModel) -> NDArray[np.float64]:
         """The kernel's weight vector ``(kernels.N_WEIGHTS,)`` for ``model``."""
@@ -62,6 +68,9 @@ class PlanningCost:
         w[kernels.W_REF + 2] -= self.angle_backoff
         w[kernels.W_QLIM] = math.pi - self.angle_margin
         w[kernels.W_LIM] = self.limit_weight
+        if model.track_limit is not None and self.track_weight > 0.0:
+            w[kernels.W_PLIM] = max(model.track_limit - self.track_margin, 0.0)
+            w[kernels.W_TRACK] = self.track_weight
         w[kernels.W_ENERGY] = self.energy_weight if self.terminal == "energy" else 0.0
         qf = np.array(model.state_weights)
         if self.terminal == "energy":

@@ -22,10 +22,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES
-from riskmpc.agents.mpc.agent import MPCAgent
+from riskmpc.agents.mpc.agent import MISSPECIFICATION_KEYS, MPCAgent
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import discrete_lqr
-from riskmpc.envs.model import CartPoleModel, CartPoleParams
+from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule
 
 _ONE = np.ones(1)
 
@@ -47,6 +47,8 @@ class TubeMPC(MPCAgent):
     :meth:`diagnostics` is the tube's."""
 
     name = "tube"
+    learns = False
+    ignored_keys = MPCAgent.ignored_keys | MISSPECIFICATION_KEYS
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         super()._reset(observation, seed)
@@ -142,16 +144,35 @@ class RiskAverseMPC(MPCAgent):
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         super()._reset(observation, seed)
+        self._new_ambiguity()
+
+    def _new_ambiguity(self) -> None:
+        """A_0 = the support (the prior box, or the box a recovery widened it to)."""
         from riskmpc.agents.estimation import AmbiguitySet, GridPosterior
 
-        c = self.config
+        c, support = self.config, self.support
         self.grid = self.ambiguity = None
         if c.rule == "confidence-sequence":
-            self.grid = GridPosterior(self.model, level=c.level, n_nodes=c.grid_nodes)
+            self.grid = GridPosterior(support, level=c.level, n_nodes=c.grid_nodes)
         else:
             self.ambiguity = AmbiguitySet(c.level, c.region, c.n_scenarios, rule=c.rule,
-                                          support=(self.model.prior_low, self.model.prior_high))
+                                          support=(support.prior_low, support.prior_high))
         self._points: tuple[Any, NDArray[np.float64] | None] = (None, None)
+
+    def _restart_estimators(self, transitions: NDArray[np.float64]) -> None:
+        """The filter and A_k restart on the new support from the kept transitions.
+
+        What the guarantee becomes: Ville's bound holds for a prior fixed before the data
+        it is applied to. Here the new support was chosen *from* the replayed transitions,
+        so ``P(theta* in A_k for all k) >= level`` is no longer proven after a recovery;
+        it holds again, for the transitions that follow, with respect to the new support
+        taken as the prior given the past. The report's ``ambiguity_coverage`` measures it.
+        """
+        super()._restart_estimators(transitions)
+        self._new_ambiguity()  # eq. 14's set is updated from the new filter in _scenarios
+        if self.grid is not None:
+            for row in transitions:
+                self.grid.update(row[:4], float(row[4]), row[5:])
 
     def _observe(self, x_prev: NDArray[np.float64], u_prev: float, x: NDArray[np.float64]) -> None:
         if self.grid is not None:
@@ -204,17 +225,21 @@ class OracleMPC(MPCAgent):
     name = "oracle"
     requires_true_params = True
     uses_filter = False
+    learns = False
     #: no filter, no credible regions, one scenario (the true theta), averaged
-    ignored_keys = MPCAgent.ignored_keys | {"n_particles", "resample_ess", "level", "region",
-                                            "n_scenarios", "smoothing"}
+    ignored_keys = MPCAgent.ignored_keys | MISSPECIFICATION_KEYS | {
+        "n_particles", "resample_ess", "level", "region", "n_scenarios", "smoothing"}
 
     @dataclasses.dataclass(frozen=True)
     class Config(MPCAgent.Config):
         """:class:`MPCAgent.Config` plus ``params``: the true ``(m [kg], l [m])`` (required),
-        ``select_energy_weights`` (other energy weights to choose from) and
-        ``selection_steps`` (length of the simulated episodes that choose)."""
+        ``param_schedule``: the env's ``[(time [s], (m, l)), ...]`` when theta changes
+        during the episode (the oracle then knows the changes too), ``select_energy_weights``
+        (other energy weights to choose from) and ``selection_steps`` (length of the
+        simulated episodes that choose)."""
 
         params: Any = None
+        param_schedule: Any = None
         select_energy_weights: Any = (2000.0, 20000.0)
         selection_steps: int = 100
 
@@ -225,6 +250,8 @@ class OracleMPC(MPCAgent):
                                  "make_agent('oracle', model, params=(m, l))")
             params = self.params if isinstance(self.params, CartPoleParams) else CartPoleParams(*self.params)
             object.__setattr__(self, "params", params)
+            if self.param_schedule is not None:
+                object.__setattr__(self, "param_schedule", ParamSchedule.parse(self.param_schedule))
             weights = self.select_energy_weights
             if (not isinstance(weights, (list, tuple))
                     or not all(isinstance(w, (int, float)) and not isinstance(w, bool)
@@ -238,15 +265,22 @@ class OracleMPC(MPCAgent):
 
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
-        self._theta = self.config.params.as_array()[None, :]
-        p, k = discrete_lqr(self.model, self._theta[0])
-        self._exact_lqr = (p[None], k[None])
+        self._know(self.config.params)
         self._candidates: dict[float, OracleMPC] = {}
         self._delegate: OracleMPC | None = None
+
+    def _know(self, params: CartPoleParams) -> None:
+        """Plan with ``params`` from now on (exact LQR terms for them)."""
+        self._theta = params.as_array()[None, :]
+        p, k = discrete_lqr(self.model, self._theta[0])
+        self._exact_lqr = (p[None], k[None])
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         super()._reset(observation, seed)
         c = self.config
+        if self._theta[0].tolist() != [c.params.mass, c.params.length]:
+            self._know(c.params)
+        self._steps_taken = 0
         self._delegate, self.selected_energy_weight = None, c.energy_weight
         weights = dict.fromkeys((c.energy_weight, *c.select_energy_weights))
         if len(weights) > 1 and c.selection_steps > 0:
@@ -276,6 +310,12 @@ class OracleMPC(MPCAgent):
     def _act(self, observation: NDArray[np.float64]) -> float:
         if self._delegate is not None:
             return self._delegate._act(observation)
+        schedule = self.config.param_schedule
+        if schedule is not None:
+            params = schedule.at(self._steps_taken * self.model.dt) or self.config.params
+            if self._theta[0].tolist() != [params.mass, params.length]:
+                self._know(params)
+            self._steps_taken += 1
         return super()._act(observation)
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:

@@ -1,0 +1,248 @@
+"""The env's task settings (track, force limit, parameter schedule) and their bad values;
+the misspecification test on in-prior and out-of-prior data; a learner that recovers."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import riskmpc.envs  # noqa: F401
+from riskmpc.agents import make_agent
+from riskmpc.agents.estimation import MisspecificationTest
+from riskmpc.agents.estimation.misspecification import threshold
+from riskmpc.envs import ENV_ID, CartPoleModel
+from riskmpc.evaluation.presets import PresetError, parse_run_config
+
+
+def make(**kwargs) -> gym.Env:
+    return gym.make(ENV_ID, disable_env_checker=True, **kwargs)
+
+
+def test_defaults_are_the_papers_task():
+    env = make()
+    env.reset(seed=0)
+    model = env.unwrapped.model
+    assert model.track_limit is None and model.force_bound == 10.0
+    assert env.unwrapped.param_schedule is None and not env.unwrapped.terminate_on_track_limit
+    for _ in range(30):
+        _, _, terminated, _, info = env.step([10.0])
+        assert info["track_violation"] is False and terminated is False
+
+
+def test_track_limit_counts_violations_and_can_terminate():
+    env = make(track_limit=0.3, params=(0.2, 0.5))
+    env.reset(seed=0)
+    flags = [env.step([10.0])[4]["track_violation"] for _ in range(20)]
+    assert not flags[0] and flags[-1]  # the cart leaves the 0.3 m track under full force
+    first = flags.index(True)
+    env = make(track_limit=0.3, terminate_on_track_limit=True, params=(0.2, 0.5))
+    env.reset(seed=0)
+    for k in range(20):
+        obs, _, terminated, _, info = env.step([10.0])
+        if terminated:
+            break
+    assert k == first and abs(obs[0]) > 0.3 and info["track_violation"]
+
+
+def test_force_limit_sets_the_action_space_and_the_clipping():
+    env = make(force_limit=4.0)
+    assert env.action_space.high[0] == 4.0 and env.unwrapped.model.force_bound == 4.0
+    env.reset(seed=0)
+    info = env.step([9.0])[4]
+    assert info["applied_force"] == 4.0 and info["action_clipped"]
+
+
+def test_param_schedule_changes_the_hidden_theta_at_its_time():
+    env = make(params=(0.2, 0.5), param_schedule=[(2.5, (0.4, 0.5))])
+    env.reset(seed=1)
+    seen = []
+    for _ in range(60):
+        seen.append(env.unwrapped.hidden_params.mass)
+        env.step([0.0])
+        seen[-1] = (seen[-1], env.unwrapped.hidden_params.mass)
+    # the step starting at t = k dt = 2.5 s (k = 50) is the first with m = 0.4 kg
+    assert [after for _, after in seen].index(0.4) == 50
+    assert env.unwrapped.initial_params.mass == 0.2
+    env.reset(seed=1)
+    assert env.unwrapped.hidden_params.mass == 0.2  # each episode starts from its theta
+    # the dynamics follow the schedule: same seed, same actions, states differ after 2.5 s
+    other = make(params=(0.2, 0.5))
+    other.reset(seed=1)
+    a = [env.step([1.0])[0] for _ in range(55)]
+    b = [other.step([1.0])[0] for _ in range(55)]
+    np.testing.assert_array_equal(a[49], b[49])
+    assert not np.array_equal(a[54], b[54])
+
+
+def test_a_schedule_outside_the_prior_is_flagged():
+    env = make(params=(0.2, 0.5), param_schedule=[(1.0, (0.8, 0.5))])
+    env.reset(seed=0)
+    assert env.unwrapped.params_in_prior is False
+    assert make(params=(0.2, 0.5)).unwrapped is not None
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(track_limit=0.0), "track_limit"),
+    (dict(track_limit=float("inf")), "track_limit"),
+    (dict(track_limit="far"), "track_limit"),
+    (dict(force_limit=-1.0), "force_limit"),
+    (dict(force_limit=True), "force_limit"),
+    (dict(terminate_on_track_limit=True), "needs a track_limit"),
+    (dict(terminate_on_track_limit="yes", track_limit=1.0), "True or False"),
+    (dict(param_schedule=[(0.0, (0.3, 0.5))]), "time must be"),
+    (dict(param_schedule=[(2.0, (0.3, 0.5)), (1.0, (0.3, 0.5))]), "increase strictly"),
+    (dict(param_schedule=[(1.0, (-0.3, 0.5))]), "mass"),
+    (dict(param_schedule=[(1.0, 0.3)]), "param_schedule\\[0\\]"),
+    (dict(param_schedule=[]), "empty"),
+    (dict(param_schedule="payload"), "list of"),
+    (dict(model=CartPoleModel(), track_limit=1.0), "either model"),
+])
+def test_bad_task_settings_are_refused_with_their_name(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make(**kwargs)
+
+
+def test_bad_actions_and_seeds_are_refused():
+    env = make()
+    env.reset(seed=0)
+    for action in (1 + 2j, np.array([1 + 0j])):
+        with pytest.raises(ValueError, match="action must be"):
+            env.step(action)
+    for seed in (1.7, "3", True):
+        with pytest.raises(ValueError, match="seed must be an integer"):
+            env.reset(seed=seed)
+
+
+def test_the_model_carries_the_limits_never_theta_or_the_schedule():
+    env = make(track_limit=0.5, force_limit=8.0, params=(0.3, 0.7),
+               param_schedule=[(1.0, (0.4, 0.6))])
+    model = env.unwrapped.model
+    names = {f.name for f in dataclasses.fields(model)}
+    assert model.track_limit == 0.5 and model.force_bound == 8.0
+    assert not names & {"mass", "length", "params", "theta", "param_schedule", "schedule"}
+    assert model == CartPoleModel(track_limit=0.5, force_bound=8.0)  # nothing hidden in it
+    env.reset(seed=0)
+    info = env.step([0.0])[4]
+    assert all(not isinstance(v, (tuple, list)) for v in info.values())
+
+
+def test_presets_take_the_task_settings_and_check_them():
+    raw = {"agents": ["nominal"], "env": {"track_limit": 0.5, "force_limit": 8.0,
+                                          "terminate_on_track_limit": True,
+                                          "param_schedule": [[2.5, [0.4, 0.5]]]}}
+    config, _ = parse_run_config("t", raw)
+    assert config.env.model().track_limit == 0.5 and config.env.model().force_bound == 8.0
+    assert config.env.param_schedule == ((2.5, (0.4, 0.5)),)
+    for env, message in [({"track_limit": -1}, "track_limit"),
+                         ({"force_limit": "10"}, "force_limit"),
+                         ({"terminate_on_track_limit": True}, "needs a track_limit"),
+                         ({"terminate_on_track_limit": 1, "track_limit": 1.0}, "true or false"),
+                         ({"param_schedule": [[2.5, [0.4]]]}, "param_schedule")]:
+        with pytest.raises(PresetError, match=message):
+            parse_run_config("t", {"agents": ["nominal"], "env": env})
+
+
+# --- the misspecification test -----------------------------------------------------------
+def random_forcing(theta, seed, steps=60):
+    """Transitions of the env at ``theta`` under uniformly random forces."""
+    env = make(params=theta)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    test = MisspecificationTest(env.unwrapped.model, alpha=0.01)
+    for _ in range(steps):
+        u = float(np.float32(rng.uniform(-10, 10)))
+        nxt = env.step([u])[0]
+        test.add(obs, u, nxt)
+        obs = nxt
+    return test, env.unwrapped.model
+
+
+def test_the_statistic_at_the_truth_is_chi_square_and_the_threshold_its_tail():
+    test, _ = random_forcing((0.2, 0.5), seed=3, steps=100)
+    ssr = float(test.ssr([0.2, 0.5]))
+    assert abs(ssr - 400) < 5 * math.sqrt(800)  # chi^2(400): mean 400, sd 28
+    assert threshold(100, 0.01) > 400 + 4 * math.sqrt(800)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_detection_stays_quiet_in_the_prior_at_every_step(seed):
+    rng = np.random.default_rng(100 + seed)
+    model = CartPoleModel()
+    theta = model.sample_prior(rng) if seed < 4 else (model.prior_low, model.prior_high)[seed - 4]
+    env = make(params=tuple(theta))
+    obs, _ = env.reset(seed=seed)
+    test = MisspecificationTest(model)
+    for _ in range(60):
+        u = float(np.float32(rng.uniform(-10, 10)))
+        nxt = env.step([u])[0]
+        test.add(obs, u, nxt)
+        obs = nxt
+        fit, _ = test.fit(model.prior_low, model.prior_high)
+        assert not test.rejects(fit, model.prior_low, model.prior_high)
+
+
+@pytest.mark.parametrize("theta", [(0.6, 0.2), (0.2, 0.12), (0.2, 1.4)])
+def test_detection_fires_outside_the_prior_and_the_fit_finds_the_truth(theta):
+    test, model = random_forcing(theta, seed=0, steps=20)
+    low, high = model.prior_low, model.prior_high
+    assert test.rejects(np.clip(theta, low, high), low, high)
+    _, value = test.fit(low / 10, high * 10)
+    assert value <= float(test.ssr(theta)) + 1e-6  # at least as good as the truth
+    assert value <= threshold(test.n, test.alpha)
+    box = test.consistent_box(low / 10, high * 10)
+    assert np.all(box[0] <= theta) and np.all(theta <= box[1])
+
+
+def test_a_parameter_change_is_detected_and_forgetting_explains_the_rest():
+    env = make(params=(0.2, 0.5), param_schedule=[(1.0, (0.45, 0.3))])
+    obs, _ = env.reset(seed=0)
+    model, rng = env.unwrapped.model, np.random.default_rng(0)
+    test = MisspecificationTest(model)
+    fired = None
+    for k in range(60):
+        u = float(np.float32(rng.uniform(-10, 10)))
+        nxt = env.step([u])[0]
+        test.add(obs, u, nxt)
+        obs = nxt
+        if fired is None and test.rejects(test.fit(model.prior_low, model.prior_high)[0],
+                                          model.prior_low, model.prior_high):
+            fired = k
+    assert fired is not None and 20 <= fired < 40  # after the change at step 20
+    test.reset(test.transitions[-20:])
+    assert not test.rejects(test.fit(model.prior_low, model.prior_high)[0], model.prior_low,
+                            model.prior_high)
+
+
+@pytest.mark.parametrize("name", ["nominal", "risk-averse"])
+def test_a_learner_recovers_outside_the_prior_and_balances(name):
+    env = make(params=(0.6, 0.2))
+    obs, _ = env.reset(seed=1)
+    agent = make_agent(name, env.unwrapped.model)
+    agent.reset(obs, seed=1)
+    angles = []
+    for _ in range(100):
+        obs = env.step(agent.act(obs))[0]
+        angles.append(obs[2])
+    d = agent.diagnostics()
+    assert d["misspecified"] and d["misspecification_step"] <= 5 and d["recoveries"] >= 1
+    assert d["support_high"][0] > 0.6 and d["support_low"][1] < 0.2  # widened to the truth
+    np.testing.assert_allclose(d["estimate"], [0.6, 0.2], rtol=0.05)
+    assert np.all(np.abs(np.array(angles[-20:]) - math.pi) < 0.2)  # settled upright
+
+
+def test_detection_off_and_detect_only():
+    env = make(params=(0.6, 0.2))
+    obs, _ = env.reset(seed=1)
+    for mode, recovers in (("detect", 0), ("off", None)):
+        agent = make_agent("nominal", env.unwrapped.model, misspecification=mode)
+        agent.reset(obs, seed=1)
+        x = obs
+        for _ in range(5):
+            x = env.step(agent.act(x))[0]
+        d = agent.diagnostics()
+        assert d.get("recoveries") == recovers
+        assert d.get("misspecified", False) is (mode == "detect")
