@@ -246,3 +246,19 @@ def test_detection_off_and_detect_only():
         d = agent.diagnostics()
         assert d.get("recoveries") == recovers
         assert d.get("misspecified", False) is (mode == "detect")
+
+
+def test_the_lazy_lqr_table_matches_the_exact_riccati_solution_anywhere():
+    from riskmpc.agents.mpc.lqr import LazyLqrTable, discrete_lqr_batch
+
+    model = CartPoleModel()
+    table = LazyLqrTable(model)
+    thetas = np.array([[0.6, 0.2], [0.02, 0.12], [2.5, 0.9], [0.2, 0.5]])  # in and far outside the prior
+    p, k = table.lookup(thetas)
+    p_exact, k_exact = discrete_lqr_batch(model, thetas)
+    for s in range(len(thetas)):
+        assert np.max(np.abs(p[s] - p_exact[s])) <= 1e-3 * np.max(np.abs(p_exact[s]))
+        assert np.max(np.abs(k[s] - k_exact[s])) <= 1e-3 * np.max(np.abs(k_exact[s]))
+    solved = len(table._nodes)
+    again, _ = table.lookup(thetas[::-1])  # the same cells: nothing new to solve
+    assert len(table._nodes) == solved and np.allclose(again[::-1], p)

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
-from riskmpc.agents.mpc.lqr import lqr_table
+from riskmpc.agents.mpc.lqr import LazyLqrTable, lqr_table
 from riskmpc.agents.mpc.solver import POLICIES, PlanningCost, PlanSolver
 from riskmpc.envs.model import CartPoleModel
 
@@ -266,8 +266,8 @@ class MPCAgent(BaseAgent):
             if np.any(lo < self.support.prior_low) or np.any(hi > self.support.prior_high):
                 self.support = dataclasses.replace(self.model, mass_bounds=(lo[0], hi[0]),
                                                    length_bounds=(lo[1], hi[1]))
-                if self._lqr is not None:
-                    self._lqr = lqr_table(self.support)
+                if self._lqr is not None:  # the table's 9 x 9 grid is too coarse there
+                    self._lqr = LazyLqrTable(self.model)
         self._recoveries += 1
         self._restart_estimators(test.transitions)
 

@@ -110,3 +110,39 @@ class LqrTable:
         k = ((1 - fm) * (1 - fl) * self._k[im, il] + fm * (1 - fl) * self._k[im + 1, il]
              + (1 - fm) * fl * self._k[im, il + 1] + fm * fl * self._k[im + 1, il + 1])
         return p, k
+
+
+class LazyLqrTable:
+    """``P`` and ``K`` bilinear on a geometric lattice (ratio ``ratio`` per node and axis)
+    over any positive theta, each node solved when a lookup first needs it: for a support
+    too wide to tabulate up front (after a misspecification recovery widened it), only the
+    nodes near the scenarios are ever solved.
+
+    Args:
+        model: the public model. ratio: node spacing, > 1 (1.02: 2 % apart).
+    """
+
+    def __init__(self, model: CartPoleModel, ratio: float = 1.02) -> None:
+        if not ratio > 1.0:
+            raise ValueError(f"ratio must be > 1, got {ratio!r}")
+        self.model, self._log_ratio = model, float(np.log(ratio))
+        self._nodes: dict[tuple[int, int], tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+
+    def lookup(self, thetas: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(P (S, 4, 4), K (S, 4))`` for ``thetas (S, 2)`` (positive), bilinear in
+        ``log theta`` between the four nodes around each."""
+        pos = np.log(np.asarray(thetas, dtype=float)) / self._log_ratio
+        base = np.floor(pos).astype(int)
+        frac = pos - base
+        corners = [(int(i) + a, int(j) + b) for i, j in base for a in (0, 1) for b in (0, 1)]
+        missing = sorted({c for c in corners if c not in self._nodes})
+        if missing:
+            at = np.exp(np.array(missing, dtype=float) * self._log_ratio)
+            p, k = discrete_lqr_batch(self.model, at)
+            self._nodes.update({c: (p[n], k[n]) for n, c in enumerate(missing)})
+        fm, fl = frac[:, 0, None], frac[:, 1, None]
+        w = np.hstack([(1 - fm) * (1 - fl), (1 - fm) * fl, fm * (1 - fl), fm * fl])  # (S, 4)
+        nodes = [self._nodes[c] for c in corners]
+        p = np.array([n[0] for n in nodes]).reshape(len(base), 4, 4, 4)
+        k = np.array([n[1] for n in nodes]).reshape(len(base), 4, 4)
+        return np.einsum("sn,snij->sij", w, p), np.einsum("sn,sni->si", w, k)
