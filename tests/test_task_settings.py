@@ -262,3 +262,17 @@ def test_the_lazy_lqr_table_matches_the_exact_riccati_solution_anywhere():
     solved = len(table._nodes)
     again, _ = table.lookup(thetas[::-1])  # the same cells: nothing new to solve
     assert len(table._nodes) == solved and np.allclose(again[::-1], p)
+
+
+def test_the_oracle_knows_the_schedule():
+    schedule = [(1.0, (0.4, 0.5))]
+    env = make(params=(0.2, 0.5), param_schedule=schedule)
+    obs, _ = env.reset(seed=0)
+    agent = make_agent("oracle", env.unwrapped.model, params=(0.2, 0.5), param_schedule=schedule,
+                       selection_steps=5)
+    agent.reset(obs, seed=0)
+    seen = []
+    for _ in range(30):
+        obs = env.step(agent.act(obs))[0]
+        seen.append(agent.diagnostics()["estimate"][0])
+    assert seen[18] == 0.2 and seen[20] == 0.4  # acts on 0.4 kg from the step at t = 1 s

@@ -327,6 +327,7 @@ class OracleMPC(MPCAgent):
     def diagnostics(self) -> dict[str, Any]:
         """As :meth:`MPCAgent.diagnostics` (of the selected candidate), with ``estimate`` =
         the known theta and ``selected_energy_weight``."""
-        base = self._delegate.diagnostics() if self._delegate is not None else super().diagnostics()
-        return {**base, "estimate": self._theta[0].copy(),
+        agent = self._delegate if self._delegate is not None else self
+        base = agent.diagnostics() if agent is not self else super().diagnostics()
+        return {**base, "estimate": agent._theta[0].copy(),  # with a schedule: the current one
                 "selected_energy_weight": self.selected_energy_weight}
