@@ -157,7 +157,7 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
     return {
         "total_cost": float(np.sum(traj.stage_costs)),
         "tracking_error": float(np.mean((q - math.pi) ** 2)),
-        "estimation_error": (float(np.linalg.norm(final_est - traj.theta_final))
+        "estimation_error": (float(np.linalg.norm(traj.estimate - traj.theta_final, axis=-1)[-1])
                              if errors.size else math.nan),
         "violations": float(np.sum(traj.violations)),
         "track_violations": float(np.sum(traj.track_violations)),
