@@ -9,11 +9,17 @@ third-party package adds an agent with one entry point::
 The object behind the entry point is called as ``obj(model, **config)``. A plug-in fails
 alone, whatever it raises, ``SystemExit`` and any other ``BaseException`` too (see
 :func:`is_interrupt`).
+
+An unpackaged class is named by its import path instead, ``"my_module:MyAgent"`` (any
+name with a colon, see :func:`is_import_path`): its module must be importable from the
+working directory or ``PYTHONPATH``.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
+import sys
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
@@ -93,10 +99,28 @@ def get_agent_spec(name: str) -> AgentSpec:
     return specs[0]
 
 
+def is_import_path(name: str) -> bool:
+    """Whether agent ``name`` is an import path ``"module:attr"`` rather than a registered
+    name (entry-point names never hold a colon here)."""
+    module, sep, attr = name.partition(":")
+    return bool(sep and module and attr)
+
+
 def load_agent_class(name: str) -> Any:
-    """Import the object registered as ``name`` (a class or factory ``(model, **config)``)."""
+    """Import the object registered as ``name``, or at the import path ``"module:attr"``
+    (a class or factory ``(model, **config)``; the working directory is searched too)."""
+    if is_import_path(name):
+        if os.getcwd() not in sys.path:  # a console script's path starts at its bin folder
+            sys.path.append(os.getcwd())
+        return _import(name, f"agent {name!r} (from the working directory or PYTHONPATH)")
     spec = get_agent_spec(name)
-    module, _, attr = spec.target.partition(":")
+    return _import(spec.target, f"agent {name!r} ({spec.target} from {spec.distribution})")
+
+
+def _import(target: str, what: str) -> Any:
+    """The object at ``target = "module:attr"``; any failure is an :class:`AgentLoadError`
+    naming ``what``."""
+    module, _, attr = target.partition(":")
     try:
         obj: Any = __import__(module, fromlist=["_"])
         for part in attr.split(".") if attr else ():
@@ -104,8 +128,7 @@ def load_agent_class(name: str) -> Any:
     except BaseException as exc:  # a broken plug-in must fail alone, with its name
         if is_interrupt(exc):
             raise
-        raise AgentLoadError(f"agent {name!r} ({spec.target} from {spec.distribution}) "
-                             f"failed to load: {type(exc).__name__}: {exc}") from exc
+        raise AgentLoadError(f"{what} failed to load: {type(exc).__name__}: {exc}") from exc
     return obj
 
 

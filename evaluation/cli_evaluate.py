@@ -26,6 +26,15 @@ def _agent_list(text: str) -> list[str]:
     return [a for a in text.replace(",", " ").split() if a]
 
 
+def add_set_option(parser: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE`` (repeatable): change any preset key before it is checked."""
+    parser.add_argument("--set", action="append", default=[], dest="overrides",
+                        metavar="KEY=VALUE",
+                        help="change a preset key (TOML value, checked like the file's), e.g. "
+                             "env.noise_std=0.02, agent.risk-averse.level=0.95, "
+                             "env.params.m=0.3; repeatable")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "evaluate", help="run the paired Monte Carlo comparison and write its report",
@@ -37,7 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("preset", nargs="?", default="default", metavar="PRESET|FILE",
                    help=f"a shipped preset {preset_names()} or a TOML file (default: default)")
     p.add_argument("--agents", type=_agent_list, default=None, metavar="A,B,...",
-                   help="agents to run instead of the preset's ('all' = every installed agent)")
+                   help="agents to run instead of the preset's ('all' = every installed agent): "
+                        "installed names, the preset's variants, or module:Class")
+    add_set_option(p)
     p.add_argument("--episodes", type=int, default=None, help="episodes per agent")
     p.add_argument("--seed", type=int, default=None, help="root seed (>= 0)")
     p.add_argument("--backend", choices=BACKENDS, default="process",
@@ -74,7 +85,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.runner import RunAborted, evaluate, os_error_message
 
     config, warnings = load_run_config(args.preset, agents=args.agents, episodes=args.episodes,
-                                       seed=args.seed)
+                                       seed=args.seed, overrides=args.overrides)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
     if args.resume and args.out is None:

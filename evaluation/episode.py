@@ -36,7 +36,13 @@ from riskmpc.evaluation.trajectory import Trajectory, TrajectoryRecorder
 
 @dataclass(frozen=True)
 class Task:
-    """Everything one episode needs; picklable, small."""
+    """Everything one episode needs; picklable, small.
+
+    ``agent`` is the run's name of the agent (the record's); ``implementation`` the
+    registered name or ``module:Class`` it is built from when that differs (a variant,
+    ``[agent.NAME] agent = ...``). ``cell`` names the sweep cell the task belongs to
+    (:mod:`riskmpc.evaluation.sweep`); when set it is copied into the record as ``cell``.
+    """
 
     agent: str
     episode: int
@@ -44,6 +50,13 @@ class Task:
     max_steps: int
     env: EnvSpec
     agent_config: dict[str, Any] = field(default_factory=dict)
+    implementation: str | None = None
+    cell: str | None = None
+
+    @property
+    def agent_class(self) -> str:
+        """The name the agent's class is loaded by."""
+        return self.implementation or self.agent
 
 
 @dataclass
@@ -59,7 +72,8 @@ def iter_tasks(config: RunConfig, keys: Iterable[tuple[str, int]]) -> Iterator[T
     (a long run never holds all of them)."""
     for a, e in keys:
         yield Task(agent=a, episode=e, seed=config.seed, max_steps=config.max_steps,
-                   env=config.env, agent_config=dict(config.agent_configs.get(a, {})))
+                   env=config.env, agent_config=dict(config.agent_configs.get(a, {})),
+                   implementation=config.variants.get(a))
 
 
 def tasks_for(config: RunConfig, keys: Iterable[tuple[str, int]]) -> list[Task]:
@@ -93,6 +107,8 @@ def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]
     record: dict[str, Any] = {"agent": task.agent, "episode": task.episode,
                               "seeds": {"env": seeds.env, "theta": seeds.theta,
                                         "agent": seeds.agent}, "oracle": False}
+    if task.cell is not None:
+        record["cell"] = task.cell
     env = _make_env(task.env, task.max_steps)
     model = env.unwrapped.model
     theta = task.env.params if task.env.params is not None else draw_theta(seeds, model)
@@ -115,7 +131,7 @@ def run_task(task: Task) -> Outcome:
     record, env, obs, theta_true = _start(task)
     model = env.unwrapped.model
     try:
-        cls = _agent_class(task.agent)
+        cls = _agent_class(task.agent_class)
         oracle = bool(getattr(cls, "requires_true_params", False))
         record["oracle"] = oracle
         kwargs = dict(task.agent_config)
@@ -141,7 +157,7 @@ def failed_outcome(task: Task, error: str) -> Outcome:
     start = time.perf_counter()
     record, _, _, _ = _start(task)
     try:
-        record["oracle"] = bool(getattr(_agent_class(task.agent), "requires_true_params",
+        record["oracle"] = bool(getattr(_agent_class(task.agent_class), "requires_true_params",
                                         False))
     except Exception:  # the class loaded in the worker; here it need not
         pass

@@ -13,8 +13,18 @@ A preset is a TOML file; every key is optional and defaults to the paper's setti
     mass_bounds = [0.05, 0.5]     # prior support of m [kg]
     length_bounds = [0.25, 1.0]   # prior support of l [m]
     initial_state = [0, 0, 0, 0]  # x0 [m, m/s, rad, rad/s]
+    [agents-common]               # keys shared by every agent that takes them
+    horizon = 5
     [agent.risk-averse]           # keyword config of one agent (its Config fields)
     horizon = 5
+    [agent.ra-99]                 # a variant: another configuration of an agent, own name
+    agent = "risk-averse"
+    level = 0.99
+
+``agents`` may name installed agents, the preset's variants and unpackaged classes as
+``"my_module:MyAgent"``; :mod:`riskmpc.evaluation.preset_agents` says how names, variants
+and ``[agents-common]`` resolve. Any key can be changed from the command line
+(``--set env.noise_std=0.02``, :mod:`riskmpc.evaluation.overrides`) before the checks.
 
 Everything is checked before anything runs; errors are :class:`PresetError` with a
 message that says what is wrong and what is allowed. Every ``[agent.NAME]`` table is
@@ -25,7 +35,6 @@ installed (an absent plug-in) is only a warning.
 
 from __future__ import annotations
 
-import difflib
 import math
 import sys
 from dataclasses import asdict, dataclass, field
@@ -37,6 +46,8 @@ from riskmpc.agents.base import ConfigError
 from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, is_interrupt,
                                      list_agents, load_agent_class)
 from riskmpc.envs.model import CartPoleModel
+from riskmpc.evaluation.overrides import OverrideError, apply_overrides
+from riskmpc.evaluation.preset_agents import select_agents
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -44,7 +55,9 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 PAPER_THETA = (0.2, 0.5)
-_TOP_KEYS = {"description", "episodes", "seed", "max_steps", "agents", "env", "agent"}
+_TOP_KEYS = {"description", "episodes", "seed", "max_steps", "agents", "env", "agent",
+             "agents-common"}
+_MODEL = CartPoleModel()  # the model's defaults are the plant's defaults
 _ENV_KEYS = {"params", "noise_std", "mass_bounds", "length_bounds", "initial_state"}
 
 
@@ -65,9 +78,9 @@ class EnvSpec:
     """
 
     params: tuple[float, float] | None = PAPER_THETA
-    noise_std: float = 0.01
-    mass_bounds: tuple[float, float] = (0.05, 0.5)
-    length_bounds: tuple[float, float] = (0.25, 1.0)
+    noise_std: float = _MODEL.noise_std
+    mass_bounds: tuple[float, float] = _MODEL.mass_bounds
+    length_bounds: tuple[float, float] = _MODEL.length_bounds
     initial_state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def model(self) -> CartPoleModel:
@@ -88,6 +101,8 @@ class RunConfig:
         env: the plant.
         agents: agent names to run, in report order.
         agent_configs: keyword config per agent in ``agents`` (missing = agent defaults).
+        variants: run name -> the agent it configures, for the variants in ``agents``
+            (``[agent.NAME] agent = ...``); other names are the agent itself.
     """
 
     name: str
@@ -97,11 +112,19 @@ class RunConfig:
     env: EnvSpec = field(default_factory=EnvSpec)
     agents: tuple[str, ...] = ()
     agent_configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    variants: dict[str, str] = field(default_factory=dict)
+
+    def agent_class(self, agent: str) -> str:
+        """The registered name (or ``module:Class``) agent ``agent`` is built from."""
+        return self.variants.get(agent, agent)
 
     def to_json(self) -> dict[str, Any]:
-        """Plain-JSON form, stored with the results and compared on ``--resume``."""
+        """Plain-JSON form, stored with the results and compared on ``--resume``
+        (``variants`` only when there are some, as runs without variants always stored)."""
         out = asdict(self)
         out["env"]["params"] = None if self.env.params is None else list(self.env.params)
+        if not self.variants:
+            del out["variants"]
         return _jsonable(out)
 
 
@@ -133,14 +156,21 @@ def read_preset(source: str) -> tuple[str, dict[str, Any]]:
 
 
 def load_run_config(source: str = "default", *, agents: list[str] | None = None,
-                    episodes: int | None = None, seed: int | None = None
-                    ) -> tuple[RunConfig, list[str]]:
+                    episodes: int | None = None, seed: int | None = None,
+                    overrides: list[str] | None = None) -> tuple[RunConfig, list[str]]:
     """Resolve a preset (name or file) with command-line overrides.
 
-    Returns the config and a list of warnings (e.g. a config table for an agent that is
-    not installed and not selected). Raises :class:`PresetError` on any invalid input.
+    ``overrides`` are ``"KEY=VALUE"`` assignments (``--set``, see
+    :mod:`riskmpc.evaluation.overrides`), applied before ``agents``, ``episodes`` and
+    ``seed``. Returns the config and a list of warnings (e.g. a config table for an agent
+    that is not installed and not selected). Raises :class:`PresetError` on any invalid
+    input.
     """
     name, raw = read_preset(source)
+    try:
+        raw = apply_overrides(raw, overrides or [])
+    except OverrideError as exc:
+        raise PresetError(str(exc)) from None
     if agents is not None:
         raw["agents"] = agents[0] if agents == ["all"] else list(agents)
     if episodes is not None:
@@ -159,16 +189,20 @@ def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[st
     seed = _integer(raw, "seed", 0, minimum=0)
     max_steps = _integer(raw, "max_steps", 100, minimum=1)
     env = _parse_env(raw.get("env", {}))
-    installed = sorted(list_agents())
-    selected = _parse_agent_names(raw.get("agents", "all"), installed)
     tables = raw.get("agent", {})
     if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
         raise PresetError("'agent' must hold one table per agent, e.g. [agent.nominal] with "
                           "horizon = 5")
-    warnings = _check_agent_tables(tables, installed)
-    configs = {a: _tuples(tables[a]) for a in selected if a in tables}
+    common = raw.get("agents-common", {})
+    if not isinstance(common, dict) or any(isinstance(v, dict) for v in common.values()):
+        raise PresetError("'agents-common' must be one table of config keys, e.g. "
+                          "[agents-common] with horizon = 5")
+    selection = select_agents(raw.get("agents", "all"), tables, common,
+                              sorted(list_agents()), PresetError)
+    configs = {a: _tuples(c) for a, c in selection.configs.items()}
     return RunConfig(name=name, episodes=episodes, seed=seed, max_steps=max_steps, env=env,
-                     agents=tuple(selected), agent_configs=configs), warnings
+                     agents=selection.names, agent_configs=configs,
+                     variants=selection.variants), list(selection.warnings)
 
 
 def check_agents(config: RunConfig) -> dict[str, str]:
@@ -182,7 +216,7 @@ def check_agents(config: RunConfig) -> dict[str, str]:
     broken: dict[str, str] = {}
     for name in config.agents:
         try:
-            cls = load_agent_class(name)
+            cls = load_agent_class(config.agent_class(name))
         except (AgentLoadError, DuplicateAgentError) as exc:
             broken[name] = str(exc)
             continue
@@ -201,34 +235,6 @@ def check_agents(config: RunConfig) -> dict[str, str]:
 
 
 # --- helpers -----------------------------------------------------------------------------
-def _check_agent_tables(tables: dict[str, dict[str, Any]], installed: list[str]) -> list[str]:
-    """Check every ``[agent.NAME]`` table, selected or not; returns the warnings.
-
-    A key the agent does not accept is a :class:`PresetError`, and so is a name one typo
-    away from an installed agent's; a table for any other absent agent (a plug-in that is
-    not installed here) is only a warning.
-    """
-    warnings = []
-    for name, table in tables.items():
-        if name not in installed:
-            close = difflib.get_close_matches(name, installed, n=1, cutoff=0.8)
-            if close:
-                raise PresetError(f"[agent.{name}]: no agent {name!r}; did you mean "
-                                  f"[agent.{close[0]}]? (installed: {installed})")
-            warnings.append(f"[agent.{name}] ignored: agent {name!r} is not installed "
-                            f"(installed: {installed})")
-            continue
-        try:
-            check = load_agent_class(name).check_config_keys
-        except (AgentLoadError, DuplicateAgentError, AttributeError):
-            continue  # a broken plug-in fails alone; one that is no BaseAgent: check_agents
-        try:
-            check(table)
-        except ConfigError as exc:
-            raise PresetError(f"[agent.{name}]: {exc}") from None
-    return warnings
-
-
 def _check_keys(where: str, table: Any, allowed: set[str]) -> None:
     if not isinstance(table, dict):
         raise PresetError(f"{where} must be a table with keys {sorted(allowed)}")
@@ -279,35 +285,6 @@ def _parse_env(table: Any) -> EnvSpec:
     except ValueError as exc:
         raise PresetError(f"[env]: {exc}") from None
     return spec
-
-
-def _all_agents(installed: list[str]) -> list[str]:
-    """Every installed agent but the benchmark peers (``benchmark_peer = True``)."""
-    selected = []
-    for name in installed:
-        try:
-            peer = getattr(load_agent_class(name), "benchmark_peer", False)
-        except (AgentLoadError, DuplicateAgentError):
-            peer = False  # a broken plug-in stays in the run and fails alone, with its name
-        if peer is not True:
-            selected.append(name)
-    return selected
-
-
-def _parse_agent_names(value: Any, installed: list[str]) -> list[str]:
-    if value == "all":
-        return _all_agents(installed)
-    if (not isinstance(value, list) or not value
-            or not all(isinstance(v, str) for v in value)):
-        raise PresetError(f"'agents' must be \"all\" or a non-empty list of agent names, got "
-                          f"{value!r}; installed: {installed}")
-    unknown = [v for v in value if v not in installed]
-    if unknown:
-        raise PresetError(f"unknown agent(s) {unknown}; installed: {installed} (see `riskmpc "
-                          "agents`)")
-    if len(set(value)) != len(value):
-        raise PresetError(f"'agents' lists an agent twice: {value}")
-    return list(value)
 
 
 def _tuples(value: Any) -> Any:

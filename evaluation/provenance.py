@@ -10,6 +10,9 @@ completed when it closes it::
                    "cpu": {"model": ..., "cores": 2}, "platform": ...,
                    "agent_configs": {agent: {every Config key: value}}}]}
 
+A variant (``[agent.NAME] agent = "risk-averse"``) is recorded under its own name with
+``"agent"``: the agent it configures, then its resolved config.
+
 A session without ``end`` was stopped before it closed the folder. Last digits of the
 results may differ across machines and library versions: this is how a reader can tell.
 Nothing here raises: what cannot be found is recorded as null or as an error string.
@@ -118,8 +121,12 @@ def session(config: dict[str, Any]) -> dict[str, Any]:
         from riskmpc.evaluation.presets import EnvSpec
 
         model = EnvSpec(**config["env"]).model()
-        agent_configs = {a: resolved_agent_config(a, config.get("agent_configs", {}).get(a, {}),
-                                                  model) for a in config["agents"]}
+        variants = config.get("variants", {})
+        agent_configs = {}
+        for a in config["agents"]:
+            resolved = resolved_agent_config(variants.get(a, a),
+                                             config.get("agent_configs", {}).get(a, {}), model)
+            agent_configs[a] = {"agent": variants[a], **resolved} if a in variants else resolved
     except Exception as exc:  # a config without agents/env (tests of the store alone)
         agent_configs = {"error": f"{type(exc).__name__}: {exc}"}
     return {"start": now(), "end": None, "wall_time_s": None, "versions": versions(),

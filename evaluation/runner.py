@@ -68,7 +68,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     log = log or (lambda msg: print(msg, file=sys.stderr))
     check_backend(backend, workers, scheduler)
     if backend == "process":  # loads the agents in the background while the checks run
-        start_fork_server(list(config.agents))
+        start_fork_server([config.agent_class(a) for a in config.agents])
     broken = check_agents(config)
     store = (ResultsStore.open(out, config.to_json(), writer=True) if resume
              else ResultsStore.create(out, config.to_json()))

@@ -79,7 +79,7 @@ class WorkerPool:
         self._started = 0
         self._todo: Iterator[Task] = iter(())
         self._again: deque[Task] = deque()  # sent before new tasks: requeued or retried
-        self._deaths: dict[tuple[str, int], int] = {}
+        self._deaths: dict[tuple[str, int, str | None], int] = {}
 
     def run(self, tasks: Iterable[Task]) -> Iterator[Outcome]:
         """Run ``tasks``; yields each outcome as it arrives (completion order). At most
@@ -155,7 +155,7 @@ class WorkerPool:
             return None
         task = worker.sent.popleft()
         self._again.extendleft(reversed(worker.sent))
-        key = (task.agent, task.episode)
+        key = (task.agent, task.episode, task.cell)
         self._deaths[key] = self._deaths.get(key, 0) + 1
         if self._deaths[key] < ATTEMPTS:
             self._again.appendleft(task)  # once more, in a fresh worker

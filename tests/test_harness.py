@@ -433,22 +433,32 @@ def test_preset_sources(tmp_path):
 
 
 def test_shipped_presets():
+    from riskmpc.evaluation.provenance import resolved_agent_config
+
     config, _ = load_run_config("default")
     assert config.episodes == 50 and config.max_steps == 100
     assert config.agent_configs["risk-averse"]["rule"] == "confidence-sequence"
     assert config.env.params == (0.2, 0.5) and config.env.noise_std == 0.01
+    model = config.env.model()
+    for name in config.agents:  # default.toml states the agents' own defaults
+        assert (resolved_agent_config(name, config.agent_configs.get(name, {}), model)
+                == resolved_agent_config(name, {}, model)), name
     _, paper = read_preset("paper")  # the paper's settings, exactly (Section 7)
     assert paper["episodes"] == 50 and paper["max_steps"] == 100
     assert paper["env"] == {"params": [0.2, 0.5], "noise_std": 0.01, "mass_bounds": [0.05, 0.5],
                             "length_bounds": [0.25, 1.0], "initial_state": [0.0] * 4}
+    paper, _ = load_run_config("paper")  # what runs: [agents-common] merged per agent
+    configs = paper.agent_configs
+    for name in ("nominal", "tube", "stochastic", "risk-averse", "oracle"):
+        assert configs[name]["horizon"] == 5 and configs[name]["policy"] == "optimal"
     for name in ("nominal", "tube", "stochastic", "risk-averse"):
-        assert paper["agent"][name]["horizon"] == 5 and paper["agent"][name]["n_particles"] == 1000
-    assert paper["agent"]["risk-averse"]["level"] == 0.9
-    assert paper["agent"]["risk-averse"]["rule"] == "paper"  # eq. 14 as written
-    for name in ("nominal", "tube", "stochastic", "risk-averse"):
-        assert paper["agent"][name]["resample_ess"] == 1.0  # resampling at every step
+        assert configs[name]["n_particles"] == 1000
+        assert configs[name]["resample_ess"] == 1.0  # resampling at every step
+    assert configs["risk-averse"]["level"] == 0.9
+    assert configs["risk-averse"]["rule"] == "paper"  # eq. 14 as written
     for name in ("nominal", "tube", "stochastic"):
-        assert "level" not in paper["agent"][name]  # the level is the risk-averse agent's
+        assert "level" not in configs[name]  # the level is the risk-averse agent's
+    assert "n_scenarios" not in configs["nominal"] and "n_particles" not in configs["oracle"]
 
 
 # --- summary and report ------------------------------------------------------------------
