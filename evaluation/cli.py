@@ -15,6 +15,7 @@ from riskmpc.evaluation.interrupts import exit_code, handling_signals, signal_na
 
 SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
                                      "riskmpc.evaluation.cli_evaluate",
+                                     "riskmpc.evaluation.cli_sweep",
                                      "riskmpc.evaluation.cli_report",
                                      "riskmpc.evaluation.cli_train_rl",
                                      "riskmpc.evaluation.cli_bench")
@@ -45,6 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             parser = build_parser()
             args = parser.parse_args(argv)
+            args.argv = list(sys.argv[1:] if argv is None else argv)  # recorded by sweeps
             if not hasattr(args, "func"):
                 parser.print_help()
                 return 2

@@ -158,14 +158,23 @@ def read_preset(source: str) -> tuple[str, dict[str, Any]]:
 def load_run_config(source: str = "default", *, agents: list[str] | None = None,
                     episodes: int | None = None, seed: int | None = None,
                     overrides: list[str] | None = None) -> tuple[RunConfig, list[str]]:
-    """Resolve a preset (name or file) with command-line overrides.
+    """Resolve a preset (name or file) with command-line overrides (see
+    :func:`preset_table`).
 
-    ``overrides`` are ``"KEY=VALUE"`` assignments (``--set``, see
-    :mod:`riskmpc.evaluation.overrides`), applied before ``agents``, ``episodes`` and
-    ``seed``. Returns the config and a list of warnings (e.g. a config table for an agent
-    that is not installed and not selected). Raises :class:`PresetError` on any invalid
-    input.
+    Returns the config and a list of warnings (e.g. a config table for an agent that is
+    not installed and not selected). Raises :class:`PresetError` on any invalid input.
     """
+    return parse_run_config(*preset_table(source, agents=agents, episodes=episodes, seed=seed,
+                                          overrides=overrides))
+
+
+def preset_table(source: str, *, agents: list[str] | None = None, episodes: int | None = None,
+                 seed: int | None = None, overrides: list[str] | None = None
+                 ) -> tuple[str, dict[str, Any]]:
+    """``(name, raw table)`` of a preset with command-line overrides applied, not yet
+    checked: ``overrides`` are ``"KEY=VALUE"`` assignments (``--set``, see
+    :mod:`riskmpc.evaluation.overrides`), applied before ``agents``, ``episodes`` and
+    ``seed``."""
     name, raw = read_preset(source)
     try:
         raw = apply_overrides(raw, overrides or [])
@@ -177,7 +186,7 @@ def load_run_config(source: str = "default", *, agents: list[str] | None = None,
         raw["episodes"] = episodes
     if seed is not None:
         raw["seed"] = seed
-    return parse_run_config(name, raw)
+    return name, raw
 
 
 def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[str]]:
