@@ -6,7 +6,8 @@ import argparse
 import json
 import sys
 
-from riskmpc.evaluation.cli_evaluate import EXIT_BAD_INPUT, _agent_list
+from riskmpc.evaluation.cli_evaluate import EXIT_BAD_INPUT
+from riskmpc.evaluation.cli_options import agent_list as _agent_list
 from riskmpc.evaluation.presets import PresetError, preset_names
 
 

@@ -7,9 +7,10 @@ import sys
 import time
 from pathlib import Path
 
-from riskmpc.evaluation.backends import BACKENDS
+from riskmpc.evaluation.cli_options import (add_backend_options, add_output_flags,
+                                            add_preset_options)
 from riskmpc.evaluation.interrupts import exit_code, signal_name
-from riskmpc.evaluation.presets import PresetError, load_run_config, preset_names
+from riskmpc.evaluation.presets import PresetError, load_run_config
 from riskmpc.evaluation.store import StoreError
 
 EXIT_FAILED_EPISODES = 1
@@ -22,19 +23,6 @@ EXIT_CODES = ("exit codes: 0 every episode ran; 1 some episode failed (see repor
               "workers are stopped, the finished episodes kept, --resume completes the run")
 
 
-def _agent_list(text: str) -> list[str]:
-    return [a for a in text.replace(",", " ").split() if a]
-
-
-def add_set_option(parser: argparse.ArgumentParser) -> None:
-    """``--set KEY=VALUE`` (repeatable): change any preset key before it is checked."""
-    parser.add_argument("--set", action="append", default=[], dest="overrides",
-                        metavar="KEY=VALUE",
-                        help="change a preset key (TOML value, checked like the file's), e.g. "
-                             "env.noise_std=0.02, agent.risk-averse.level=0.95, "
-                             "env.params.m=0.3; repeatable")
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "evaluate", help="run the paired Monte Carlo comparison and write its report",
@@ -43,30 +31,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "noise), write one JSON line and one trajectory file per episode as it "
                     "finishes, then the report (summary table, paired tests, figures).",
         epilog=EXIT_CODES)
-    p.add_argument("preset", nargs="?", default="default", metavar="PRESET|FILE",
-                   help=f"a shipped preset {preset_names()} or a TOML file (default: default)")
-    p.add_argument("--agents", type=_agent_list, default=None, metavar="A,B,...",
-                   help="agents to run instead of the preset's ('all' = every installed agent): "
-                        "installed names, the preset's variants, or module:Class")
-    add_set_option(p)
-    p.add_argument("--episodes", type=int, default=None, help="episodes per agent")
-    p.add_argument("--seed", type=int, default=None, help="root seed (>= 0)")
-    p.add_argument("--backend", choices=BACKENDS, default="process",
-                   help="where episodes run (default: process, a local pool)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes for process/dask (default: number of cores)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="address of a running Dask scheduler (with --backend dask); without "
-                        "it a local Dask cluster is started")
+    add_preset_options(p, "episodes per agent")
+    add_backend_options(p)
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="results folder (default: runs/<preset>-<UTC timestamp>)")
     p.add_argument("--resume", action="store_true",
                    help="complete the run in --out: run exactly the missing (agent, episode) "
                         "pairs")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--debug", action="store_true",
-                   help="show the traceback of an invalid input or OS error (normally one line)")
+    add_output_flags(p)
     p.set_defaults(func=run)
 
 

@@ -8,12 +8,12 @@ import sys
 import time
 from pathlib import Path
 
-from riskmpc.evaluation.backends import BACKENDS
 from riskmpc.evaluation.cli_evaluate import (EXIT_ABORTED, EXIT_BAD_INPUT, EXIT_CODES,
-                                             EXIT_FAILED_EPISODES, _agent_list, _one_line,
-                                             add_set_option)
+                                             EXIT_FAILED_EPISODES, _one_line)
+from riskmpc.evaluation.cli_options import (add_backend_options, add_output_flags,
+                                            add_preset_options)
 from riskmpc.evaluation.interrupts import exit_code, signal_name
-from riskmpc.evaluation.presets import PresetError, preset_names
+from riskmpc.evaluation.presets import PresetError
 from riskmpc.evaluation.store import StoreError
 
 
@@ -24,40 +24,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run every agent of a preset in every cell of a grid over one or two "
                     "preset keys (e.g. the true theta*, env.params.m and env.params.l), on the "
                     "same episode seeds in every cell, into one resumable folder; then write "
-                    "sweep.csv (per cell, agent and metric: n, mean, 95%% interval) and "
+                    "sweep.csv (per cell, agent and metric: n, mean, 95% interval) and "
                     "heatmaps/ (per agent: success, total cost, regret; per learner: the "
                     "paired difference to --reference with Holm-corrected Wilcoxon tests).",
         epilog=EXIT_CODES)
-    p.add_argument("preset", nargs="?", default="default", metavar="PRESET|FILE",
-                   help=f"a shipped preset {preset_names()} or a TOML file (default: default)")
     p.add_argument("--grid", action="append", default=[], metavar="KEY=LO:HI:N",
                    help="sweep KEY over N evenly spaced values from LO to HI, e.g. "
                         "env.params.m=0.05:0.5:6 (repeatable: at most two swept keys)")
     p.add_argument("--values", action="append", default=[], metavar="KEY=A,B,...",
                    help="sweep KEY over the listed TOML values, e.g. "
                         "agent.risk-averse.level=0.8,0.9,0.99")
-    add_set_option(p)
-    p.add_argument("--agents", type=_agent_list, default=None, metavar="A,B,...",
-                   help="agents to run instead of the preset's")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per agent and cell")
-    p.add_argument("--seed", type=int, default=None, help="root seed (>= 0), every cell")
+    add_preset_options(p, "episodes per agent and cell")
     p.add_argument("--reference", default="nominal", metavar="AGENT",
                    help="the agent the learners' difference maps are against (default: nominal)")
-    p.add_argument("--backend", choices=BACKENDS, default="process",
-                   help="where episodes run (default: process, a local pool)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes for process/dask (default: number of cores)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="address of a running Dask scheduler (with --backend dask)")
+    add_backend_options(p)
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="sweep folder (default: runs/sweep-<preset>-<UTC timestamp>)")
     p.add_argument("--resume", action="store_true",
                    help="complete the sweep in --out (same command): run exactly the missing "
                         "(cell, agent, episode) triples")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG maps")
-    p.add_argument("--debug", action="store_true",
-                   help="show the traceback of an invalid input or OS error (normally one line)")
+    add_output_flags(p)
     p.set_defaults(func=run)
 
 
