@@ -15,7 +15,8 @@ Layout of the sweep folder ``DIR``::
     sweep.json         what was swept: preset, axes, cells (name, values, in prior);
                        compared on --resume
     command.txt        the command line of each session (first run, then each --resume)
-    provenance.json    versions, commit, CPU, times of the sweep's sessions
+    provenance.json    versions, commit, CPU, start, end and wall time of the sweep's
+                       sessions, with the first cell's resolved agent configs
     cells/<name>/      one results folder per cell (riskmpc.evaluation.store)
     sweep.csv, sweep.md, heatmaps/   written by riskmpc.evaluation.sweep_report
 
