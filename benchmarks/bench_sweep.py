@@ -37,6 +37,16 @@ def parent_rss_kb(pid: int) -> int | None:
     return None
 
 
+def steady_rate(finished: list[float]) -> float:
+    """Episodes/s between the 10th and the 90th percentile of the episodes' finish times
+    (their trajectory files' mtimes): without the start-up, the tail and the report."""
+    if len(finished) < 10:
+        return math.nan
+    lo, hi = len(finished) // 10, len(finished) * 9 // 10
+    span = finished[hi] - finished[lo]
+    return (hi - lo) / span if span > 0 else math.nan
+
+
 def run_once(args: argparse.Namespace, backend: str, workers: int) -> dict:
     """One sweep; its wall time [s], episodes/s and the parent's RSS samples [MB]."""
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
@@ -62,10 +72,13 @@ def run_once(args: argparse.Namespace, backend: str, workers: int) -> dict:
             raise SystemExit(f"sweep failed ({process.returncode}): {err[-2000:]}")
         episodes = sum(p.read_text().count("\n")
                        for p in Path(f"{tmp}/sweep/cells").glob("*/results.jsonl"))
+        steady = steady_rate(sorted(p.stat().st_mtime for p in
+                                    Path(f"{tmp}/sweep/cells").glob("*/trajectories/*/*.npz")))
     # growth: the peak after start-up (the first 10 % of the samples) over its start
     settled = samples[max(1, len(samples) // 10)] if len(samples) > 2 else math.nan
     return {"backend": backend, "workers": workers, "episodes": episodes, "wall_s": wall,
-            "episodes_per_s": episodes / wall, "rss_settled_mb": settled,
+            "episodes_per_s": episodes / wall, "steady_episodes_per_s": steady,
+            "rss_settled_mb": settled,
             "rss_peak_mb": max(samples) if samples else math.nan,
             "load_average": os.getloadavg()[0]}
 
@@ -88,14 +101,15 @@ def main() -> None:
     counts = [int(w) for w in args.workers.split(",")]
     for backend in args.backends.split(","):
         mine = [r for r in runs if r["backend"] == backend]
-        rates = {w: statistics.median(r["episodes_per_s"] for r in mine if r["workers"] == w)
-                 for w in counts}
-        line = f"{backend}: median episodes/s by workers {rates}"
-        if len(counts) == 2:  # the ratio within each repeat (same load), then its median
-            per = [b["episodes_per_s"] / a["episodes_per_s"]
-                   for a, b in zip(mine[0::2], mine[1::2])]
-            line += f"; {counts[1]}/{counts[0]} ratios {per}, median {statistics.median(per):.2f}"
-        print(line)
+        for key in ("episodes_per_s", "steady_episodes_per_s"):
+            rates = {w: statistics.median(r[key] for r in mine if r["workers"] == w)
+                     for w in counts}
+            line = f"{backend} {key}: median by workers {rates}"
+            if len(counts) == 2:  # the ratio within each repeat (same load), then its median
+                per = [b[key] / a[key] for a, b in zip(mine[0::2], mine[1::2])]
+                line += (f"; {counts[1]}/{counts[0]} ratios {[round(x, 2) for x in per]}, "
+                         f"median {statistics.median(per):.2f}")
+            print(line)
 
 if __name__ == "__main__":
     main()

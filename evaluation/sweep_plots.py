@@ -3,7 +3,8 @@
 
 Two swept keys: per agent one figure of heatmaps (success, total cost, regret) over the
 two axes, and per learner a map of the mean paired difference learner - reference of
-the total cost, where a framed cell with a star is significant (Holm-adjusted paired
+the total cost (in % of the reference's mean in the cell), where a framed cell with a
+star is significant (Holm-adjusted paired
 Wilcoxon, p < 0.05). One swept key: the same as lines with their 95% intervals. Cells
 whose theta* lies outside the prior box are hatched (maps) or drawn as open markers
 (lines). The axes are the swept values in order, one cell each (the grid need not be
@@ -91,9 +92,10 @@ def _grid(axes: list[dict[str, Any]], rows: list[Row], kind: str, agent: str, me
 
 
 def _heatmap(fig: Any, ax: Any, axes: list[dict[str, Any]], values: np.ndarray,
-             outside: np.ndarray, cmap: str, norm: Any, label: str, texts: np.ndarray) -> None:
+             outside: np.ndarray, cmap: str, norm: Any, label: str, texts: np.ndarray) -> Any:
+    """Draw the map on ``ax``; returns its colour bar."""
     mesh = ax.pcolormesh(values, cmap=cmap, norm=norm, edgecolors="white", linewidth=0.5)
-    fig.colorbar(mesh, ax=ax, label=label, shrink=0.9)
+    bar = fig.colorbar(mesh, ax=ax, label=label, shrink=0.9)
     for iy, ix in zip(*np.nonzero(outside)):
         ax.add_patch(_patch(ix, iy, fill=False, hatch="//", edgecolor="0.45", linewidth=0))
     for (iy, ix), text in np.ndenumerate(texts):
@@ -109,6 +111,7 @@ def _heatmap(fig: Any, ax: Any, axes: list[dict[str, Any]], values: np.ndarray,
     ax.set_xlabel(key_label(kx))
     ax.set_ylabel(key_label(ky))
     ax.set_aspect("equal")
+    return bar
 
 
 def _patch(ix: int, iy: int, **kwargs: Any) -> Any:
@@ -154,25 +157,35 @@ def _agent_maps(path: Path, axes: list[dict[str, Any]], agent: str, rows: list[R
 
 def _difference_map(path: Path, axes: list[dict[str, Any]], agent: str, reference: str,
                     metric: str, rows: list[Row]) -> None:
-    from matplotlib.colors import TwoSlopeNorm
+    """Colour and label: the mean paired difference in % of the reference's mean in the
+    cell, on a symmetric log scale (linear within +-1 %), so that both the few-% interior
+    and the large differences far out read."""
+    from matplotlib.colors import SymLogNorm
 
     values, outside, found = _grid(axes, rows, "difference", agent, metric)
-    bound = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0
-    norm = TwoSlopeNorm(0.0, -bound or -1.0, bound or 1.0)
+    base, _, _ = _grid(axes, rows, "mean", reference, metric)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative = np.where(base > 0, 100.0 * values / base, math.nan)
+    bound = max(float(np.nanmax(np.abs(relative))) if np.isfinite(relative).any() else 1.0, 2.0)
+    norm = SymLogNorm(linthresh=1.0, linscale=0.6, vmin=-bound, vmax=bound, base=10)
     texts = np.full(values.shape, "", dtype=object)
     for (iy, ix), r in found.items():
-        texts[iy, ix] = _fmt(r.mean, metric) + ("*" if r.significant else "")
-    fig, subplots = _figure(figsize=(7.4, 6.0))
+        if math.isfinite(relative[iy, ix]):
+            texts[iy, ix] = f"{relative[iy, ix]:+.1f}%" + ("*" if r.significant else "")
+    fig, subplots = _figure(figsize=(7.6, 6.2))
     ax = subplots()
-    _heatmap(fig, ax, axes, values, outside, "RdBu_r", norm,
-             f"mean paired difference of {metric_label(metric)}", texts)
+    bar = _heatmap(fig, ax, axes, relative, outside, "RdBu_r", norm,
+                   f"mean paired difference [% of {reference}'s mean "
+                   f"{metric_info(metric).label}]", texts)
+    ticks = [t for t in (-100, -30, -10, -3, -1, 0, 1, 3, 10, 30, 100) if abs(t) <= bound]
+    bar.set_ticks(ticks, labels=[f"{t:+d}%" if t else "0" for t in ticks])
     for (iy, ix), r in found.items():
         if r.significant:
             ax.add_patch(_patch(ix, iy, fill=False, edgecolor="black", linewidth=1.6))
     n = max((r.n for r in found.values()), default=0)
-    ax.set_title(f"{metric_info(metric).label}: {agent} minus {reference}\n(blue: {agent} "
-                 f"cheaper; framed *: Holm-adjusted paired Wilcoxon p < 0.05 over the "
-                 f"{len(found)} cells;\nup to {n} paired episodes per cell; {OUT_OF_PRIOR})",
+    ax.set_title(f"{metric_info(metric).label}: {agent} minus {reference} (blue: {agent} "
+                 f"cheaper)\nframed *: Holm-adjusted paired Wilcoxon p < 0.05 over the "
+                 f"{len(found)} cells; up to {n} paired episodes per cell\n{OUT_OF_PRIOR}",
                  fontsize=9)
     _save(fig, path)
 

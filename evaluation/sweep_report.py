@@ -103,6 +103,9 @@ def sweep_rows(out: Path) -> tuple[dict[str, Any], list[str], list[Row]]:
         for agent in learners(agents, reference, oracle_agent(records, agents)):
             for metric in DIFFERENCE_METRICS:
                 rows.append(_difference(base, values, agent, reference, metric, common))
+    if not rows:
+        raise StoreError(f"no cell of the sweep in {out} has results (no {out}/{CELLS}/<cell>/"
+                         "config.json): nothing to rebuild; run or resume the sweep")
     return index, agents, _with_holm(rows)
 
 
@@ -177,7 +180,8 @@ def write_sweep_report(out: Path, *, figures: bool = True) -> str:
     figures_md = "".join(f"\n![{name}](heatmaps/{name})\n" for name in written)
     write_atomic(out / "sweep.md", f"# Sweep of {index['preset']}\n\n{text}\n\n"
                  "Every number per cell and agent: [sweep.csv](sweep.csv); each cell's "
-                 f"episodes: `riskmpc report {CELLS}/<cell>`.\n{figures_md}")
+                 f"episodes: `riskmpc report {CELLS}/<cell>` (when the cells are there)."
+                 f"\n{figures_md}")
     return text
 
 

@@ -164,6 +164,7 @@ def test_bad_overrides_exit_2_with_a_message(tmp_path, monkeypatch, capsys, over
 # --- sweep --------------------------------------------------------------------------------
 TINY_SWEEP = (f'episodes = 6\nmax_steps = 30\nagents = ["{SWING}", "fast"]\n'
               f'[agent.fast]\nagent = "{SWING}"\ngain = 8.0\n')
+SLOW_SWEEP = TINY_SWEEP.replace("gain = 8.0", "gain = 8.0\ndelay = 0.01")  # 0.3 s/episode
 SWEEP_ARGS = ("--grid", "env.params.m=0.1:0.4:2", "--values", "env.params.l=0.3,1.5",
               "--reference", SWING)
 
@@ -262,7 +263,7 @@ def _assert_same_sweep(a: dict, b: dict) -> None:
 
 @pytest.mark.slow
 def test_sweep_resume_after_a_kill_equals_an_uninterrupted_sweep(tmp_path):
-    (tmp_path / "tiny.toml").write_text(TINY_SWEEP.replace("gain = 8.0", "gain = 8.0\ndelay = 0.01"))
+    (tmp_path / "tiny.toml").write_text(SLOW_SWEEP)
     reference = _serial_reference(tmp_path)
     run = riskmpc("sweep", "tiny.toml", *SWEEP_ARGS, "--workers", "2", "--no-progress",
                   "--out", "sw", cwd=tmp_path, stdout=subprocess.DEVNULL,
@@ -287,7 +288,7 @@ def test_sweep_on_a_dask_cluster_survives_a_worker_kill(tmp_path):
     dask = Path(sys.executable).with_name("dask")
     if not dask.exists():
         pytest.skip("the dask command is not installed next to this python")
-    (tmp_path / "tiny.toml").write_text(TINY_SWEEP.replace("gain = 8.0", "gain = 8.0\ndelay = 0.01"))
+    (tmp_path / "tiny.toml").write_text(SLOW_SWEEP)
     reference = _serial_reference(tmp_path)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p))
