@@ -330,3 +330,16 @@ def test_sweep_on_a_dask_cluster_survives_a_worker_kill(tmp_path):
                 except subprocess.TimeoutExpired:
                     p.kill()
     _assert_same_sweep(reference, _sweep_records(tmp_path / "sw"))
+
+
+def test_report_of_a_sweep_without_its_cells_keeps_the_csv(tmp_path, capsys):
+    """A committed sweep (csv and maps, no cells): `riskmpc report` refuses, overwrites nothing."""
+    (tmp_path / "sweep.json").write_text(json.dumps({
+        "preset": "default", "reference": "nominal",
+        "axes": [{"key": "env.noise_std", "values": [0.01]}],
+        "cells": [{"name": "000_noise_std=0.01", "values": {"env.noise_std": 0.01},
+                   "in_prior": True}]}))
+    (tmp_path / "sweep.csv").write_text("the committed numbers\n")
+    assert main(["report", str(tmp_path)]) == 2
+    assert "nothing to rebuild" in capsys.readouterr().err
+    assert (tmp_path / "sweep.csv").read_text() == "the committed numbers\n"
