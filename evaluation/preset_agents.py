@@ -18,7 +18,8 @@
   takes the common keys its ``Config`` has (and uses: not its ``ignored_keys``); its own
   ``[agent.NAME]`` table overrides them. An agent without a ``Config`` dataclass takes
   none. A common key that no installed agent takes is an error (a typo); one that only
-  unselected agents take is a warning.
+  unselected agents take is unused, silently (``--agents random`` on a preset whose
+  common table configures the MPC family).
 - **Checks.** Every ``[agent.NAME]`` table is checked, whether the run selects the agent
   or not: a key the agent does not use and a NAME one typo away from an installed agent
   are errors; a table for an agent that is not installed (an absent plug-in) is only a
@@ -82,8 +83,6 @@ def select_agents(value: Any, tables: dict[str, dict[str, Any]], common: dict[st
         if unknown:
             raise error(f"[agents-common]: key(s) {unknown} fit no installed agent's config "
                         "(see `help(riskmpc.agents.mpc.agent.MPCAgent.Config)`)")
-        warnings.append(f"[agents-common]: key(s) {unused} fit none of the selected agents "
-                        f"{list(names)}; unused")
     return AgentSelection(tuple(names), {n: variants[n] for n in names if n in variants},
                           configs, tuple(warnings))
 

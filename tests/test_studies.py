@@ -126,8 +126,7 @@ def test_agents_common_applies_the_keys_each_agent_takes():
     assert config.variants == {"ra-99": "risk-averse"}
     _, warnings = parse_run_config("test", {"agents": ["random"],
                                             "agents-common": {"horizon": 7}})
-    assert warnings == ["[agents-common]: key(s) ['horizon'] fit none of the selected agents "
-                        "['random']; unused"]
+    assert warnings == []  # the key fits installed agents that this run does not select
     all_agents, _ = parse_run_config("test", {"agent": {"ra-99": {"agent": "risk-averse"}}})
     assert all_agents.agents[-1] == "ra-99" and "random" in all_agents.agents
 
