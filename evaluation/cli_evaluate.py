@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from riskmpc.evaluation.cli_options import (add_backend_options, add_output_flags,
-                                            add_preset_options)
+from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
+                                            add_output_flags, add_preset_options)
 from riskmpc.evaluation.interrupts import exit_code, signal_name
 from riskmpc.evaluation.presets import PresetError, load_run_config
 from riskmpc.evaluation.store import StoreError
@@ -33,28 +35,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=EXIT_CODES)
     add_preset_options(p, "episodes per agent")
     add_backend_options(p)
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="results folder (default: runs/<preset>-<UTC timestamp>)")
-    p.add_argument("--resume", action="store_true",
-                   help="complete the run in --out: run exactly the missing (agent, episode) "
-                        "pairs")
+    add_folder_options(p, "run folder", "runs/<preset>-<UTC timestamp>",
+                       "(agent, episode) pairs")
     add_output_flags(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    return guarded("evaluate", _evaluate, args)
+
+
+def guarded(command: str, body: Callable[[argparse.Namespace], int],
+            args: argparse.Namespace) -> int:
+    """``body(args)``; an invalid input or an OS error before the run is one line on
+    stderr and exit code 2 (its traceback with ``--debug``)."""
     try:
-        return _evaluate(args)
+        return body(args)
     except (PresetError, StoreError, ValueError, OSError) as exc:
         if args.debug:
             raise
-        print(f"riskmpc evaluate: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"riskmpc {command}: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 
 def _evaluate(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report import write_report
-    from riskmpc.evaluation.runner import RunAborted, evaluate, os_error_message
+    from riskmpc.evaluation.runner import evaluate
 
     config, warnings = load_run_config(args.preset, agents=args.agents, episodes=args.episodes,
                                        seed=args.seed, overrides=args.overrides)
@@ -64,29 +70,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise PresetError("--resume needs --out DIR (the run to complete)")
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     out = args.out or Path("runs") / f"{config.name}-{stamp}"
-    try:
-        result = evaluate(config, out, backend=args.backend, workers=args.workers,
-                          scheduler=args.scheduler, resume=args.resume,
-                          progress=not args.no_progress)
-    except RunAborted as exc:
-        if args.debug:
-            raise
-        print(f"riskmpc evaluate: error: {exc}", file=sys.stderr)
-        return EXIT_ABORTED
-    except KeyboardInterrupt as exc:
-        kept = (f"the finished episodes are kept in {out}/: the same command with `--out {out} "
-                "--resume` completes the run") if (out / "config.json").exists() else "nothing ran"
-        print(f"riskmpc evaluate: interrupted ({signal_name(exc)}); {kept}", file=sys.stderr)
-        return exit_code(exc)
-    try:
-        print(write_report(out, figures=not args.no_figures))
-    except OSError as exc:
-        if args.debug:
-            raise
-        print(f"riskmpc evaluate: error: the report could not be written, "
-              f"{os_error_message(exc, out)}; the results are complete: `riskmpc report {out}` "
-              "writes it", file=sys.stderr)
-        return EXIT_ABORTED
+    result, code = run_and_report(
+        "evaluate", "run", args, out, "config.json",
+        lambda: evaluate(config, out, backend=args.backend, workers=args.workers,
+                         scheduler=args.scheduler, resume=args.resume,
+                         progress=not args.no_progress),
+        lambda: write_report(out, figures=not args.no_figures))
+    if code is not None:
+        return code
     print(f"\n{result.ran} episode(s) run, {result.skipped} already done; results and report "
           f"in {out}/ (report.md)")
     if result.failed_total:
@@ -94,6 +85,37 @@ def _evaluate(args: argparse.Namespace) -> int:
               f"{out}/report.md and {out}/results.jsonl", file=sys.stderr)
         return EXIT_FAILED_EPISODES
     return 0
+
+
+def run_and_report(command: str, noun: str, args: argparse.Namespace, out: Path, marker: str,
+                   run: Callable[[], Any], report: Callable[[], str]) -> tuple[Any, int | None]:
+    """``(run(), None)`` after printing ``report()``, or ``(None, exit code)`` with one line
+    on stderr: the run stopped by an OS error (3), by Ctrl-C or SIGTERM (130, 143; the
+    finished episodes are kept if ``out/marker`` exists), or its report not written (3)."""
+    from riskmpc.evaluation.runner import RunAborted, os_error_message
+
+    try:
+        result = run()
+    except RunAborted as exc:
+        if args.debug:
+            raise
+        print(f"riskmpc {command}: error: {exc}", file=sys.stderr)
+        return None, EXIT_ABORTED
+    except KeyboardInterrupt as exc:
+        kept = (f"the finished episodes are kept in {out}/: the same command with `--out {out} "
+                f"--resume` completes the {noun}") if (out / marker).exists() else "nothing ran"
+        print(f"riskmpc {command}: interrupted ({signal_name(exc)}); {kept}", file=sys.stderr)
+        return None, exit_code(exc)
+    try:
+        print(report())
+    except OSError as exc:
+        if args.debug:
+            raise
+        print(f"riskmpc {command}: error: the report could not be written, "
+              f"{os_error_message(exc, out)}; the results are complete: `riskmpc report {out}` "
+              "writes it", file=sys.stderr)
+        return None, EXIT_ABORTED
+    return result, None
 
 
 def _one_line(exc: Exception) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from riskmpc.evaluation.backends import BACKENDS
 from riskmpc.evaluation.presets import preset_names
@@ -48,3 +49,14 @@ def add_output_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an invalid input or OS error (normally one "
                              "line)")
+
+
+def add_folder_options(parser: argparse.ArgumentParser, folder: str, default: str,
+                       missing: str) -> None:
+    """``--out DIR`` (``folder`` holds the results, ``default`` when not given) and
+    ``--resume`` (runs exactly the ``missing`` ones)."""
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help=f"{folder} (default: {default})")
+    parser.add_argument("--resume", action="store_true",
+                        help=f"complete the {folder.split()[0]} in --out (same command): run "
+                             f"exactly the missing {missing}")

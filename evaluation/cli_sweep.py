@@ -8,13 +8,11 @@ import sys
 import time
 from pathlib import Path
 
-from riskmpc.evaluation.cli_evaluate import (EXIT_ABORTED, EXIT_BAD_INPUT, EXIT_CODES,
-                                             EXIT_FAILED_EPISODES, _one_line)
-from riskmpc.evaluation.cli_options import (add_backend_options, add_output_flags,
-                                            add_preset_options)
-from riskmpc.evaluation.interrupts import exit_code, signal_name
+from riskmpc.evaluation.cli_evaluate import (EXIT_CODES, EXIT_FAILED_EPISODES, guarded,
+                                             run_and_report)
+from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
+                                            add_output_flags, add_preset_options)
 from riskmpc.evaluation.presets import PresetError
-from riskmpc.evaluation.store import StoreError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,28 +36,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reference", default="nominal", metavar="AGENT",
                    help="the agent the learners' difference maps are against (default: nominal)")
     add_backend_options(p)
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="sweep folder (default: runs/sweep-<preset>-<UTC timestamp>)")
-    p.add_argument("--resume", action="store_true",
-                   help="complete the sweep in --out (same command): run exactly the missing "
-                        "(cell, agent, episode) triples")
+    add_folder_options(p, "sweep folder", "runs/sweep-<preset>-<UTC timestamp>",
+                       "(cell, agent, episode) triples")
     add_output_flags(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _sweep(args)
-    except (PresetError, StoreError, ValueError, OSError) as exc:
-        if args.debug:
-            raise
-        print(f"riskmpc sweep: error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return guarded("sweep", _sweep, args)
 
 
 def _sweep(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.presets import preset_table
-    from riskmpc.evaluation.runner import RunAborted
     from riskmpc.evaluation.sweep import parse_grid, parse_values, plan_sweep, run_sweep
     from riskmpc.evaluation.sweep_report import write_sweep_report
 
@@ -76,28 +64,14 @@ def _sweep(args: argparse.Namespace) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     out = args.out or Path("runs") / f"sweep-{name}-{stamp}"
     command = shlex.join(["riskmpc", *getattr(args, "argv", [])])
-    try:
-        result = run_sweep(plan, out, backend=args.backend, workers=args.workers,
-                           scheduler=args.scheduler, resume=args.resume,
-                           progress=not args.no_progress, command=command)
-    except RunAborted as exc:
-        if args.debug:
-            raise
-        print(f"riskmpc sweep: error: {exc}", file=sys.stderr)
-        return EXIT_ABORTED
-    except KeyboardInterrupt as exc:
-        kept = (f"the finished episodes are kept in {out}/: the same command with `--out {out} "
-                "--resume` completes the sweep") if (out / "sweep.json").exists() else "nothing ran"
-        print(f"riskmpc sweep: interrupted ({signal_name(exc)}); {kept}", file=sys.stderr)
-        return exit_code(exc)
-    try:
-        print(write_sweep_report(out, figures=not args.no_figures))
-    except OSError as exc:
-        if args.debug:
-            raise
-        print(f"riskmpc sweep: error: the report could not be written, {_one_line(exc)}; the "
-              f"results are complete: `riskmpc report {out}` writes it", file=sys.stderr)
-        return EXIT_ABORTED
+    result, code = run_and_report(
+        "sweep", "sweep", args, out, "sweep.json",
+        lambda: run_sweep(plan, out, backend=args.backend, workers=args.workers,
+                          scheduler=args.scheduler, resume=args.resume,
+                          progress=not args.no_progress, command=command),
+        lambda: write_sweep_report(out, figures=not args.no_figures))
+    if code is not None:
+        return code
     print(f"\n{result.ran} episode(s) run, {result.skipped} already done; sweep.csv, sweep.md "
           f"and heatmaps/ in {out}/")
     if result.failed_total:
