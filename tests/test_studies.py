@@ -170,7 +170,8 @@ SWEEP_ARGS = ("--grid", "env.params.m=0.1:0.4:2", "--values", "env.params.l=0.3,
 
 def test_a_tiny_sweep_writes_the_csv_and_the_maps(tmp_path, monkeypatch, capsys):
     (tmp_path / "tiny.toml").write_text(TINY_SWEEP)
-    res = riskmpc("sweep", "tiny.toml", *SWEEP_ARGS, "--workers", "2", "--out", "sw",
+    # serial: the backends are compared on sweeps by the slow tests below
+    res = riskmpc("sweep", "tiny.toml", *SWEEP_ARGS, "--backend", "serial", "--out", "sw",
                   cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     sw = tmp_path / "sw"
