@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, stats
 
+from riskmpc.agents.estimation import kernels
 from riskmpc.envs.model import CartPoleModel
 
 
@@ -63,6 +64,7 @@ class MisspecificationTest:
         if int(grid) != grid or grid < 3:
             raise ValueError(f"grid must be an integer >= 3, got {grid!r}")
         self.model, self.alpha, self.grid = model, float(alpha), int(grid)
+        self._params = kernels.move_params(model, 1.0, np.zeros(2))  # only its constants are used
         self.reset()
 
     def reset(self, transitions: NDArray[np.float64] | None = None) -> None:
@@ -88,12 +90,17 @@ class MisspecificationTest:
 
     def ssr(self, thetas: ArrayLike, last: int | None = None) -> NDArray[np.float64]:
         """``SSR`` of each ``thetas (..., 2)`` [kg, m] over the stored transitions (the
-        ``last`` ones only, if given); shape ``(...)``."""
+        ``last`` ones only, if given); shape ``(...)``. Compiled: the grid posterior's
+        likelihood kernel (:func:`~riskmpc.agents.estimation.kernels.accumulate_loglik`),
+        ``SSR = -2 log L``."""
         rows = self._rows[max(self.n - last, 0) if last else 0:self.n]
         thetas = np.asarray(thetas, dtype=float)
-        pred = self.model.step(rows[:, :4], rows[:, 4], thetas[..., None, :])
-        r = (rows[:, 5:] - pred) / self.model.noise_std
-        return np.sum(r * r, axis=(-1, -2))
+        flat = thetas.reshape(-1, 2)
+        log_lik, slack = np.zeros(len(flat)), np.full(len(flat), np.inf)
+        kernels.accumulate_loglik(self._params, np.ascontiguousarray(flat[:, 0]),
+                                  np.ascontiguousarray(flat[:, 1]), rows,
+                                  np.full(len(rows), -np.inf), log_lik, slack)
+        return (-2.0 * log_lik).reshape(thetas.shape[:-1])
 
     def rejects(self, theta_hat: ArrayLike, low: ArrayLike, high: ArrayLike) -> bool:
         """Whether the test rejects "one theta in the box ``[low, high]`` generated the
