@@ -15,15 +15,17 @@ ends the run there (the finished episodes are kept).
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
+import re
 import signal
 from collections.abc import Iterable, Iterator
 from multiprocessing.context import BaseContext
 from typing import Any
 
 from riskmpc.evaluation import lifeline
-from riskmpc.evaluation.episode import Outcome, Task, run_task
+from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
 from riskmpc.evaluation.workers import DEPTH, run_pool
 
 BACKENDS = ("serial", "process", "dask")
@@ -51,7 +53,8 @@ def check_backend(backend: str, workers: int | None, scheduler: str | None) -> N
 
 
 def run_tasks(tasks: Iterable[Task], backend: str = "process", *, workers: int | None = None,
-              scheduler: str | None = None) -> Iterator[Outcome]:
+              scheduler: str | None = None, dask: DaskConnection | None = None
+              ) -> Iterator[Outcome]:
     """Run ``tasks`` on ``backend``; yields each :class:`Outcome` as it finishes.
 
     The returned iterator is a generator: a caller that stops before the end (an
@@ -61,13 +64,26 @@ def run_tasks(tasks: Iterable[Task], backend: str = "process", *, workers: int |
         workers: processes for ``process`` and for a local Dask cluster (default: cores).
         scheduler: address of a running Dask scheduler (``tcp://host:8786``); only with
             ``dask``. Without it a local cluster of ``workers`` processes is started.
+        dask: a connection made by :func:`connect_dask` (kept open); without it the
+            ``dask`` backend connects (and disconnects at the end) itself.
     """
     check_backend(backend, workers, scheduler)
     if backend == "serial":
         return (run_task(t) for t in tasks)
     if backend == "process":
         return run_pool(tasks, fork_context(), workers or default_workers())
-    return _run_dask(tasks, workers or default_workers(), scheduler)
+    return _run_dask_connected(tasks, dask, scheduler, workers)
+
+
+def _run_dask_connected(tasks: Iterable[Task], dask: DaskConnection | None,
+                        scheduler: str | None, workers: int | None) -> Iterator[Outcome]:
+    own = dask is None
+    connection = connect_dask(scheduler, workers) if own else dask
+    try:
+        yield from _run_dask(tasks, connection, workers or default_workers())
+    finally:
+        if own:
+            connection.close()
 
 
 def _limit_threads() -> None:
@@ -126,33 +142,96 @@ def fork_context(preload: list[str] | None = None) -> BaseContext:
     return context
 
 
-def _run_dask(tasks: Iterable[Task], workers: int, scheduler: str | None) -> Iterator[Outcome]:
+class DaskConnection:
+    """A Dask client connected to its scheduler, and the local cluster behind it (when
+    no address was given); :meth:`close` releases both."""
+
+    def __init__(self, client: Any, cluster: Any, address: str) -> None:
+        self.client, self.cluster, self.address = client, cluster, address
+
+    def close(self) -> None:
+        """Disconnect the client and stop a local cluster."""
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+#: A scheduler address: ``tcp://HOST:PORT`` (also tls, ws, wss, ucx) or ``HOST:PORT``.
+_ADDRESS = re.compile(r"(?:(?:tcp|tls|ws|wss|ucx)://)?(?:[A-Za-z0-9_.-]+|\[[0-9A-Fa-f:.]+\])"
+                      r":\d{1,5}/?")
+
+
+def connect_dask(scheduler: str | None, workers: int | None, timeout: float = 10.0
+                 ) -> DaskConnection:
+    """Connect to the Dask scheduler at ``scheduler`` within ``timeout`` seconds, or
+    start a local cluster of ``workers`` processes (default: cores) when it is None.
+
+    Raises:
+        ValueError: ``scheduler`` is not an address of the form ``tcp://HOST:PORT``.
+        ConnectionError: nothing answers there within ``timeout`` (one line, the address).
+        ImportError: the ``cluster`` extra is not installed.
+    """
     try:
-        from dask.distributed import Client, LocalCluster, as_completed as dask_completed
+        from dask.distributed import Client, LocalCluster
     except ImportError as exc:
         raise ImportError("the dask backend needs the 'cluster' extra: "
                           "pip install 'riskmpc[cluster]'") from exc
+    if not (isinstance(timeout, (int, float)) and 0 < timeout < math.inf):
+        raise ValueError(f"--connect-timeout must be a positive number of seconds, got {timeout!r}")
     _limit_threads()
-    cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-    client = Client(scheduler if scheduler is not None else cluster)
-    todo = iter(tasks)
+        cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
+                               processes=True, dashboard_address=None)
+        return DaskConnection(Client(cluster), cluster, cluster.scheduler_address)
+    if not _ADDRESS.fullmatch(scheduler):
+        raise ValueError(f"--scheduler {scheduler!r} is not a Dask scheduler address; give "
+                         "tcp://HOST:PORT (e.g. tcp://10.0.0.5:8786)")
     try:
+        client = Client(scheduler, timeout=timeout)
+    except (OSError, TimeoutError) as exc:  # distributed's own TimeoutError is one
+        raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler} within "
+                              f"{timeout:g} s ({type(exc).__name__}); check the address and "
+                              "that a scheduler runs there (`dask scheduler`), or raise "
+                              "--connect-timeout") from None
+    return DaskConnection(client, None, scheduler)
+
+
+def _run_dask(tasks: Iterable[Task], connection: DaskConnection, workers: int
+              ) -> Iterator[Outcome]:
+    """The tasks on ``connection``'s cluster, a bounded window at a time. A task whose
+    workers Dask gave up on (``KilledWorker``) is recorded as failed; losing the
+    scheduler raises ``ConnectionError`` naming it."""
+    from dask.distributed import as_completed as dask_completed
+    from distributed import KilledWorker
+
+    client = connection.client
+    todo = iter(tasks)
+    tasks_of: dict[Any, Task] = {}
+
+    def submit(task: Task) -> Any:
         # impure: a retried task must run again, not be deduplicated by Dask's key
-        in_flight = dask_completed([client.submit(run_task, t, pure=False)
-                                    for t in _take(todo, DEPTH * max(workers, _cores(client)))])
+        future = client.submit(run_task, task, pure=False)
+        tasks_of[future.key] = task
+        return future
+
+    try:
+        in_flight = dask_completed([submit(t) for t in _take(todo, DEPTH * max(workers,
+                                                                             _cores(client)))])
         for future in in_flight:
-            outcome = future.result()
+            task = tasks_of.pop(future.key)
+            try:
+                outcome = future.result()
+            except KilledWorker as exc:
+                outcome = failed_outcome(task, f"worker died: Dask gave up on the task ({exc})")
+            except Exception as exc:  # run_task never raises: the cluster failed
+                raise ConnectionError(f"lost the Dask scheduler at {connection.address} "
+                                      f"({type(exc).__name__}: {exc})") from exc
             future.release()  # the cluster may forget it now
             for task in _take(todo, 1):
-                in_flight.add(client.submit(run_task, task, pure=False))
+                in_flight.add(submit(task))
             yield outcome
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        tasks_of.clear()
 
 
 def _cores(client: Any) -> int:

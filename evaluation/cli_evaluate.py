@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import secrets
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from riskmpc.evaluation.backends import BACKENDS
 from riskmpc.evaluation.interrupts import exit_code, signal_name
-from riskmpc.evaluation.presets import PresetError, load_run_config, preset_names
+from riskmpc.evaluation.presets import PresetError, RunConfig, load_run_config, preset_names
 from riskmpc.evaluation.store import StoreError
 
 EXIT_FAILED_EPISODES = 1
@@ -34,8 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "noise), write one JSON line and one trajectory file per episode as it "
                     "finishes, then the report (summary table, paired tests, figures).",
         epilog=EXIT_CODES)
-    p.add_argument("preset", nargs="?", default="default", metavar="PRESET|FILE",
-                   help=f"a shipped preset {preset_names()} or a TOML file (default: default)")
+    p.add_argument("preset", nargs="?", default=None, metavar="PRESET|FILE",
+                   help=f"a shipped preset {preset_names()} or a TOML file (default: default; "
+                        "with --resume: the run's own config)")
     p.add_argument("--agents", type=_agent_list, default=None, metavar="A,B,...",
                    help="agents to run instead of the preset's ('all' = every installed agent)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per agent")
@@ -49,9 +52,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "it a local Dask cluster is started")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="results folder (default: runs/<preset>-<UTC timestamp>)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to wait for the Dask scheduler of --scheduler (default: 10); "
+                        "it is reached before the results folder is made")
     p.add_argument("--resume", action="store_true",
-                   help="complete the run in --out: run exactly the missing (agent, episode) "
-                        "pairs")
+                   help="complete the run in --out from its own config.json: run exactly the "
+                        "missing (agent, episode) pairs; options that contradict the run are "
+                        "errors, but a larger --episodes extends it")
+    p.add_argument("--force", action="store_true",
+                   help="with --resume: resume even if riskmpc's version or git commit differs "
+                        "from the one the run recorded")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--debug", action="store_true",
@@ -73,18 +83,19 @@ def _evaluate(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report import write_report
     from riskmpc.evaluation.runner import RunAborted, evaluate, os_error_message
 
-    config, warnings = load_run_config(args.preset, agents=args.agents, episodes=args.episodes,
-                                       seed=args.seed)
+    if args.resume:
+        config, warnings = _resumed_config(args)
+    else:
+        config, warnings = load_run_config(args.preset or "default", agents=args.agents,
+                                           episodes=args.episodes, seed=args.seed)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
-    if args.resume and args.out is None:
-        raise PresetError("--resume needs --out DIR (the run to complete)")
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    out = args.out or Path("runs") / f"{config.name}-{stamp}"
+    out = args.out or default_out(config.name)
     try:
         result = evaluate(config, out, backend=args.backend, workers=args.workers,
                           scheduler=args.scheduler, resume=args.resume,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, connect_timeout=args.connect_timeout,
+                          force=args.force)
     except RunAborted as exc:
         if args.debug:
             raise
@@ -111,6 +122,48 @@ def _evaluate(args: argparse.Namespace) -> int:
               f"{out}/report.md and {out}/results.jsonl", file=sys.stderr)
         return EXIT_FAILED_EPISODES
     return 0
+
+
+def default_out(name: str) -> Path:
+    """``runs/<name>-<UTC time>-<random>``: two runs started in the same second get two
+    folders."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return Path("runs") / f"{name}-{stamp}-{secrets.token_hex(3)}"
+
+
+_OPTIONS = {"agents": "--agents", "seed": "--seed", "episodes": "--episodes"}
+
+
+def _resumed_config(args: argparse.Namespace) -> tuple[RunConfig, list[str]]:
+    """The config of the run in ``--out`` and the options' changes to it: none but a
+    larger ``--episodes`` (an extended run); a contradiction is a :class:`PresetError`
+    naming the option."""
+    from riskmpc.evaluation.runner import stored_config
+
+    if args.out is None:
+        raise PresetError("--resume needs --out DIR (the run to complete)")
+    stored = stored_config(args.out)
+    episodes = stored.episodes if args.episodes is None else args.episodes
+    if args.preset is not None:
+        given, warnings = load_run_config(args.preset, agents=args.agents, episodes=episodes,
+                                          seed=args.seed)
+    else:
+        agents = (stored.agents if args.agents is None else
+                  load_run_config("default", agents=args.agents)[0].agents)
+        given, warnings = replace(stored, agents=agents, episodes=episodes,
+                                  seed=stored.seed if args.seed is None else args.seed), []
+    if episodes < stored.episodes:
+        raise PresetError(f"--episodes {episodes} is fewer than the {stored.episodes} episodes "
+                          f"of the run in {args.out}: a run can be extended, not shortened")
+    mine, theirs = replace(given, episodes=stored.episodes).to_json(), stored.to_json()
+    differ = sorted(k for k in mine if mine[k] != theirs[k])
+    if differ:
+        option = next((_OPTIONS[k] for k in differ if k in _OPTIONS), "PRESET")
+        shown = {k: theirs[k] for k in differ}
+        raise PresetError(f"{option} contradicts the run in {args.out} (its {shown}); leave "
+                          "the option out to resume with the run's own config, or choose "
+                          "another --out")
+    return given, warnings
 
 
 def _one_line(exc: Exception) -> str:

@@ -10,7 +10,7 @@ report says how many episodes are present, not how many were planned.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from riskmpc.evaluation import claims as claims_module
 from riskmpc.evaluation import metrics as metrics_module
@@ -19,7 +19,7 @@ from riskmpc.evaluation import report_tables as tables
 from riskmpc.evaluation.metrics import DERIVED, METRICS
 from riskmpc.evaluation.presets import EnvSpec
 from riskmpc.evaluation.statistics import holm
-from riskmpc.evaluation.store import ResultsStore, write_atomic
+from riskmpc.evaluation.store import ResultsStore, TrajectoryError, write_atomic
 from riskmpc.evaluation.summary import (REFERENCE_AGENT, Stat, Values, beats_oracle,
                                         common_episodes, finished_episodes, metric_values,
                                         oracle_agent, paired_tests, summarise, with_holm)
@@ -47,11 +47,14 @@ def format_table(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...] =
     return tables.plain(tables.HEADER, tables.rows(summary, metrics))
 
 
-def write_report(out: Path, *, figures: bool = True) -> str:
+def write_report(out: Path, *, figures: bool = True,
+                 warn: Callable[[str], None] | None = None) -> str:
     """Write the summary, the tests, the claims, the figures and ``report.md`` into ``out``.
 
     Returns the printed table. Figures need the ``report`` extra; without it they are
-    skipped with a note in ``report.md``.
+    skipped with a note in ``report.md``. What was skipped (lines of ``results.jsonl``
+    that are no records of the run, trajectories that do not open) is listed under
+    "Problems" in ``report.md`` and passed to ``warn`` one note at a time.
     """
     out = Path(out)
     store = ResultsStore.open(out)
@@ -84,6 +87,8 @@ def write_report(out: Path, *, figures: bool = True) -> str:
     parts += ["## The paper's claims (Section 7)", "", _CLAIMS_INTRO, "",
               tables.claims_markdown(claims), ""]
     parts += _problems(records, store.notes)
+    for note in store.notes if warn else ():
+        warn(note)
     parts += _figures_md(figure_note)
     parts += ["## Provenance", "", tables.provenance_markdown(provenance.read(out)), "",
               "## Metric definitions", "", metrics_module.__doc__.strip(), ""]
@@ -196,7 +201,12 @@ def _write_figures(store: ResultsStore, values: Values, summary: dict[str, dict[
     hedging = set()  # agents that plan over an ambiguity set (their records say so)
     for rec in records:
         if rec["status"] == "ok" and rec["agent"] in trajs:
-            traj = store.trajectory(rec)
+            try:
+                traj = store.trajectory(rec)
+            except TrajectoryError as exc:  # the record's metrics still count
+                store.notes.append(f"{rec['agent']} episode {rec['episode']}: left out of "
+                                   f"the figures, its trajectory does not open ({exc})")
+                continue
             trajs[rec["agent"]].append(traj)
             episodes[rec["agent"]][rec["episode"]] = traj
             if rec.get("ambiguity_set"):

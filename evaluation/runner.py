@@ -9,10 +9,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_server
+from riskmpc.evaluation import provenance
+from riskmpc.evaluation.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
+                                         start_fork_server)
 from riskmpc.evaluation.episode import iter_tasks
-from riskmpc.evaluation.presets import RunConfig, check_agents
-from riskmpc.evaluation.store import ResultsStore
+from riskmpc.evaluation.presets import PresetError, RunConfig, check_agents, parse_run_config
+from riskmpc.evaluation.store import ResultsStore, StoreError, read_config
 from riskmpc.evaluation.trajectory import Trajectory
 
 
@@ -44,24 +46,73 @@ class RunAborted(RuntimeError):
 
 
 def os_error_message(exc: OSError, where: Path | None) -> str:
-    """One line for an OS error: the path it names (else ``where``), then the cause."""
+    """One line for an OS error: the path it names (else ``where``, but not for a lost
+    connection, whose message names its address), then the cause."""
     path = exc.filename if exc.filename is not None else where
+    if isinstance(exc, ConnectionError) and exc.filename is None:
+        path = None
     return f"{exc.strerror or exc}" if path is None else f"{path}: {exc.strerror or exc}"
+
+
+def stored_config(out: Path) -> RunConfig:
+    """The :class:`RunConfig` a results folder was made with (its ``config.json``),
+    checked as a preset is; :class:`StoreError` naming the file if it does not parse back
+    to itself (edited or damaged) or names an agent that is not installed."""
+    stored = read_config(out)
+    env = dict(stored["env"]) if isinstance(stored["env"], dict) else stored["env"]
+    if isinstance(env, dict) and env.get("params", ()) is None:
+        env["params"] = "prior"
+    raw = {"episodes": stored["episodes"], "seed": stored["seed"],
+           "max_steps": stored["max_steps"], "agents": stored["agents"], "env": env,
+           "agent": stored.get("agent_configs", {})}
+    where = Path(out) / "config.json"
+    try:
+        config, _ = parse_run_config(str(stored["name"]), raw)
+    except PresetError as exc:
+        raise StoreError(f"{where}: {exc}") from None
+    if config.to_json() != stored:
+        raise StoreError(f"{where} is damaged or was edited: it does not read back as a run "
+                         "config; restore it or start a new run")
+    return config
+
+
+def check_same_code(out: Path) -> None:
+    """Refuse (:class:`StoreError`) to resume ``out`` with another riskmpc version or git
+    commit than its last session recorded in ``provenance.json`` (``--force`` skips this)."""
+    sessions = provenance.read(out)
+    if not sessions:
+        return
+    last = sessions[-1]
+    was = ((last.get("versions") or {}).get("riskmpc"), (last.get("git") or {}).get("commit"))
+    now = (provenance.versions()["riskmpc"], (provenance.git_state() or {}).get("commit"))
+    if was != now:
+        def text(version_commit: tuple[Any, Any]) -> str:
+            version, commit = version_commit
+            return f"riskmpc {version}" + (f" at commit {commit[:10]}" if commit else "")
+        raise StoreError(f"{out} was written by {text(was)} and this is {text(now)}: resumed "
+                         "episodes may differ from the first ones; pass --force to resume "
+                         "anyway, or start a new run")
 
 
 def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
              workers: int | None = None, scheduler: str | None = None, resume: bool = False,
-             progress: bool = True, log: Callable[[str], None] | None = None) -> RunResult:
+             progress: bool = True, log: Callable[[str], None] | None = None,
+             connect_timeout: float = 10.0, force: bool = False) -> RunResult:
     """Run every (agent, episode) pair of ``config`` that ``out`` does not hold yet.
 
     Agent configs are checked first (an invalid one raises
     :class:`~riskmpc.evaluation.presets.PresetError` before anything runs); an agent
-    that cannot be loaded fails its own episodes. With ``resume``, ``out`` must exist
-    and hold a run of the same config; without it, ``out`` must not hold a run.
+    that cannot be loaded fails its own episodes. A Dask scheduler is connected to
+    (within ``connect_timeout`` s) before ``out`` is made. With ``resume``, ``out`` must
+    exist and hold a run of the same config (``config.episodes`` may be larger: the run
+    is extended), written by the same riskmpc version and commit unless ``force``;
+    without it, ``out`` must not hold a run.
 
     Raises:
-        OSError: ``out`` cannot be made or opened (names a file, a read-only place).
-        RunAborted: an OS error while the run was writing (see there).
+        OSError: ``out`` cannot be made or opened (names a file, a read-only place);
+            ``ConnectionError``: the Dask scheduler cannot be reached.
+        RunAborted: an OS error while the run was writing (see there), or the Dask
+            scheduler was lost.
         KeyboardInterrupt: Ctrl-C (or SIGTERM, see :mod:`riskmpc.evaluation.interrupts`);
             the workers are stopped and the finished episodes are kept.
     """
@@ -70,22 +121,29 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     if backend == "process":  # loads the agents in the background while the checks run
         start_fork_server(list(config.agents))
     broken = check_agents(config)
-    store = (ResultsStore.open(out, config.to_json(), writer=True) if resume
-             else ResultsStore.create(out, config.to_json()))
-    notes = store.notes + [f"agent {name!r} cannot run; its episodes fail: {msg}"
-                           for name, msg in broken.items()]
+    if resume and not force:
+        check_same_code(out)
+    dask = connect_dask(scheduler, workers, connect_timeout) if backend == "dask" else None
     try:
-        return _run(config, store, notes, backend, workers, scheduler, progress, log)
-    except OSError as exc:
-        raise RunAborted(f"{os_error_message(exc, store.root)}; the finished episodes are "
-                         f"kept in {store.root}: fix that, then complete the run with --resume"
-                         ) from exc
+        store = (ResultsStore.open(out, config.to_json(), writer=True) if resume
+                 else ResultsStore.create(out, config.to_json()))
+        notes = store.notes + [f"agent {name!r} cannot run; its episodes fail: {msg}"
+                               for name, msg in broken.items()]
+        try:
+            return _run(config, store, notes, backend, workers, dask, progress, log)
+        except OSError as exc:
+            raise RunAborted(f"{os_error_message(exc, store.root)}; the finished episodes "
+                             f"are kept in {store.root}: fix that, then complete the run with "
+                             "--resume") from exc
+        finally:
+            store.close()
     finally:
-        store.close()
+        if dask is not None:
+            dask.close()
 
 
 def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
-         workers: int | None, scheduler: str | None, progress: bool,
+         workers: int | None, dask: DaskConnection | None, progress: bool,
          log: Callable[[str], None]) -> RunResult:
     for note in notes:
         log(note)
@@ -95,14 +153,14 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
     bar = _progress(sum(1 for _ in _missing(config, done)), progress)
     try:
         with closing(run_tasks(iter_tasks(config, _missing(config, done)), backend,
-                               workers=workers, scheduler=scheduler)) as outcomes:
+                               workers=workers, dask=dask)) as outcomes:
             for outcome in outcomes:
                 ran += _store(store, outcome.record, outcome.trajectory, failed_agents, bar)
     finally:
         bar.close()
     for agent, count in failed_agents.items():
         log(f"{agent}: {count} episode(s) failed")
-    failed_total = sum(r["status"] != "ok" for r in store.records())
+    failed_total = len(store.failed())
     return RunResult(out=store.root, ran=ran, failed=sum(failed_agents.values()),
                      skipped=len(done), failed_total=failed_total, notes=tuple(notes))
 

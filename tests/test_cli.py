@@ -50,13 +50,14 @@ def test_evaluate_then_report_end_to_end(tmp_path):
     res = riskmpc("report", str(runs[0]), "--no-figures")
     assert res.returncode == 0 and "total cost" in res.stdout
     assert (runs[0] / "summary.md").is_file()
-    # resume of a finished run runs nothing; --episodes changes the config: refused
+    # resume of a finished run runs nothing; a larger --episodes extends it
     res = riskmpc("evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--no-figures",
                   cwd=tmp_path)
     assert res.returncode == 0 and "0 episode(s) run, 2 already done" in res.stdout
-    res = riskmpc("evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--episodes", "3",
-                  cwd=tmp_path)
-    assert res.returncode == 2 and "different config (differs in ['episodes'])" in res.stderr
+    res = riskmpc("evaluate", "--out", str(runs[0]), "--resume", "--episodes", "3",
+                  "--no-figures", cwd=tmp_path)
+    assert res.returncode == 0 and "1 episode(s) run, 2 already done" in res.stdout
+    assert json.loads((runs[0] / "config.json").read_text())["episodes"] == 3
 
 
 @pytest.mark.parametrize("args, message", [

@@ -243,8 +243,10 @@ def test_truncated_last_line_is_dropped_reported_and_rerun(plugins, tmp_path):
     assert_identical(comparable(ResultsStore.open(tmp_path / "ref")),
                      comparable(ResultsStore.open(tmp_path / "cut")))
     path.write_bytes(b"{not json\n" + path.read_bytes())
+    reader = ResultsStore.open(tmp_path / "cut")  # a report skips the line and says so
+    assert len(reader.records()) == 3 and "line 1 skipped: not valid JSON" in reader.notes[0]
     with pytest.raises(StoreError, match="line 1 is not valid JSON"):
-        ResultsStore.open(tmp_path / "cut")
+        ResultsStore.open(tmp_path / "cut", writer=True)
 
 
 def test_one_writer_at_a_time(tmp_path):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import stat
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from riskmpc.evaluation.metrics import METRICS
 from riskmpc.evaluation.presets import parse_run_config
 from riskmpc.evaluation.statistics import (holm, median_interval,
                                            variance_greater)
+from riskmpc.evaluation.seeding import episode_seeds
 from riskmpc.evaluation.store import ResultsStore, write_atomic
 from riskmpc.evaluation.summary import describe
 from riskmpc.evaluation.trajectory import TrajectoryRecorder
@@ -172,7 +174,8 @@ def saved_run(root: Path, episodes: int = 8, missing: int = 0) -> Path:
             traj = trajectory(q)
             store.add({"agent": agent, "episode": e, "status": "ok", "error": None,
                        "oracle": False, "ambiguity_set": agent == "risk-averse",
-                       "theta_true": [0.2, 0.5], "seeds": {}, "steps": 100,
+                       "theta_true": [0.2, 0.5], "seeds": asdict(episode_seeds(0, e)),
+                       "steps": 100,
                        "metrics": M.episode_metrics(traj, 0.05), "wall_time": 0.1}, traj)
     store.close()
     return root
