@@ -46,6 +46,11 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 PAPER_THETA = (0.2, 0.5)
 _TOP_KEYS = {"description", "episodes", "seed", "max_steps", "agents", "env", "agent"}
 _ENV_KEYS = {"params", "noise_std", "mass_bounds", "length_bounds", "initial_state"}
+#: Largest ``episodes`` and ``max_steps`` a preset may ask for.
+MAX_EPISODES, MAX_STEPS = 1_000_000, 100_000
+#: Largest theta / prior bound [kg, m], sigma_w and |x0| component a preset may give
+#: (every agent was run at these edges).
+PLANT_LIMITS = (10.0, 1.0, 10.0)
 
 
 class PresetError(ValueError):
@@ -155,9 +160,9 @@ def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[st
     _check_keys("the preset", raw, _TOP_KEYS)
     if not isinstance(raw.get("description", ""), str):
         raise PresetError("'description' must be a string")
-    episodes = _integer(raw, "episodes", 50, minimum=1)
+    episodes = _integer(raw, "episodes", 50, minimum=1, maximum=MAX_EPISODES)
     seed = _integer(raw, "seed", 0, minimum=0)
-    max_steps = _integer(raw, "max_steps", 100, minimum=1)
+    max_steps = _integer(raw, "max_steps", 100, minimum=1, maximum=MAX_STEPS)
     env = _parse_env(raw.get("env", {}))
     installed = sorted(list_agents())
     selected = _parse_agent_names(raw.get("agents", "all"), installed)
@@ -237,10 +242,13 @@ def _check_keys(where: str, table: Any, allowed: set[str]) -> None:
         raise PresetError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
 
 
-def _integer(table: dict[str, Any], key: str, default: int, minimum: int) -> int:
+def _integer(table: dict[str, Any], key: str, default: int, minimum: int,
+             maximum: int | None = None) -> int:
     value = table.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise PresetError(f"{key!r} must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise PresetError(f"{key!r} must be at most {maximum}, got {value!r}")
     return value
 
 
@@ -278,7 +286,26 @@ def _parse_env(table: Any) -> EnvSpec:
         spec.model()
     except ValueError as exc:
         raise PresetError(f"[env]: {exc}") from None
+    _check_plant(spec)
     return spec
+
+
+def _check_plant(spec: EnvSpec) -> None:
+    """Refuse a plant the agents cannot run (see :data:`PLANT_LIMITS`)."""
+    theta_max, noise_max, state_max = PLANT_LIMITS
+    if not 0 < spec.noise_std <= noise_max:
+        raise PresetError(f"env.noise_std must lie in (0, {noise_max}], got {spec.noise_std!r}: "
+                          "the agents' particle filters weigh particles by the Gaussian noise "
+                          "density, which is no density at sigma_w = 0")
+    for key in ("params", "mass_bounds", "length_bounds"):
+        values = getattr(spec, key) or ()
+        if any(v > theta_max for v in values):
+            raise PresetError(f"env.{key} must stay within (0, {theta_max}] (kg or m), got "
+                              f"{list(values)}: the plant beyond that is not one the MPC's "
+                              "terminal cost and the integrator are checked on")
+    if any(abs(v) > state_max for v in spec.initial_state):
+        raise PresetError(f"env.initial_state must stay within ±{state_max}, got "
+                          f"{list(spec.initial_state)}")
 
 
 def _all_agents(installed: list[str]) -> list[str]:

@@ -35,6 +35,10 @@ from riskmpc.envs.model import CartPoleModel
 
 TERMINAL_COSTS = ("stage", "energy", "lqr", "hybrid")
 REGIONS = ("eti", "hpd")
+#: Largest integer settings a Config accepts: beyond them a worker runs out of memory or
+#: time (1e6 particles: a risk-averse worker peaks near 350 MB, ~2 s per step).
+MAXIMA = {"horizon": 1000, "n_particles": 1_000_000, "n_scenarios": 10_000,
+          "max_iterations": 10_000, "catch_iterations": 10_000}
 
 
 def _check(ok: bool, message: str) -> None:
@@ -113,6 +117,9 @@ class MPCAgent(BaseAgent):
                 _check(isinstance(value, (int, np.integer)) and not isinstance(value, bool)
                        and value >= 1, f"{key} must be an integer >= 1, got {value!r}")
             _check(self.n_particles >= 2, f"n_particles must be >= 2, got {self.n_particles}")
+            for key, most in MAXIMA.items():
+                _check(getattr(self, key) <= most, f"{key} must be at most {most} (memory and "
+                       f"time grow with it), got {getattr(self, key)!r}")
             _check(self.policy in POLICIES, f"policy must be one of {POLICIES}, got {self.policy!r}")
             _check(self.terminal_cost in TERMINAL_COSTS,
                    f"terminal_cost must be one of {TERMINAL_COSTS}, got {self.terminal_cost!r}")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import io
+import math
 import os
 import pickle
 import re
@@ -38,6 +39,11 @@ _STORAGE_DTYPES = {"DoubleStorage": np.float64, "FloatStorage": np.float32,
                    "BoolStorage": np.bool_}
 
 
+#: Largest ``policy.pth`` (and largest entry inside it) read [bytes]; the shipped policy's
+#: is 0.36 MB (0.8 MB for the whole archive). Also the cap on all tensors built from it.
+MAX_WEIGHTS_BYTES = 32 * 2**20
+
+
 class _Storage:
     """Stands for a torch storage type in ``data.pkl``: only its dtype is kept."""
 
@@ -45,44 +51,92 @@ class _Storage:
         self.dtype = np.dtype(dtype)
 
 
-def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple[int, ...],
-                    stride: tuple[int, ...], *_: Any) -> np.ndarray:
-    """``torch._utils._rebuild_tensor_v2`` for NumPy: a copy of the strided view."""
-    if offset < 0 or any(s < 0 for s in size) or any(s < 0 for s in stride):
-        raise pickle.UnpicklingError("negative tensor offset, size or stride")
-    end = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1 if all(size) else offset
-    if end > storage.shape[0]:
-        raise pickle.UnpicklingError("a tensor reaches beyond its storage")
-    item = storage.dtype.itemsize
-    view = np.lib.stride_tricks.as_strided(storage[offset:], shape=tuple(size),
-                                           strides=tuple(s * item for s in stride))
-    return view.copy()
+def _read_entry(archive: zipfile.ZipFile, name: str) -> bytes:
+    """Entry ``name`` of ``archive``, refused (``UnpicklingError``) if it declares or
+    inflates to more than :data:`MAX_WEIGHTS_BYTES` (a zip bomb): at most that much is read."""
+    info = archive.getinfo(name)
+    if info.file_size > MAX_WEIGHTS_BYTES:
+        raise pickle.UnpicklingError(f"{name} declares {info.file_size} bytes, more than the "
+                                     f"{MAX_WEIGHTS_BYTES} a policy may hold")
+    with archive.open(info) as fh:  # zipfile stops at the declared size and checks the CRC
+        data = fh.read(MAX_WEIGHTS_BYTES + 1)
+    if len(data) > MAX_WEIGHTS_BYTES:  # pragma: no cover - zipfile stops at file_size
+        raise pickle.UnpicklingError(f"{name} inflates beyond {MAX_WEIGHTS_BYTES} bytes")
+    return data
 
 
 class _WeightsUnpickler(pickle.Unpickler):
-    """Unpickles a state dict of tensors from a ``torch.save`` zip; refuses anything else."""
+    """Unpickles a state dict of tensors from a ``torch.save`` zip; refuses anything else.
+
+    Each storage is read once, only as many bytes as it declares, and must be that large;
+    each tensor is a view inside its storage (no zero stride on a dimension longer than 1,
+    no more elements than the storage) and all tensors together hold at most
+    :data:`MAX_WEIGHTS_BYTES`.
+    """
 
     def __init__(self, archive: zipfile.ZipFile, prefix: str, byteorder: str) -> None:
-        super().__init__(io.BytesIO(archive.read(f"{prefix}data.pkl")))
+        super().__init__(io.BytesIO(_read_entry(archive, f"{prefix}data.pkl")))
         self._archive, self._prefix = archive, prefix
         self._order = "<" if byteorder == "little" else ">"
+        self._storages: dict[str, np.ndarray] = {}
+        self._budget = MAX_WEIGHTS_BYTES  # bytes of tensors still allowed
 
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) == ("collections", "OrderedDict"):
             return collections.OrderedDict
         if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
-            return _rebuild_tensor
+            return self._rebuild_tensor
         if module == "torch" and name in _STORAGE_DTYPES:
             return _Storage(_STORAGE_DTYPES[name])
         raise pickle.UnpicklingError(f"global {module}.{name} is not allowed")
 
     def persistent_load(self, pid: Any) -> np.ndarray:
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
-                and isinstance(pid[1], _Storage) and isinstance(pid[2], str)):
+                and isinstance(pid[1], _Storage) and isinstance(pid[2], str)
+                and type(pid[4]) is int and pid[4] >= 0):
             raise pickle.UnpicklingError(f"unexpected persistent id {pid!r}")
-        dtype = pid[1].dtype.newbyteorder(self._order)
-        raw = self._archive.read(f"{self._prefix}data/{pid[2]}")
-        return np.frombuffer(raw, dtype=dtype, count=int(pid[4])).astype(dtype.newbyteorder("="))
+        key, count = pid[2], pid[4]
+        if key not in self._storages:
+            dtype = pid[1].dtype.newbyteorder(self._order)
+            name = f"{self._prefix}data/{key}"
+            if name not in self._archive.NameToInfo:
+                raise pickle.UnpicklingError(f"storage {key!r} is missing")
+            declared = count * dtype.itemsize
+            if declared > MAX_WEIGHTS_BYTES or self._archive.getinfo(name).file_size < declared:
+                raise pickle.UnpicklingError(f"storage {key!r} declares {count} elements, more "
+                                             "than its entry holds or a policy may have")
+            raw = _read_entry(self._archive, name)[:declared]
+            self._storages[key] = np.frombuffer(raw, dtype=dtype).astype(
+                dtype.newbyteorder("="))
+        storage = self._storages[key]
+        if storage.shape[0] != count:
+            raise pickle.UnpicklingError(f"storage {key!r} is used with two sizes")
+        return storage
+
+    def _rebuild_tensor(self, storage: np.ndarray, offset: int, size: tuple[int, ...],
+                        stride: tuple[int, ...], *_: Any) -> np.ndarray:
+        """``torch._utils._rebuild_tensor_v2`` for NumPy: a copy of the strided view."""
+        if not (isinstance(storage, np.ndarray) and type(offset) is int
+                and isinstance(size, tuple) and isinstance(stride, tuple)
+                and len(size) == len(stride)
+                and all(type(v) is int for v in (*size, *stride))):
+            raise pickle.UnpicklingError("a tensor with a malformed offset, size or stride")
+        if offset < 0 or any(s < 0 for s in size) or any(s < 0 for s in stride):
+            raise pickle.UnpicklingError("negative tensor offset, size or stride")
+        if any(n > 1 and s == 0 for n, s in zip(size, stride)):
+            raise pickle.UnpicklingError("a zero stride on a dimension longer than 1 (a view "
+                                         "that repeats its storage)")
+        elements = math.prod(size)
+        end = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1 if elements else offset
+        if end > storage.shape[0] or elements > storage.shape[0]:
+            raise pickle.UnpicklingError("a tensor reaches beyond its storage")
+        self._budget -= elements * storage.dtype.itemsize
+        if self._budget < 0:
+            raise pickle.UnpicklingError(f"the tensors hold more than {MAX_WEIGHTS_BYTES} bytes")
+        item = storage.dtype.itemsize
+        view = np.lib.stride_tricks.as_strided(storage[offset:], shape=size,
+                                               strides=tuple(s * item for s in stride))
+        return view.copy()
 
 
 def read_policy_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -90,8 +144,9 @@ def read_policy_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
     (nothing else is read; torch is not needed).
 
     Raises:
-        ValueError: not a zip, no ``policy.pth``, or ``policy.pth`` holds anything but
-            tensors (e.g. a pickle that would run code).
+        ValueError: not a zip, a truncated or encrypted one, no ``policy.pth``, entries
+            larger than :data:`MAX_WEIGHTS_BYTES`, or ``policy.pth`` holds anything but
+            tensors inside their storages (e.g. a pickle that would run code).
     """
     path = Path(path)
     try:
@@ -99,9 +154,11 @@ def read_policy_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
             if WEIGHTS_ENTRY not in archive.namelist():
                 raise ValueError(f"{path} has no {WEIGHTS_ENTRY!r}: give a model saved by "
                                  "stable-baselines3 (e.g. by `riskmpc train-rl`)")
-            raw = archive.read(WEIGHTS_ENTRY)
-    except (zipfile.BadZipFile, IsADirectoryError) as exc:
-        raise ValueError(f"{path} is not an SB3 model archive (.zip): {exc}") from None
+            raw = _read_entry(archive, WEIGHTS_ENTRY)
+    except (zipfile.BadZipFile, IsADirectoryError, EOFError, RuntimeError,
+            NotImplementedError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"{path} is not an SB3 model archive (.zip): "
+                         f"{_archive_problem(exc)}") from None
     try:
         with zipfile.ZipFile(io.BytesIO(raw)) as weights:
             pickles = [n for n in weights.namelist() if n.endswith("data.pkl")]
@@ -109,16 +166,27 @@ def read_policy_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
                 raise pickle.UnpicklingError("not a torch.save archive (no single data.pkl)")
             prefix = pickles[0][:-len("data.pkl")]
             names = set(weights.namelist())
-            order = (weights.read(f"{prefix}byteorder").decode().strip()
+            order = (_read_entry(weights, f"{prefix}byteorder").decode().strip()
                      if f"{prefix}byteorder" in names else "little")
             state = _WeightsUnpickler(weights, prefix, order).load()
     except Exception as exc:  # the restricted unpickler refused the content
         raise ValueError(f"refusing {path}: its {WEIGHTS_ENTRY} is not plain weights "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                         f"({type(exc).__name__}: {_archive_problem(exc)}); "
                          "only tensor-only archives are loaded") from None
     if not isinstance(state, dict) or not all(isinstance(v, np.ndarray) for v in state.values()):
         raise ValueError(f"refusing {path}: {WEIGHTS_ENTRY} is not a state dict of tensors")
     return dict(state)
+
+
+def _archive_problem(exc: BaseException) -> str:
+    """The first line of ``exc``'s message, saying so for an encrypted or a truncated
+    (or otherwise damaged) archive."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if isinstance(exc, RuntimeError) and "encrypted" in text:
+        return "an entry is encrypted (password-protected archives are not supported)"
+    if isinstance(exc, EOFError) or "CRC" in text:
+        return f"the file is truncated or damaged ({text})"
+    return text
 
 
 def read_policy_state(path: str | os.PathLike) -> dict[str, Any]:
