@@ -15,6 +15,7 @@ ends the run there (the finished episodes are kept).
 
 from __future__ import annotations
 
+import logging
 import math
 import multiprocessing
 import os
@@ -148,12 +149,20 @@ class DaskConnection:
 
     def __init__(self, client: Any, cluster: Any, address: str) -> None:
         self.client, self.cluster, self.address = client, cluster, address
+        # a lost scheduler is reported once, by _run_dask: not also as the client's
+        # logged tracebacks
+        self._logger = logging.getLogger("distributed.client")
+        self._level = self._logger.level
+        self._logger.setLevel(logging.CRITICAL)
 
     def close(self) -> None:
         """Disconnect the client and stop a local cluster."""
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        try:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+        finally:
+            self._logger.setLevel(self._level)
 
 
 #: A scheduler address: ``tcp://HOST:PORT`` (also tls, ws, wss, ucx) or ``HOST:PORT``.
@@ -224,8 +233,9 @@ def _run_dask(tasks: Iterable[Task], connection: DaskConnection, workers: int
             except KilledWorker as exc:
                 outcome = failed_outcome(task, f"worker died: Dask gave up on the task ({exc})")
             except Exception as exc:  # run_task never raises: the cluster failed
+                cause = str(exc).splitlines()[0] if str(exc) else ""
                 raise ConnectionError(f"lost the Dask scheduler at {connection.address} "
-                                      f"({type(exc).__name__}: {exc})") from exc
+                                      f"({type(exc).__name__}: {cause})") from exc
             future.release()  # the cluster may forget it now
             for task in _take(todo, 1):
                 in_flight.add(submit(task))

@@ -120,7 +120,11 @@ def read_preset(source: str) -> tuple[str, dict[str, Any]]:
     """``(name, raw TOML table)`` of a shipped preset name or a path to a TOML file."""
     path = Path(source)
     if path.is_file():
-        text, name = path.read_text(encoding="utf-8"), path.stem
+        try:
+            text, name = path.read_text(encoding="utf-8"), path.stem
+        except UnicodeDecodeError as exc:
+            raise PresetError(f"preset {source!r} is not UTF-8 text ({exc.reason} at byte "
+                              f"{exc.start}); save it as UTF-8") from None
     elif source in preset_names():
         text = (resources.files("riskmpc.evaluation") / "presets" / f"{source}.toml").read_text(
             encoding="utf-8")

@@ -187,13 +187,19 @@ class ResultsStore:
 
     def close(self) -> None:
         """Record the session's end in ``provenance.json`` and release the writer's lock
-        (also released if the process dies)."""
-        if self._session is not None:
-            self._session.finish()
-            self._session = None
-        if self._lock is not None:
-            self._lock.close()
-            self._lock = None
+        (also released if the process dies). If the end cannot be written (a full disk:
+        the error that stopped the run), the session stays without one, which
+        ``provenance.json`` reads as "stopped before it closed the folder"."""
+        try:
+            if self._session is not None:
+                self._session, session = None, self._session
+                session.finish()
+        except OSError:
+            pass
+        finally:
+            if self._lock is not None:
+                self._lock.close()
+                self._lock = None
 
     # --- contents ----------------------------------------------------------------------
     def done(self) -> set[tuple[str, int]]:
