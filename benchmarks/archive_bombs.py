@@ -90,9 +90,7 @@ def _policy_pth(kind: str, size: int) -> bytes:
     count, shape, stride = 1, (1,), (1,)
     if kind == "stride":
         shape, stride = (16384, 16384), (0, 0)
-    elif kind == "count":
-        count, shape = size // 4, (size // 4,)
-    elif kind == "storage":
+    elif kind in ("count", "storage"):
         count, shape = size // 4, (size // 4,)
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as weights:
         weights.writestr("archive/data.pkl", _data_pkl(count, shape, stride))

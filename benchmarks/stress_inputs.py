@@ -32,7 +32,7 @@ def riskmpc(*args: str, cwd: Path, timeout: float = 300) -> subprocess.Completed
     """``riskmpc ARGS`` in ``cwd`` on pipes."""
     return subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout,
-                          stdin=subprocess.DEVNULL)
+                          stdin=subprocess.DEVNULL, check=False)
 
 
 def report_case(case: str, res: subprocess.CompletedProcess, want: int,
@@ -69,6 +69,7 @@ def _edit_line(out: Path, line: bytes | None, replace_first: bool = False) -> No
 def input_cases(work: Path) -> list[str]:
     """Every case of the issue's items 5, 7, 8, 9 and 10; returns the failed ones."""
     failures: list[str] = []
+    work.mkdir(parents=True, exist_ok=True)
     (work / "tiny.toml").write_text(TINY)
     (work / "afile").write_text("")
     (work / "latin1.toml").write_bytes("description = 'caf\xe9'\n".encode("latin-1"))
@@ -167,7 +168,8 @@ def _tmpfs_cases(work: Path, case: Callable[..., subprocess.CompletedProcess]) -
         return []
     mnt = work / "mnt"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mnt)]).returncode:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mnt)],
+                      check=False).returncode:
         print("full disk, read-only folder: skipped (mount failed)")
         return []
     failures: list[str] = []
@@ -183,7 +185,7 @@ def _tmpfs_cases(work: Path, case: Callable[..., subprocess.CompletedProcess]) -
         case("read-only folder: report", 3, "report", str(mnt / "run"), "--no-figures")
         case("read-only place: new --out", 2, *ev[:-1], str(mnt / "new"))
     finally:
-        subprocess.run(["umount", str(mnt)])
+        subprocess.run(["umount", str(mnt)], check=False)
     return failures
 
 
@@ -249,7 +251,7 @@ def archive_cases(work: Path, size: int = 2**30) -> list[str]:
     for kind in ("shipped", *archive_bombs.KINDS):
         path = shipped if kind == "shipped" else archive_bombs.build(kind, work, size)
         res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True,
-                             text=True, timeout=300)
+                             text=True, timeout=300, check=False)
         message, peak = (res.stdout.strip().splitlines() + ["?", "nan"])[:2]
         print(f"archive {kind:10s} {path.stat().st_size:>9d} bytes: peak RSS {float(peak):6.1f}"
               f" MB; {message}", flush=True)

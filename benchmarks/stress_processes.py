@@ -25,8 +25,14 @@ hits it at a random moment:
   (return code -2, which a shell shows as 130), is counted apart.
 
 ``--memory-episodes N`` adds a run of N ``random`` episodes, sampling the parent's VmRSS
-from its first stored record to its last. Linux only (``/proc``). Trials run one at a
-time; the whole default set takes about 5 minutes on 2 cores.
+from its first stored record to its last. ``--inputs`` and ``--archives`` add the cases
+of :mod:`stress_inputs` (every hostile input and OS failure with its exit code and
+stderr line; every hostile SB3 archive with its peak RSS). Linux only (``/proc``).
+Trials run one at a time; the whole default set takes about 5 minutes on 2 cores. The
+issue's figures::
+
+    python benchmarks/stress_processes.py --parent-kills 20 --worker-kills 10 \
+        --sigterms 5 --sigints 20 --memory-episodes 10000 --inputs --archives
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import stress_inputs
 
 from riskmpc.evaluation.metrics import METRICS
 from riskmpc.evaluation.store import ResultsStore
@@ -319,6 +326,10 @@ def main() -> None:
     parser.add_argument("--sigterms", type=int, default=5)
     parser.add_argument("--sigints", type=int, default=10)
     parser.add_argument("--memory-episodes", type=int, default=0)
+    parser.add_argument("--inputs", action="store_true",
+                        help="also every hostile input and OS failure (stress_inputs.py)")
+    parser.add_argument("--archives", action="store_true",
+                        help="also every hostile SB3 archive, with its peak RSS")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random moments")
     parser.add_argument("--keep", action="store_true", help="keep the run folders")
     args = parser.parse_args()
@@ -342,6 +353,10 @@ def main() -> None:
         print(sigint.report("exit after the (first) signal"), flush=True)
         if args.memory_episodes:
             print(memory(work, args.memory_episodes), flush=True)
+        failed = ((stress_inputs.input_cases(work / "inputs") if args.inputs else [])
+                  + (stress_inputs.archive_cases(work) if args.archives else []))
+        if args.inputs or args.archives:
+            print(f"inputs/archives: {len(failed)} case(s) failed {failed}", flush=True)
     finally:
         if args.keep:
             print(f"run folders kept in {work}")

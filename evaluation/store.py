@@ -174,6 +174,7 @@ class ResultsStore:
         lock = _lock(root) if writer else None
         try:
             if writer:
+                _refuse_links_out(root)
                 _remove_stale(root)
             keys, failed, notes = _scan(root, stored, writer)
             if writer and config is not None and stored != config:  # more episodes
@@ -280,7 +281,7 @@ def _open_results(root: Path, flags: int) -> int:
     path = root / RESULTS
     try:
         return os.open(path, flags | getattr(os, "O_NOFOLLOW", 0), 0o666)
-    except OSError as exc:
+    except OSError:
         if path.is_symlink():
             raise StoreError(f"{path} is a symbolic link; a results folder holds its own "
                              f"{RESULTS}: copy the run instead of linking its files") from None
@@ -301,6 +302,16 @@ def _lock(root: Path) -> Any:
         raise StoreError(f"another riskmpc evaluate is writing to {root}; wait for it or "
                          "choose another --out") from None
     return fh
+
+
+def _refuse_links_out(root: Path) -> None:
+    """Refuse a writer a trajectory folder that is a link out of ``root``."""
+    folders = [root / TRAJECTORIES]
+    folders += [p for p in folders[0].iterdir()] if folders[0].is_dir() else []
+    for folder in folders:
+        if not folder.resolve().is_relative_to(root.resolve()):
+            raise StoreError(f"{folder} leads out of the results folder {root} (a symbolic "
+                             "link); copy the run instead of linking its files")
 
 
 def _remove_stale(root: Path) -> None:

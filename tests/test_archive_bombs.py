@@ -1,0 +1,47 @@
+"""Hostile SB3 archives (built small here by ``benchmarks/archive_bombs.py``) are refused
+with a ValueError that says why, before they can take memory: the default suite at 64 MiB,
+the slow one at the issue's 1 GiB with each refusal's peak RSS measured in a fresh process.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from riskmpc.agents.rl.policy_archive import MAX_WEIGHTS_BYTES, read_policy_arrays
+
+BENCHMARKS = Path(__file__).parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+try:
+    import archive_bombs
+finally:
+    sys.path.remove(str(BENCHMARKS))
+
+WHY = {"inflate": "policy.pth declares 67108864 bytes, more than the 33554432",
+       "storage": "storage '0' declares 16777216 elements, more than its entry holds",
+       "stride": "a zero stride on a dimension longer than 1",
+       "count": "storage '0' declares 16777216 elements, more than its entry holds",
+       "encrypted": "an entry is encrypted (password-protected archives are not supported)",
+       "truncated": "the file is truncated or damaged"}
+
+
+@pytest.mark.parametrize("kind", sorted(archive_bombs.KINDS))
+def test_hostile_archives_are_refused(tmp_path, kind):
+    assert MAX_WEIGHTS_BYTES < 2**26  # the archives below exceed the cap
+    path = archive_bombs.build(kind, tmp_path, size=2**26)
+    assert path.stat().st_size < 2**20
+    with pytest.raises(ValueError, match=f"^.*{path.name}.*") as refused:
+        read_policy_arrays(path)
+    assert WHY[kind] in str(refused.value)
+
+
+@pytest.mark.slow
+def test_each_refusal_peaks_under_200_mb(tmp_path, capsys):
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        import stress_inputs
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+    assert stress_inputs.archive_cases(tmp_path, size=2**30) == []  # the shipped one loads
