@@ -40,9 +40,10 @@ class RunResult:
 
 
 class RunAborted(RuntimeError):
-    """The run stopped on an OS error (a full disk, a folder made read-only) after its
-    results folder was made: the finished episodes are kept there, and ``--resume``
-    completes the run once the cause is fixed. The message names the path."""
+    """The run stopped on an OS error (a full disk, a folder made read-only) or lost its
+    Dask scheduler after its results folder was made: the finished episodes are kept
+    there, and ``--resume`` completes the run once the cause is fixed. The message names
+    the path or the scheduler's address."""
 
 
 def os_error_message(exc: OSError, where: Path | None) -> str:
