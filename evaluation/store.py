@@ -22,9 +22,10 @@ config, an episode index below its ``episodes``, the seeds the root seed gives t
 episode, a status, and for an ``ok`` record its metrics and the trajectory path the store
 itself writes (so no record can point outside the folder). A reader (the report) skips a
 line that fails and lists it in :attr:`ResultsStore.notes`; a writer (``--resume``)
-refuses the folder, naming the file and line. A writer also re-checks that each ``ok``
-record's trajectory opens: a record whose file is missing or damaged is dropped from
-``results.jsonl`` (rewritten through a temporary file) and its episode runs again.
+refuses the folder, naming the file and line. A writer also checks that each ``ok``
+record's trajectory opens (:meth:`ResultsStore.check_trajectory`: its zip directory, not
+its bytes): a record whose file is missing or damaged is dropped from ``results.jsonl``
+(rewritten through a temporary file) and its episode runs again.
 ``results.jsonl`` and ``config.json`` are never followed through a symbolic link, and
 trajectories are read only inside the folder. The store keeps the (agent, episode) keys in
 memory, not the records: :meth:`ResultsStore.records` reads the file when called.
@@ -39,6 +40,7 @@ import os
 import tempfile
 import zipfile
 from collections.abc import Iterator
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -46,10 +48,13 @@ import numpy as np
 
 from riskmpc.evaluation.provenance import SessionRecorder
 from riskmpc.evaluation.records import TRAJECTORIES, check_record, trajectory_path
-from riskmpc.evaluation.trajectory import Trajectory
+from riskmpc.evaluation.trajectory import VECTOR_DIAGNOSTICS, Trajectory
 
 CONFIG = "config.json"
 RESULTS = "results.jsonl"
+#: The ``.npz`` members every trajectory file has (older files lack vector diagnostics).
+_NEEDED_ARRAYS = frozenset(f"{f.name}.npy" for f in fields(Trajectory)
+                           if f.name not in VECTOR_DIAGNOSTICS)
 #: Temporary files a writer leaves when it is killed mid-write (removed on reopening).
 _STALE = (".config.json.*", ".provenance.json.*", f".{RESULTS}.*",
           f"{TRAJECTORIES}/*/.episode-*.npz")
@@ -231,6 +236,20 @@ class ResultsStore:
             cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
             raise TrajectoryError(f"{path}: {type(exc).__name__}: {cause}") from None
 
+    def check_trajectory(self, record: dict[str, Any]) -> None:
+        """Check, cheaply, that the trajectory of an ``ok`` record opens: a zip inside the
+        folder whose directory lists the arrays a trajectory needs (their bytes are
+        checked when :meth:`trajectory` reads them). :class:`TrajectoryError` if not."""
+        path = self._inside(record["trajectory"])
+        try:
+            with zipfile.ZipFile(path) as archive:
+                missing = _NEEDED_ARRAYS - set(archive.namelist())
+        except (OSError, zipfile.BadZipFile) as exc:
+            cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise TrajectoryError(f"{path}: {type(exc).__name__}: {cause}") from None
+        if missing:
+            raise TrajectoryError(f"{path}: no {sorted(missing)}")
+
     def add(self, record: dict[str, Any], trajectory: Trajectory | None) -> bool:
         """Persist one finished episode; returns False (and writes nothing) for a duplicate."""
         if self._lock is None:
@@ -391,7 +410,7 @@ def _scan(root: Path, config: dict[str, Any], writer: bool
             continue
         if writer and rec["status"] == "ok":
             try:
-                probe.trajectory(rec)
+                probe.check_trajectory(rec)
             except TrajectoryError as exc:
                 notes.append(f"{rec['agent']} episode {rec['episode']}: its trajectory does "
                              f"not open ({exc}); it runs again")
