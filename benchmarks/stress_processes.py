@@ -305,6 +305,8 @@ def memory(work: Path, episodes: int) -> str:
             status = (Path("/proc") / str(proc.pid) / "status").read_text()
         except OSError:
             break
+        if "VmRSS:" not in status:  # exiting: a zombie has no memory left to show
+            break
         rss = int(status.split("VmRSS:")[1].split()[0])
         if 0 < stored < episodes:
             samples.append((stored, rss))

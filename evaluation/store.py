@@ -264,7 +264,7 @@ class ResultsStore:
             _save_npz(self._inside(rel, must_exist=False), trajectory)
             record["trajectory"] = rel
         line = strict_json(record) + "\n"
-        fd = _open_results(self.root, os.O_WRONLY | os.O_APPEND)
+        fd = _open_results(self.root, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
         with open(fd, "a", encoding="utf-8") as fh:
             fh.write(line)
             fh.flush()
@@ -344,7 +344,10 @@ def _remove_stale(root: Path) -> None:
 def _lines(path: Path, config: dict[str, Any]
            ) -> Iterator[tuple[int, Any, str | None]]:
     """``(line number, parsed record, problem or None)`` for each complete line of
-    ``path``, read one at a time; an unterminated last line is not yielded."""
+    ``path``, read one at a time; an unterminated last line is not yielded, nor
+    anything for a missing file."""
+    if not os.path.lexists(path):
+        return
     fd = _open_results(path.parent, os.O_RDONLY)
     with open(fd, "rb") as fh:
         for number, line in enumerate(fh, start=1):
@@ -379,6 +382,8 @@ def _scan(root: Path, config: dict[str, Any], writer: bool
     failed keys and the notes."""
     path = root / RESULTS
     notes: list[str] = []
+    if not os.path.lexists(path):  # killed between config.json and results.jsonl
+        return set(), set(), notes
     tail = _tail(path)
     if tail and not writer:
         notes.append(f"{path.name}: skipped an incomplete last line ({tail} bytes: an "

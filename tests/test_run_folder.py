@@ -180,3 +180,10 @@ def test_a_bad_dask_address_is_one_line_and_leaves_no_folder(tmp_path, monkeypat
 def test_default_folders_do_not_collide_within_a_second():
     names = {default_out("default") for _ in range(50)}
     assert len(names) == 50 and all(n.parent == Path("runs") for n in names)
+
+
+def test_a_run_killed_before_its_results_file_resumes(run, capsys):
+    (run / "results.jsonl").unlink()  # killed between config.json and results.jsonl
+    assert main(["report", str(run), "--no-figures"]) == 0
+    assert resume() == 0
+    assert "3 episode(s) run, 0 already done" in capsys.readouterr().out
