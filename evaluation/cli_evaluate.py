@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import secrets
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
                                             add_output_flags, add_preset_options)
 from riskmpc.evaluation.interrupts import exit_code, signal_name
-from riskmpc.evaluation.presets import PresetError, load_run_config
+from riskmpc.evaluation.presets import PresetError, RunConfig, load_run_config
 from riskmpc.evaluation.store import StoreError
 
 EXIT_FAILED_EPISODES = 1
@@ -33,10 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "noise), write one JSON line and one trajectory file per episode as it "
                     "finishes, then the report (summary table, paired tests, figures).",
         epilog=EXIT_CODES)
-    add_preset_options(p, "episodes per agent")
+    add_preset_options(p, "episodes per agent", resumable=True)
     add_backend_options(p)
-    add_folder_options(p, "run folder", "runs/<preset>-<UTC timestamp>",
-                       "(agent, episode) pairs")
+    add_folder_options(p, "run folder", "runs/<preset>-<UTC timestamp>-<random>",
+                       "(agent, episode) pairs", own_config=True)
     add_output_flags(p)
     p.set_defaults(func=run)
 
@@ -62,19 +64,21 @@ def _evaluate(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report import write_report
     from riskmpc.evaluation.runner import evaluate
 
-    config, warnings = load_run_config(args.preset, agents=args.agents, episodes=args.episodes,
-                                       seed=args.seed, overrides=args.overrides)
+    if args.resume:
+        config, warnings = _resumed_config(args)
+    else:
+        config, warnings = load_run_config(args.preset or "default", agents=args.agents,
+                                           episodes=args.episodes, seed=args.seed,
+                                           overrides=args.overrides)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
-    if args.resume and args.out is None:
-        raise PresetError("--resume needs --out DIR (the run to complete)")
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    out = args.out or Path("runs") / f"{config.name}-{stamp}"
+    out = args.out or default_out(config.name)
     result, code = run_and_report(
         "evaluate", "run", args, out, "config.json",
         lambda: evaluate(config, out, backend=args.backend, workers=args.workers,
                          scheduler=args.scheduler, resume=args.resume,
-                         progress=not args.no_progress),
+                         progress=not args.no_progress, connect_timeout=args.connect_timeout,
+                         force=args.force),
         lambda: write_report(out, figures=not args.no_figures))
     if code is not None:
         return code
@@ -116,6 +120,51 @@ def run_and_report(command: str, noun: str, args: argparse.Namespace, out: Path,
               "writes it", file=sys.stderr)
         return None, EXIT_ABORTED
     return result, None
+
+
+def default_out(name: str) -> Path:
+    """``runs/<name>-<UTC time>-<random>``: two runs started in the same second get two
+    folders."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return Path("runs") / f"{name}-{stamp}-{secrets.token_hex(3)}"
+
+
+_OPTIONS = {"agents": "--agents", "seed": "--seed", "episodes": "--episodes"}
+
+
+def _resumed_config(args: argparse.Namespace) -> tuple[RunConfig, list[str]]:
+    """The config of the run in ``--out`` and the options' changes to it: none but a
+    larger ``--episodes`` (an extended run); a contradiction is a :class:`PresetError`
+    naming the option."""
+    from riskmpc.evaluation.runner import stored_config
+
+    if args.out is None:
+        raise PresetError("--resume needs --out DIR (the run to complete)")
+    if args.overrides and args.preset is None:
+        raise PresetError("--set with --resume needs the PRESET too (or leave --set out to "
+                          "resume with the run's own config)")
+    stored = stored_config(args.out)
+    episodes = stored.episodes if args.episodes is None else args.episodes
+    if args.preset is not None:
+        given, warnings = load_run_config(args.preset, agents=args.agents, episodes=episodes,
+                                          seed=args.seed, overrides=args.overrides)
+    else:
+        agents = (stored.agents if args.agents is None else
+                  load_run_config("default", agents=args.agents)[0].agents)
+        given, warnings = replace(stored, agents=agents, episodes=episodes,
+                                  seed=stored.seed if args.seed is None else args.seed), []
+    if episodes < stored.episodes:
+        raise PresetError(f"--episodes {episodes} is fewer than the {stored.episodes} episodes "
+                          f"of the run in {args.out}: a run can be extended, not shortened")
+    mine, theirs = replace(given, episodes=stored.episodes).to_json(), stored.to_json()
+    differ = sorted(k for k in mine if mine[k] != theirs[k])
+    if differ:
+        option = next((_OPTIONS[k] for k in differ if k in _OPTIONS), "PRESET")
+        shown = {k: theirs[k] for k in differ}
+        raise PresetError(f"{option} contradicts the run in {args.out} (its {shown}); leave "
+                          "the option out to resume with the run's own config, or choose "
+                          "another --out")
+    return given, warnings
 
 
 def _one_line(exc: Exception) -> str:

@@ -14,11 +14,16 @@ def agent_list(text: str) -> list[str]:
     return [a for a in text.replace(",", " ").split() if a]
 
 
-def add_preset_options(parser: argparse.ArgumentParser, episodes_help: str) -> None:
-    """PRESET, ``--agents``, ``--set KEY=VALUE`` (repeatable), ``--episodes``, ``--seed``."""
-    parser.add_argument("preset", nargs="?", default="default", metavar="PRESET|FILE",
+def add_preset_options(parser: argparse.ArgumentParser, episodes_help: str,
+                       resumable: bool = False) -> None:
+    """PRESET, ``--agents``, ``--set KEY=VALUE`` (repeatable), ``--episodes``, ``--seed``.
+    ``resumable``: PRESET defaults to None (``default``, or the run's own config with
+    ``--resume``)."""
+    parser.add_argument("preset", nargs="?", default=None if resumable else "default",
+                        metavar="PRESET|FILE",
                         help=f"a shipped preset {preset_names()} or a TOML file (default: "
-                             "default)")
+                             "default" + ("; with --resume: the run's own config)" if resumable
+                                          else ")"))
     parser.add_argument("--agents", type=agent_list, default=None, metavar="A,B,...",
                         help="agents to run instead of the preset's ('all' = every installed "
                              "agent): installed names, the preset's variants, or module:Class")
@@ -40,6 +45,9 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="address of a running Dask scheduler (with --backend dask); "
                              "without it a local Dask cluster is started")
+    parser.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                        help="seconds to wait for the Dask scheduler of --scheduler (default: "
+                             "10); it is reached before the results folder is made")
 
 
 def add_output_flags(parser: argparse.ArgumentParser) -> None:
@@ -52,11 +60,22 @@ def add_output_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def add_folder_options(parser: argparse.ArgumentParser, folder: str, default: str,
-                       missing: str) -> None:
+                       missing: str, own_config: bool = False) -> None:
     """``--out DIR`` (``folder`` holds the results, ``default`` when not given) and
-    ``--resume`` (runs exactly the ``missing`` ones)."""
+    ``--resume`` (runs exactly the ``missing`` ones); ``own_config``: resume reads the
+    folder's config.json (and ``--force`` is offered)."""
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help=f"{folder} (default: {default})")
-    parser.add_argument("--resume", action="store_true",
-                        help=f"complete the {folder.split()[0]} in --out (same command): run "
-                             f"exactly the missing {missing}")
+    if own_config:
+        parser.add_argument("--resume", action="store_true",
+                            help=f"complete the {folder.split()[0]} in --out from its own "
+                                 f"config.json: run exactly the missing {missing}; options "
+                                 "that contradict the run are errors, but a larger "
+                                 "--episodes extends it")
+        parser.add_argument("--force", action="store_true",
+                            help="with --resume: resume even if riskmpc's version or git "
+                                 "commit differs from the one the run recorded")
+    else:
+        parser.add_argument("--resume", action="store_true",
+                            help=f"complete the {folder.split()[0]} in --out (same command): "
+                                 f"run exactly the missing {missing}")

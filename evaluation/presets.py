@@ -64,6 +64,11 @@ _TOP_KEYS = {"description", "episodes", "seed", "max_steps", "agents", "env", "a
 _MODEL = CartPoleModel()  # the model's defaults are the plant's defaults
 _ENV_KEYS = {"params", "noise_std", "mass_bounds", "length_bounds", "initial_state",
              "force_limit", "track_limit", "terminate_on_track_limit", "param_schedule"}
+#: Largest ``episodes`` and ``max_steps`` a preset may ask for.
+MAX_EPISODES, MAX_STEPS = 1_000_000, 100_000
+#: Largest theta / prior bound [kg, m], sigma_w and |x0| component a preset may give
+#: (every agent was run at these edges).
+PLANT_LIMITS = (10.0, 1.0, 10.0)
 
 
 class PresetError(ValueError):
@@ -159,7 +164,11 @@ def read_preset(source: str) -> tuple[str, dict[str, Any]]:
     """``(name, raw TOML table)`` of a shipped preset name or a path to a TOML file."""
     path = Path(source)
     if path.is_file():
-        text, name = path.read_text(encoding="utf-8"), path.stem
+        try:
+            text, name = path.read_text(encoding="utf-8"), path.stem
+        except UnicodeDecodeError as exc:
+            raise PresetError(f"preset {source!r} is not UTF-8 text ({exc.reason} at byte "
+                              f"{exc.start}); save it as UTF-8") from None
     elif source in preset_names():
         text = (resources.files("riskmpc.evaluation") / "presets" / f"{source}.toml").read_text(
             encoding="utf-8")
@@ -215,9 +224,9 @@ def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[st
     _check_keys("the preset", raw, _TOP_KEYS)
     if not isinstance(raw.get("description", ""), str):
         raise PresetError("'description' must be a string")
-    episodes = _integer(raw, "episodes", 50, minimum=1)
+    episodes = _integer(raw, "episodes", 50, minimum=1, maximum=MAX_EPISODES)
     seed = _integer(raw, "seed", 0, minimum=0)
-    max_steps = _integer(raw, "max_steps", 100, minimum=1)
+    max_steps = _integer(raw, "max_steps", 100, minimum=1, maximum=MAX_STEPS)
     env = _parse_env(raw.get("env", {}))
     tables = raw.get("agent", {})
     if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
@@ -273,10 +282,13 @@ def _check_keys(where: str, table: Any, allowed: set[str]) -> None:
         raise PresetError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
 
 
-def _integer(table: dict[str, Any], key: str, default: int, minimum: int) -> int:
+def _integer(table: dict[str, Any], key: str, default: int, minimum: int,
+             maximum: int | None = None) -> int:
     value = table.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise PresetError(f"{key!r} must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise PresetError(f"{key!r} must be at most {maximum}, got {value!r}")
     return value
 
 
@@ -321,6 +333,7 @@ def _parse_env(table: Any) -> EnvSpec:
             raise ValueError("terminate_on_track_limit needs a track_limit [m]")
     except ValueError as exc:
         raise PresetError(f"[env]: {exc}") from None
+    _check_plant(spec)
     return spec
 
 
@@ -330,6 +343,25 @@ def _positive_number(table: dict[str, Any], key: str, default: float) -> float:
             or value <= 0):
         raise PresetError(f"env.{key} must be a finite number > 0, got {value!r}")
     return float(value)
+
+
+def _check_plant(spec: EnvSpec) -> None:
+    """Refuse a plant the agents cannot run (see :data:`PLANT_LIMITS`)."""
+    theta_max, noise_max, state_max = PLANT_LIMITS
+    if not 0 < spec.noise_std <= noise_max:
+        raise PresetError(f"env.noise_std must lie in (0, {noise_max}], got {spec.noise_std!r}: "
+                          "the agents' particle filters weigh particles by the Gaussian noise "
+                          "density, which is no density at sigma_w = 0")
+    scheduled = [v for _, theta in spec.param_schedule or () for v in theta]
+    for key, values in (("params", spec.params or ()), ("mass_bounds", spec.mass_bounds),
+                        ("length_bounds", spec.length_bounds), ("param_schedule", scheduled)):
+        if any(v > theta_max for v in values):
+            raise PresetError(f"env.{key} must stay within (0, {theta_max}] (kg or m), got "
+                              f"{list(values)}: the plant beyond that is not one the MPC's "
+                              "terminal cost and the integrator are checked on")
+    if any(abs(v) > state_max for v in spec.initial_state):
+        raise PresetError(f"env.initial_state must stay within ±{state_max}, got "
+                          f"{list(spec.initial_state)}")
 
 
 def _flag(table: dict[str, Any], key: str) -> bool:
