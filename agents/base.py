@@ -1,4 +1,8 @@
-"""The Agent protocol, a base class with SB3-style ``predict``, and config validation."""
+"""The Agent protocol, a base class with SB3-style ``predict``, and config validation.
+
+The contract's data types (an agent class's :class:`AgentTraits`, the :class:`Diagnostics`
+schema) are in :mod:`riskmpc.agents.diagnostics`.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.envs.model import CartPoleModel
 
 
@@ -23,7 +28,17 @@ class ConfigError(TypeError, ValueError):
 @runtime_checkable
 class Agent(Protocol):
     """What the harness drives. An agent updates its own estimator from the observation
-    sequence and its own previous action."""
+    sequence and its own previous action.
+
+    ``traits`` (a class attribute) tells the harness how to build and select the agent
+    (:class:`~riskmpc.agents.diagnostics.AgentTraits`: given the true theta? a benchmark
+    peer?); :class:`BaseAgent` sets the plain default. The harness reads it only through
+    :func:`riskmpc.agents.registry.agent_traits`, which also accepts a minimal plug-in
+    without it (as ``AgentTraits()``). ``diagnostics()`` follows the documented schema
+    :class:`~riskmpc.agents.diagnostics.Diagnostics` (every key optional).
+    """
+
+    traits: ClassVar[AgentTraits]
 
     def reset(self, observation: ArrayLike, *, seed: int | None = None) -> None:
         """Start an episode whose first observation is ``observation (4,)``."""
@@ -31,8 +46,9 @@ class Agent(Protocol):
     def act(self, observation: ArrayLike) -> NDArray[np.float32]:
         """Force [N] to apply now, shape ``(1,)``, within the model's force bound."""
 
-    def diagnostics(self) -> dict[str, Any]:
-        """What the agent knows of itself after the last ``act`` (estimate, radius, solve time, ...)."""
+    def diagnostics(self) -> Diagnostics:
+        """What the agent knows of itself after the last ``act``: the keys of
+        :class:`~riskmpc.agents.diagnostics.Diagnostics` it has (estimate, radius, ...)."""
 
 
 def check_config_keys(config_cls: type, agent_name: str, keys: Iterable[str],
@@ -68,17 +84,15 @@ class BaseAgent:
 
     Subclasses set ``name`` and ``Config`` (a dataclass whose fields are the agent's
     config keys, validated in ``__post_init__``) and implement :meth:`_reset` and
-    :meth:`_act`. ``benchmark_peer = True`` marks another implementation of an existing
-    agent kept for speed comparisons (the CasADi/IPOPT peer): a preset's ``agents = "all"``
-    leaves it out; name it to run it. ``requires_true_params = True`` marks an agent (the oracle) that the
-    harness must construct with ``params=(m, l)``. ``ignored_keys`` names the fields of
+    :meth:`_act`. ``traits`` is the plain
+    :class:`~riskmpc.agents.diagnostics.AgentTraits` (the oracle and the benchmark peer
+    override it). ``ignored_keys`` names the fields of
     ``Config`` (inherited from a shared config) that this agent never reads: passing one
     is a :class:`ConfigError`, like an unknown key.
     """
 
     name: ClassVar[str] = "base"
-    requires_true_params: ClassVar[bool] = False
-    benchmark_peer: ClassVar[bool] = False
+    traits: ClassVar[AgentTraits] = AgentTraits()
     ignored_keys: ClassVar[frozenset[str]] = frozenset()
 
     @dataclasses.dataclass(frozen=True)
@@ -125,7 +139,8 @@ class BaseAgent:
             raise FloatingPointError(f"{self.name} produced a non-finite action {u}")
         return np.array([min(max(u, -bound), bound)], dtype=np.float32)
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
+        """Nothing by default (see :class:`~riskmpc.agents.diagnostics.Diagnostics`)."""
         return {}
 
     def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
+from riskmpc.agents.diagnostics import AgentTraits
 from riskmpc.envs.model import CartPoleModel
 
 GROUP = "riskmpc.agents"
@@ -107,6 +108,24 @@ def load_agent_class(name: str) -> Any:
         raise AgentLoadError(f"agent {name!r} ({spec.target} from {spec.distribution}) "
                              f"failed to load: {type(exc).__name__}: {exc}") from exc
     return obj
+
+
+def agent_traits(agent: Any) -> AgentTraits:
+    """The :class:`~riskmpc.agents.diagnostics.AgentTraits` of an agent class (or
+    instance): its ``traits`` attribute, or the plain ``AgentTraits()`` for a minimal
+    plug-in without one. The one place the harness reads them.
+
+    Raises:
+        TypeError: ``traits`` is there but is not an ``AgentTraits``.
+    """
+    traits = getattr(agent, "traits", None)
+    if traits is None:
+        return AgentTraits()
+    if not isinstance(traits, AgentTraits):
+        name = getattr(agent, "__name__", type(agent).__name__)
+        raise TypeError(f"{name}.traits must be a riskmpc.agents.diagnostics.AgentTraits, "
+                        f"got {traits!r}")
+    return traits
 
 
 def make_agent(name: str, model: CartPoleModel, **config: Any) -> Any:

@@ -29,21 +29,21 @@ import numpy as np
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import AmbiguitySet, ParticleFilter, credible_region
+from riskmpc.evaluation.rollout import PolicyAgent, Transitions, run_episode
 
 HERE = Path(__file__).resolve().parent
 SIZES = (100, 300, 1000, 3000, 10_000, 30_000, 100_000)
 
 
 def record(steps: int, seed: int = 0):
-    env = gym.make("riskmpc/HiddenCartPole-v0")
+    """The model and ``steps`` transitions ``(x, u, x_next)`` under u uniform in [-5, 5] N."""
+    env = gym.make("riskmpc/HiddenCartPole-v0", max_episode_steps=steps)
     x, _ = env.reset(seed=seed, options={"params": (0.2, 0.5)})
-    forces = np.random.default_rng(seed).uniform(-5.0, 5.0, steps)
-    out = []
-    for u in forces:
-        nxt, *_ = env.step(np.array([u]))
-        out.append((x, float(u), nxt))
-        x = nxt
-    return env.unwrapped.model, out
+    forces = iter(np.random.default_rng(seed).uniform(-5.0, 5.0, steps))
+    transitions = Transitions()
+    run_episode(env, PolicyAgent(lambda _: np.array([next(forces)])), x, seed=seed,
+                observers=[transitions])
+    return env.unwrapped.model, transitions.steps
 
 
 def median_us(samples: list[float]) -> float:

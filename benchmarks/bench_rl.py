@@ -23,6 +23,7 @@ import riskmpc.envs
 from riskmpc.agents import make_agent
 from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.policy_archive import build_sac_policy, force_space, read_policy_state
+from riskmpc.evaluation.rollout import run_episode
 
 
 def per_call_ms(fn: Callable[[np.ndarray], object], states: np.ndarray, repeats: int) -> float:
@@ -38,18 +39,15 @@ def per_call_ms(fn: Callable[[np.ndarray], object], states: np.ndarray, repeats:
 
 def visited_states(n: int) -> np.ndarray:
     """``(n, 4)`` states from closed-loop episodes of the shipped policy (realistic inputs)."""
-    agent, env, out = make_agent("sac", riskmpc.envs.CartPoleModel()), gym.make(riskmpc.envs.ENV_ID), []
+    agent, env = make_agent("sac", riskmpc.envs.CartPoleModel()), gym.make(riskmpc.envs.ENV_ID)
+    out: list[np.ndarray] = []
     seed = 0
     while len(out) < n:
         obs, _ = env.reset(seed=seed)
-        agent.reset(obs)
-        done = False
-        while not done and len(out) < n:
-            out.append(obs)
-            obs, _, terminated, truncated, _ = env.step(agent.act(obs))
-            done = terminated or truncated
+        run_episode(env, agent, obs, seed=None,
+                    observers=[lambda step: out.append(step.observation)])
         seed += 1
-    return np.array(out)
+    return np.array(out[:n])
 
 
 def main() -> None:

@@ -35,6 +35,7 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents import make_agent
 from riskmpc.agents.estimation import AmbiguitySet, GridPosterior, ParticleFilter
 from riskmpc.envs.model import CartPoleModel
+from riskmpc.evaluation.rollout import PolicyAgent, Transitions, run_episode
 
 HERE = Path(__file__).resolve().parent
 MODEL = CartPoleModel()
@@ -46,22 +47,15 @@ def episode(theta: np.ndarray, seed: int, forcing: str) -> list[tuple[np.ndarray
     (``"closed-loop"``), u uniform in [-10, 10] N (``"random"``) or u = 0 (``"zero"``)."""
     env = gym.make("riskmpc/HiddenCartPole-v0")
     x, _ = env.reset(seed=seed, options={"params": tuple(theta)})
-    agent = None
     if forcing == "closed-loop":
         agent = make_agent("nominal", MODEL)
-        agent.reset(x, seed=seed)
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(STEPS):
-        if agent is not None:
-            u = agent.act(x)
-        else:
-            u = rng.uniform(-10.0, 10.0) if forcing == "random" else 0.0
-        u = float(np.float32(np.asarray(u, dtype=float).reshape(-1)[0]))
-        y, *_ = env.step(np.array([u], dtype=np.float32))
-        out.append((x, u, y))
-        x = y
-    return out
+    else:
+        rng = np.random.default_rng(seed)
+        agent = PolicyAgent(lambda _: np.array(
+            [rng.uniform(-10.0, 10.0) if forcing == "random" else 0.0], dtype=np.float32))
+    transitions = Transitions()
+    run_episode(env, agent, x, seed=seed, observers=[transitions])
+    return transitions.steps
 
 
 def coverage(episodes: int, level: float, seed: int) -> dict:
@@ -77,11 +71,10 @@ def coverage(episodes: int, level: float, seed: int) -> dict:
                     env = gym.make("riskmpc/HiddenCartPole-v0")
                     x, _ = env.reset(seed=seed + e, options={"params": tuple(theta)})
                     agent = make_agent("risk-averse", MODEL, rule=rule, level=level)
-                    agent.reset(x, seed=seed + e)
-                    ok = True
-                    for _ in range(STEPS):
-                        x, *_ = env.step(np.asarray(agent.act(x), dtype=np.float32).reshape(1))
-                        ok &= _holds(agent, theta)
+                    held: list[bool] = []
+                    run_episode(env, agent, x, seed=seed + e,
+                                observers=[lambda _: held.append(_holds(agent, theta))])
+                    ok = all(held)
                     pf = agent.filter
                     final = agent.ambiguity_region
                 else:

@@ -27,9 +27,9 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, UnknownAgentError,
                                      load_agent_class)
 from riskmpc.envs import ENV_ID
-from riskmpc.evaluation.episode import Task, tasks_for
+from riskmpc.evaluation.episode import Task, build_task_agent, start_episode, tasks_for
 from riskmpc.evaluation.presets import RunConfig, load_run_config
-from riskmpc.evaluation.seeding import draw_theta, episode_seeds
+from riskmpc.evaluation.rollout import run_episode
 
 #: Quantiles of the step time reported per agent, as (JSON key suffix, percentile).
 QUANTILES = (("median", 50.0), ("p95", 95.0), ("p99", 99.0), ("max", 100.0))
@@ -43,27 +43,14 @@ def machine() -> dict[str, Any]:
 
 def timed_episode(task: Task) -> np.ndarray:
     """Per-step times of ``agent.act`` in one episode of ``task``: ``(steps, 2)`` [s],
-    wall clock and thread CPU time. Seeds, true theta and the oracle's ``params`` are
-    those the harness's :func:`~riskmpc.evaluation.episode.run_task` uses."""
-    seeds = episode_seeds(task.seed, task.episode)
-    env = gym.make(ENV_ID, model=task.env.model(), max_episode_steps=task.max_steps,
-                   disable_env_checker=True)
-    model = env.unwrapped.model
-    theta = task.env.params if task.env.params is not None else draw_theta(seeds, model)
-    obs, _ = env.reset(seed=seeds.env, options={"params": theta,
-                                                "initial_state": task.env.initial_state})
-    cls = load_agent_class(task.agent)
-    extra = {"params": tuple(theta)} if getattr(cls, "requires_true_params", False) else {}
-    agent = cls(model, **task.agent_config, **extra)
-    agent.reset(obs, seed=seeds.agent)
-    times = []
-    done = False
-    while not done:
-        wall, cpu = time.perf_counter(), time.thread_time()
-        action = agent.act(obs)
-        times.append((time.perf_counter() - wall, time.thread_time() - cpu))
-        obs, _, terminated, truncated, _ = env.step(action)
-        done = terminated or truncated
+    wall clock and thread CPU time. The episode (seeds, true theta, the agent as built,
+    the oracle's ``params``) is the harness's
+    (:func:`~riskmpc.evaluation.episode.run_task`), run by the same loop."""
+    env, obs, theta_true, seeds = start_episode(task)
+    agent = build_task_agent(task, env.unwrapped.model, theta_true)
+    times: list[tuple[float, float]] = []
+    run_episode(env, agent, obs, seed=seeds.agent,
+                observers=[lambda step: times.append((step.act_time, step.act_cpu_time))])
     return np.array(times)
 
 

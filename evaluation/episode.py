@@ -6,7 +6,10 @@ failing agent (the error is returned as the result, also for a ``SystemExit`` or
 ``BaseException`` of a plug-in; only a ``KeyboardInterrupt`` in the main process goes
 through) and builds a fresh agent per episode, so no state leaks from one episode to the
 next; numba-compiled code is compiled once per worker process because the pools keep
-their processes.
+their processes. The episode itself runs in the project's one episode loop,
+:func:`riskmpc.evaluation.rollout.run_episode`, with an observer that records the
+trajectory; :func:`start_episode` and :func:`build_task_agent` are how every other caller
+(``riskmpc bench``, the benchmark scripts) starts the same episode with the same agent.
 
 A record's ``ambiguity_set`` is true when the agent's diagnostics carry an
 ``ambiguity_set`` (the set its planner hedges over, e.g. ``risk-averse``'s A_k): only
@@ -24,13 +27,18 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import NDArray
 
 import riskmpc.envs  # noqa: F401  (registers the environment in this process)
-from riskmpc.agents.registry import is_interrupt, load_agent_class
+from riskmpc.agents.base import Agent
+from riskmpc.agents.diagnostics import Diagnostics
+from riskmpc.agents.registry import agent_traits, is_interrupt
 from riskmpc.envs import ENV_ID
+from riskmpc.evaluation.agent_builder import agent_class, build_agent
 from riskmpc.evaluation.metrics import episode_metrics
 from riskmpc.evaluation.presets import EnvSpec, RunConfig
-from riskmpc.evaluation.seeding import draw_theta, episode_seeds
+from riskmpc.evaluation.rollout import Step, run_episode
+from riskmpc.evaluation.seeding import EpisodeSeeds, draw_theta, episode_seeds
 from riskmpc.evaluation.trajectory import Trajectory, TrajectoryRecorder
 
 
@@ -74,32 +82,32 @@ def _make_env(env: EnvSpec, max_steps: int) -> gym.Env:
                     disable_env_checker=True)
 
 
-@functools.lru_cache(maxsize=None)
-def _agent_class(name: str) -> Any:
-    # the registry scans every installed distribution: once per process is enough
-    return load_agent_class(name)
+def start_episode(task: Task) -> tuple[gym.Env, NDArray[np.float64], NDArray[np.float64],
+                                       EpisodeSeeds]:
+    """The env of ``task`` reset for its episode (true theta and noise from the root seed
+    and the episode index), its first observation ``(4,)``, the true theta ``(2,)``
+    [kg, m] and the episode's seeds: what every run of the episode starts from."""
+    seeds = episode_seeds(task.seed, task.episode)
+    env = _make_env(task.env, task.max_steps)
+    theta = task.env.params if task.env.params is not None else draw_theta(seeds, env.unwrapped.model)
+    obs, _ = env.reset(seed=seeds.env, options={"params": theta,
+                                                "initial_state": task.env.initial_state})
+    return env, obs, env.unwrapped.hidden_params.as_array(), seeds
 
 
-def preload_agent(name: str) -> None:
-    """Load the class of agent ``name`` now (importing its module), for this process's
-    later episodes; raises what :func:`~riskmpc.agents.registry.load_agent_class` raises."""
-    _agent_class(name)
+def build_task_agent(task: Task, model: Any, theta_true: NDArray[np.float64]) -> Agent:
+    """A fresh agent of ``task`` (its preset config; the oracle gets ``theta_true``)."""
+    return build_agent(agent_class(task.agent), model, task.agent_config, theta_true)
 
 
 def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]:
     """The record's fields known before the agent acts, the env reset for the episode,
     its first observation and the true theta."""
-    seeds = episode_seeds(task.seed, task.episode)
+    env, obs, theta_true, seeds = start_episode(task)
     record: dict[str, Any] = {"agent": task.agent, "episode": task.episode,
                               "seeds": {"env": seeds.env, "theta": seeds.theta,
-                                        "agent": seeds.agent}, "oracle": False}
-    env = _make_env(task.env, task.max_steps)
-    model = env.unwrapped.model
-    theta = task.env.params if task.env.params is not None else draw_theta(seeds, model)
-    obs, _ = env.reset(seed=seeds.env, options={"params": theta,
-                                                "initial_state": task.env.initial_state})
-    theta_true = env.unwrapped.hidden_params.as_array()
-    record["theta_true"] = theta_true.tolist()
+                                        "agent": seeds.agent}, "oracle": False,
+                              "theta_true": theta_true.tolist()}
     return record, env, obs, theta_true
 
 
@@ -115,13 +123,9 @@ def run_task(task: Task) -> Outcome:
     record, env, obs, theta_true = _start(task)
     model = env.unwrapped.model
     try:
-        cls = _agent_class(task.agent)
-        oracle = bool(getattr(cls, "requires_true_params", False))
-        record["oracle"] = oracle
-        kwargs = dict(task.agent_config)
-        if oracle:
-            kwargs["params"] = tuple(theta_true.tolist())
-        traj, record["ambiguity_set"] = _rollout(cls(model, **kwargs), env, obs, theta_true,
+        record["oracle"] = agent_traits(agent_class(task.agent)).requires_true_params
+        agent = build_task_agent(task, model, theta_true)
+        traj, record["ambiguity_set"] = _rollout(agent, env, obs, theta_true,
                                                  record["seeds"]["agent"])
     except BaseException as exc:  # the agent fails alone, even by SystemExit
         if is_interrupt(exc):
@@ -141,31 +145,32 @@ def failed_outcome(task: Task, error: str) -> Outcome:
     start = time.perf_counter()
     record, _, _, _ = _start(task)
     try:
-        record["oracle"] = bool(getattr(_agent_class(task.agent), "requires_true_params",
-                                        False))
+        record["oracle"] = agent_traits(agent_class(task.agent)).requires_true_params
     except Exception:  # the class loaded in the worker; here it need not
         pass
     return _failed(record, error, None, start)
 
 
-def _rollout(agent: Any, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
+class _Recording:
+    """The observer of :func:`run_episode` that records the trajectory: the new state,
+    the env's info and the agent's diagnostics after every step."""
+
+    def __init__(self, agent: Agent, x0: NDArray[np.float64], theta_true: NDArray[np.float64]) -> None:
+        self.agent, self.recorder = agent, TrajectoryRecorder(x0, theta_true)
+        self.diagnostics: Diagnostics = {}
+
+    def __call__(self, step: Step) -> None:
+        self.diagnostics = self.agent.diagnostics() or {}
+        self.recorder.add(state=step.next_observation, info=step.info,
+                          diagnostics=self.diagnostics, act_time=step.act_time,
+                          step_time=step.env_time)
+
+
+def _rollout(agent: Agent, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
              agent_seed: int) -> tuple[Trajectory, bool]:
     """The episode's trajectory and whether the agent reports an ambiguity set."""
-    recorder = TrajectoryRecorder(obs, theta_true)
-    agent.reset(obs, seed=agent_seed)
-    diagnostics: dict[str, Any] = {}
-    clock = time.perf_counter
-    while True:
-        t0 = clock()
-        action = agent.act(obs)
-        t1 = clock()
-        obs, _, terminated, truncated, info = env.step(action)
-        t2 = clock()
-        diagnostics = agent.diagnostics() or {}
-        recorder.add(state=obs, info=info, diagnostics=diagnostics, act_time=t1 - t0,
-                     step_time=t2 - t1)
-        if terminated or truncated:
-            break
-    region = diagnostics.get("credible_region")
+    recording = _Recording(agent, obs, theta_true)
+    run_episode(env, agent, obs, seed=agent_seed, observers=[recording])
+    region = recording.diagnostics.get("credible_region")
     covered = None if region is None else bool(region.contains(theta_true))
-    return recorder.finish(covered), "ambiguity_set" in diagnostics
+    return recording.recorder.finish(covered), "ambiguity_set" in recording.diagnostics

@@ -7,7 +7,6 @@ an ``act(state) -> force`` callable rather than a registered agent and a preset.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -17,6 +16,7 @@ from numpy.typing import NDArray
 
 import riskmpc.envs
 from riskmpc.evaluation.metrics import episode_metrics
+from riskmpc.evaluation.rollout import PolicyAgent, run_episode
 from riskmpc.evaluation.trajectory import TrajectoryRecorder
 
 #: The per-episode metrics :func:`evaluate_episodes` returns.
@@ -24,11 +24,13 @@ EPISODE_KEYS = ("total_cost", "tracking_error", "violations", "success")
 
 
 def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence[int],
-                      reset: Callable[[NDArray[np.float64], int], None] | None = None
+                      reset: Callable[[NDArray[np.float64], int | None], None] | None = None
                       ) -> dict[str, NDArray[np.float64]]:
     """Run one episode of ``riskmpc/HiddenCartPole-v0`` per reset seed (theta from the prior).
 
-    The metrics are the harness's (:func:`riskmpc.evaluation.metrics.episode_metrics`),
+    The episodes run in the harness's one loop (:func:`~riskmpc.evaluation.rollout.run_episode`,
+    the policy wrapped as a :class:`~riskmpc.evaluation.rollout.PolicyAgent`); the
+    metrics are the harness's (:func:`riskmpc.evaluation.metrics.episode_metrics`),
     computed on the env's true cost, whatever reward the policy was trained on.
 
     Args:
@@ -41,20 +43,14 @@ def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence
         [rad^2], ``violations`` [steps] and ``success`` (see the metrics module).
     """
     env = gym.make(riskmpc.envs.ENV_ID)
+    agent = PolicyAgent(act, reset)
     rows = []
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
-        if reset is not None:
-            reset(obs, int(seed))
         recorder = TrajectoryRecorder(obs, env.unwrapped.hidden_params.as_array())
-        done = False
-        while not done:
-            start = time.perf_counter()
-            action = act(obs)
-            act_time = time.perf_counter() - start
-            obs, _, terminated, truncated, info = env.step(action)
-            recorder.add(state=obs, info=info, diagnostics={}, act_time=act_time, step_time=0.0)
-            done = terminated or truncated
+        run_episode(env, agent, obs, seed=int(seed), observers=[
+            lambda step: recorder.add(state=step.next_observation, info=step.info,
+                                      diagnostics={}, act_time=step.act_time, step_time=0.0)])
         metrics = episode_metrics(recorder.finish(covered=None), env.unwrapped.model.dt)
         rows.append([metrics[k] for k in EPISODE_KEYS])
     env.close()

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, is_interrupt,
+from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, agent_traits,
                                      list_agents, load_agent_class)
 from riskmpc.envs.model import CartPoleModel
 
@@ -171,35 +171,6 @@ def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[st
                      agents=tuple(selected), agent_configs=configs), warnings
 
 
-def check_agents(config: RunConfig) -> dict[str, str]:
-    """Build every selected agent once to check its config before anything runs.
-
-    Returns ``{agent: error}`` for agents that cannot be loaded (a broken plug-in or a
-    name registered twice): they fail alone, their episodes are recorded with this error.
-    Raises :class:`PresetError` for an invalid agent config (unknown key or bad value).
-    """
-    model = config.env.model()
-    broken: dict[str, str] = {}
-    for name in config.agents:
-        try:
-            cls = load_agent_class(name)
-        except (AgentLoadError, DuplicateAgentError) as exc:
-            broken[name] = str(exc)
-            continue
-        kwargs = dict(config.agent_configs.get(name, {}))
-        if getattr(cls, "requires_true_params", False):
-            kwargs["params"] = tuple((model.prior_low + model.prior_high) / 2)
-        try:
-            cls(model, **kwargs)
-        except ConfigError as exc:
-            raise PresetError(f"[agent.{name}]: {exc}") from None
-        except BaseException as exc:  # a plug-in whose constructor crashes fails alone too
-            if is_interrupt(exc):
-                raise
-            broken[name] = f"agent {name!r} could not be built: {type(exc).__name__}: {exc}"
-    return broken
-
-
 # --- helpers -----------------------------------------------------------------------------
 def _check_agent_tables(tables: dict[str, dict[str, Any]], installed: list[str]) -> list[str]:
     """Check every ``[agent.NAME]`` table, selected or not; returns the warnings.
@@ -221,7 +192,7 @@ def _check_agent_tables(tables: dict[str, dict[str, Any]], installed: list[str])
         try:
             check = load_agent_class(name).check_config_keys
         except (AgentLoadError, DuplicateAgentError, AttributeError):
-            continue  # a broken plug-in fails alone; one that is no BaseAgent: check_agents
+            continue  # a broken plug-in fails alone; one that is no BaseAgent: when built
         try:
             check(table)
         except ConfigError as exc:
@@ -282,12 +253,12 @@ def _parse_env(table: Any) -> EnvSpec:
 
 
 def _all_agents(installed: list[str]) -> list[str]:
-    """Every installed agent but the benchmark peers (``benchmark_peer = True``)."""
+    """Every installed agent but the benchmark peers (``AgentTraits.benchmark_peer``)."""
     selected = []
     for name in installed:
         try:
-            peer = getattr(load_agent_class(name), "benchmark_peer", False)
-        except (AgentLoadError, DuplicateAgentError):
+            peer = agent_traits(load_agent_class(name)).benchmark_peer
+        except (AgentLoadError, DuplicateAgentError, TypeError):
             peer = False  # a broken plug-in stays in the run and fails alone, with its name
         if peer is not True:
             selected.append(name)

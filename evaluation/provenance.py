@@ -90,17 +90,16 @@ def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> d
     episode's true theta"); an agent without a ``Config`` dataclass gives its overrides
     and a note; a failure gives ``{"error": ...}``."""
     from riskmpc.agents.base import build_config
-    from riskmpc.agents.registry import load_agent_class
+    from riskmpc.agents.registry import agent_traits, load_agent_class
+    from riskmpc.evaluation.agent_builder import agent_kwargs, stand_in_theta
 
     try:
         cls = load_agent_class(name)
         config_cls = getattr(cls, "Config", None)
         if config_cls is None or not dataclasses.is_dataclass(config_cls):
             return {**overrides, "note": "no Config dataclass: only the run's overrides"}
-        oracle = bool(getattr(cls, "requires_true_params", False))
-        kwargs = dict(overrides)
-        if oracle:
-            kwargs["params"] = tuple((model.prior_low + model.prior_high) / 2)
+        oracle = agent_traits(cls).requires_true_params
+        kwargs = agent_kwargs(cls, overrides, stand_in_theta(model))
         ignored = frozenset(getattr(cls, "ignored_keys", frozenset()))
         resolved = dataclasses.asdict(build_config(config_cls, name, kwargs, ignored))
         for key in ignored:

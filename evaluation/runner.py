@@ -9,9 +9,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from riskmpc.evaluation.agent_builder import check_agents
 from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_server
 from riskmpc.evaluation.episode import iter_tasks
-from riskmpc.evaluation.presets import RunConfig, check_agents
+from riskmpc.evaluation.presets import RunConfig
 from riskmpc.evaluation.store import ResultsStore
 from riskmpc.evaluation.trajectory import Trajectory
 

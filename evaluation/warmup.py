@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-from riskmpc.evaluation.episode import preload_agent
+from riskmpc.evaluation.agent_builder import agent_class
 
 VARIABLE = "RISKMPC_PRELOAD_AGENTS"
 
@@ -22,7 +22,7 @@ def preload(names: list[str]) -> None:
     """Load the agent classes ``names``, ignoring every failure."""
     for name in names:
         try:
-            preload_agent(name)
+            agent_class(name)  # cached for the episodes of every worker forked later
         except BaseException:  # even SystemExit or KeyboardInterrupt: the server must live
             pass
 

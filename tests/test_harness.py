@@ -21,8 +21,9 @@ from scipy import stats
 from riskmpc.envs.model import CartPoleModel
 from riskmpc.evaluation import metrics as M
 from riskmpc.evaluation.episode import run_task, tasks_for
-from riskmpc.evaluation.presets import (PresetError, check_agents, load_run_config,
-                                        parse_run_config, read_preset)
+from riskmpc.evaluation.agent_builder import check_agents
+from riskmpc.evaluation.presets import (PresetError, load_run_config, parse_run_config,
+                                        read_preset)
 from riskmpc.evaluation.report import write_report
 from riskmpc.evaluation.runner import evaluate
 from riskmpc.evaluation.seeding import episode_seeds
@@ -530,13 +531,13 @@ def test_package_exports_the_harness_lazily():
 def test_fork_server_preload_loads_agents_and_ignores_failures(monkeypatch):
     import importlib
 
-    from riskmpc.evaluation import episode, warmup
+    from riskmpc.evaluation import agent_builder, warmup
 
-    episode._agent_class.cache_clear()
+    agent_builder.agent_class.cache_clear()
     monkeypatch.setenv(warmup.VARIABLE, "random,no-such-agent,,")
     importlib.reload(warmup)  # as the fork server imports it: loads, never raises
     assert warmup.VARIABLE not in __import__("os").environ
-    assert episode._agent_class.cache_info().currsize == 1  # random; the unknown one failed
+    assert agent_builder.agent_class.cache_info().currsize == 1  # random; the unknown one failed
 
 
 def test_recorder_copies_diagnostics_and_tolerates_bad_values():

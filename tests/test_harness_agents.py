@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from riskmpc.agents.base import BaseAgent, ConfigError
+from riskmpc.agents.diagnostics import AgentTraits
 
 TEST_AGENTS = {"swingup": "test_harness_agents:SwingUpAgent",
                "failing": "test_harness_agents:FailingAgent",
@@ -96,7 +97,7 @@ class TruthAgent(SwingUpAgent):
     """An oracle: built with the true theta, which it reports as its estimate."""
 
     name = "truth"
-    requires_true_params = True
+    traits = AgentTraits(requires_true_params=True)
 
     def __init__(self, model, *, params, **config) -> None:
         super().__init__(model, **config)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents import ConfigError, load_agent_class, make_agent
+from riskmpc.agents import ConfigError, agent_traits, load_agent_class, make_agent
 from riskmpc.envs.cartpole import HiddenCartPoleEnv
 from riskmpc.envs.model import CartPoleModel, CartPoleParams
 
@@ -78,8 +78,8 @@ def test_keys_an_agent_uses_are_accepted():
 def test_oracle_requires_its_parameters():
     with pytest.raises(ValueError, match="params"):
         make_agent("oracle", MODEL)
-    assert make_agent("oracle", MODEL, params=(0.3, 0.6)).requires_true_params
-    assert not any(CLASSES[n].requires_true_params for n in LEARNERS)
+    assert agent_traits(make_agent("oracle", MODEL, params=(0.3, 0.6))).requires_true_params
+    assert not any(agent_traits(CLASSES[n]).requires_true_params for n in LEARNERS)
 
 
 def _reachable(obj, depth=0, seen=None):

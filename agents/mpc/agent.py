@@ -21,12 +21,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
 from riskmpc.agents.base import BaseAgent
+from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import lqr_table
@@ -230,15 +231,15 @@ class MPCAgent(BaseAgent):
             v_f = min(max(v_f, -bound), bound) if math.isfinite(v_f) else 0.0
         return np.append(plan[1:], v_f)
 
-    def diagnostics(self) -> dict[str, Any]:
-        """After each ``act``: solve_time [s], step_time [s] (filter + scenarios + solve),
+    def diagnostics(self) -> Diagnostics:
+        """After each ``act`` (keys of :class:`~riskmpc.agents.diagnostics.Diagnostics`): solve_time [s], step_time [s] (filter + scenarios + solve),
         iterations, evaluations, solver_failures (cumulative), plan_value, warm_value
         (eq. 20: plan_value <= warm_value), mode ("swing"/"catch"), n_scenarios; for the
         learning agents also estimate (2,) posterior mean, estimate_low/high (2,) the
         bounding box of the level-``level`` credible region, credible_region (object with
         ``.contains``), radius (eps of the set the planner used, see the subclass), ess,
         degenerate."""
-        out = dict(self._diag)
+        out = cast(Diagnostics, dict(self._diag))
         if self.uses_filter and self._started:
             out["estimate"] = self.filter.mean()
             out.update(self._region_diagnostics())

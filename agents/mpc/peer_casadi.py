@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.diagnostics import AgentTraits
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.solver import PlanningCost, PlanResult, PlanSolver
@@ -207,7 +208,7 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
     L-BFGS-B: filter, ambiguity set, scenarios, terminal cost and warm start unchanged."""
 
     name = "risk-averse-ipopt"
-    benchmark_peer = True  # not in a preset's "all": it is ~14x slower and needs CasADi
+    traits = AgentTraits(benchmark_peer=True)  # not in a preset's "all": ~14x slower, needs CasADi
     #: IPOPT solves the exact max in place of L-BFGS-B: these keys of the latter mean nothing
     ignored_keys = RiskAverseMPC.ignored_keys | {"policy", "max_iterations", "time_budget",
                                                  "catch_iterations", "smoothing"}

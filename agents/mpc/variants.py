@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES
 from riskmpc.agents.mpc.agent import MPCAgent
 from riskmpc.agents.mpc.aggregation import Aggregator
@@ -202,7 +203,7 @@ class OracleMPC(MPCAgent):
     """
 
     name = "oracle"
-    requires_true_params = True
+    traits = AgentTraits(requires_true_params=True)
     uses_filter = False
     #: no filter, no credible regions, one scenario (the true theta), averaged
     ignored_keys = MPCAgent.ignored_keys | {"n_particles", "resample_ess", "level", "region",
@@ -284,7 +285,7 @@ class OracleMPC(MPCAgent):
     def _lqr_terms(self, thetas: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return self._exact_lqr
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
         """As :meth:`MPCAgent.diagnostics` (of the selected candidate), with ``estimate`` =
         the known theta and ``selected_energy_weight``."""
         base = self._delegate.diagnostics() if self._delegate is not None else super().diagnostics()

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riskmpc.agents.base import BaseAgent
+from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.policy_archive import NumpyActor, read_policy_arrays
 from riskmpc.envs.model import CartPoleModel
@@ -77,5 +78,6 @@ class SACAgent(BaseAgent):
             pre += float(np.exp(log_std[0])) * float(self._rng.standard_normal())
         return self.model.force_bound * float(np.tanh(pre))
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
+        """The policy file and whether the mean action is applied (no estimator)."""
         return {"policy_path": str(self.policy_path), "deterministic": self.config.deterministic}
