@@ -5,10 +5,14 @@ hanging down, ``q = pi`` upright, and ``q`` is never wrapped. Force ``u`` in N o
 Hidden parameters ``theta = [m, l]``: pole mass [kg] and pole length [m] (a point mass at
 the end of a massless rod).
 
-The equations live once, in :func:`_accelerations` and :func:`_rk4_components`, written
+The equations live once, in :func:`accelerations` and :func:`rk4_components`, written
 over plain arithmetic so that the same source runs on NumPy arrays (the vectorised
 :func:`derivatives` / :func:`rk4_step` used by the particle filter and the MPC), on Python
-floats (:func:`rk4_step_scalar`, the environment's fast path) and inside compiled kernels.
+floats (:func:`rk4_step_scalar`, the environment's fast path), on CasADi symbols (the
+IPOPT peer) and inside compiled kernels: both take the math they are built from as
+arguments (``sin``, ``cos``, and for :func:`rk4_components` the ``accelerations``
+function itself), so a numba kernel passes its compiled copies
+(``numba.njit(accelerations)``) and runs this very source, not a second copy.
 """
 
 from __future__ import annotations
@@ -26,9 +30,11 @@ STATE_DIM = 4
 PARAM_DIM = 2
 
 
-def _accelerations(u: T, sin_q: T, cos_q: T, q_dot: T, m: T, l: T, cart_mass: float,
-                   gravity: float) -> tuple[T, T]:
-    """Cart and pole accelerations ``(p_ddot [m/s^2], q_ddot [rad/s^2])`` of the paper."""
+def accelerations(u: T, sin_q: T, cos_q: T, q_dot: T, m: T, l: T, cart_mass: float,
+                  gravity: float) -> tuple[T, T]:
+    """Cart and pole accelerations ``(p_ddot [m/s^2], q_ddot [rad/s^2])`` of the paper,
+    for force ``u`` [N], ``sin q``, ``cos q``, ``q_dot`` [rad/s], pole mass ``m`` [kg],
+    pole length ``l`` [m], cart mass [kg] and gravity [m/s^2]; any arithmetic type."""
     den = cart_mass + m * sin_q * sin_q
     p_ddot = (u + m * sin_q * (l * q_dot * q_dot + gravity * cos_q)) / den
     q_ddot = (-u * cos_q - m * l * q_dot * q_dot * cos_q * sin_q
@@ -36,13 +42,22 @@ def _accelerations(u: T, sin_q: T, cos_q: T, q_dot: T, m: T, l: T, cart_mass: fl
     return p_ddot, q_ddot
 
 
-def _rk4_components(p: T, p_dot: T, q: T, q_dot: T, u: T, m: T, l: T, dt: float,
-                    cart_mass: float, gravity: float,
-                    sin: Callable[[T], T], cos: Callable[[T], T]) -> tuple[T, T, T, T]:
-    """One classical RK4 step of length ``dt`` [s] with ``u`` held constant (zero-order hold)."""
+Accelerations = Callable[[T, T, T, T, T, T, float, float], tuple[T, T]]
+
+
+def rk4_components(p: T, p_dot: T, q: T, q_dot: T, u: T, m: T, l: T, dt: float,
+                   cart_mass: float, gravity: float, sin: Callable[[T], T],
+                   cos: Callable[[T], T], accelerations: Accelerations) -> tuple[T, T, T, T]:
+    """One classical RK4 step of length ``dt`` [s] with ``u`` held constant (zero-order
+    hold), from the state components ``p, p_dot, q, q_dot`` [m, m/s, rad, rad/s]; returns
+    the next state's components.
+
+    ``sin``, ``cos`` and ``accelerations`` (:func:`accelerations`, or a compiled copy of
+    it) are what the step is computed with: NumPy's, ``math``'s, CasADi's or numba's.
+    """
 
     def rates(pd: T, q_: T, qd: T) -> tuple[T, T, T, T]:
-        pdd, qdd = _accelerations(u, sin(q_), cos(q_), qd, m, l, cart_mass, gravity)
+        pdd, qdd = accelerations(u, sin(q_), cos(q_), qd, m, l, cart_mass, gravity)
         return pd, pdd, qd, qdd
 
     h = 0.5 * dt
@@ -82,7 +97,7 @@ def derivatives(x: ArrayLike, u: ArrayLike, theta: ArrayLike, *, cart_mass: floa
         ``dx/dt``, shape = the broadcast batch shape + ``(4,)``.
     """
     p, pd, q, qd, u, m, l = _split(x, u, theta)
-    pdd, qdd = _accelerations(u, np.sin(q), np.cos(q), qd, m, l, cart_mass, gravity)
+    pdd, qdd = accelerations(u, np.sin(q), np.cos(q), qd, m, l, cart_mass, gravity)
     return np.stack(np.broadcast_arrays(pd, pdd, qd, qdd), axis=-1)
 
 
@@ -94,7 +109,8 @@ def rk4_step(x: ArrayLike, u: ArrayLike, theta: ArrayLike, dt: float, *,
     ``theta`` broadcast (e.g. one state against 1000 particles ``theta: (1000, 2)``).
     """
     p, pd, q, qd, u, m, l = _split(x, u, theta)
-    out = _rk4_components(p, pd, q, qd, u, m, l, dt, cart_mass, gravity, np.sin, np.cos)
+    out = rk4_components(p, pd, q, qd, u, m, l, dt, cart_mass, gravity, np.sin, np.cos,
+                         accelerations)
     return np.stack(np.broadcast_arrays(*out), axis=-1)
 
 
@@ -102,8 +118,8 @@ def rk4_step_scalar(x: tuple[float, float, float, float], u: float, m: float, l:
                     dt: float, cart_mass: float = 1.0,
                     gravity: float = 9.81) -> tuple[float, float, float, float]:
     """:func:`rk4_step` for one state in Python floats (the environment's fast path)."""
-    return _rk4_components(x[0], x[1], x[2], x[3], u, m, l, dt, cart_mass, gravity,
-                           math.sin, math.cos)
+    return rk4_components(x[0], x[1], x[2], x[3], u, m, l, dt, cart_mass, gravity,
+                          math.sin, math.cos, accelerations)
 
 
 def mechanical_energy(x: ArrayLike, theta: ArrayLike, *, cart_mass: float = 1.0,

@@ -122,3 +122,36 @@ def test_predict_shapes_and_refuses_batches_of_several_envs():
     assert action.shape == (1, 1)
     with pytest.raises(ValueError, match="n_envs=1"):
         agent.predict(np.zeros((2, 4)))
+
+
+def test_traits_are_read_in_one_place_and_checked():
+    from riskmpc.agents import AgentTraits, agent_traits, load_agent_class
+
+    assert agent_traits(load_agent_class("oracle")) == AgentTraits(requires_true_params=True)
+    assert agent_traits(RandomAgent) == AgentTraits()
+    assert agent_traits(object()) == AgentTraits()  # a minimal plug-in without traits
+
+    class Wrong:
+        traits = {"requires_true_params": True}
+
+    with pytest.raises(TypeError, match="Wrong.traits must be a riskmpc.agents.diagnostics.AgentTraits"):
+        agent_traits(Wrong)
+    with pytest.raises(TypeError, match="must be True or False"):
+        AgentTraits(requires_true_params=1)
+
+
+@pytest.mark.parametrize("name", ["nominal", "risk-averse", "oracle", "sac", "random"])
+def test_shipped_agents_report_only_keys_of_the_diagnostics_schema(name):
+    from riskmpc.agents import Diagnostics
+    from riskmpc.evaluation.trajectory import SCALAR_DIAGNOSTICS, VECTOR_DIAGNOSTICS
+
+    schema = set(Diagnostics.__annotations__)
+    assert set(VECTOR_DIAGNOSTICS) | set(SCALAR_DIAGNOSTICS) <= schema  # what the harness records
+    config = {"params": (0.2, 0.5)} if name == "oracle" else {}
+    agent = make_agent(name, CartPoleModel(), **config)
+    env = gym.make(riskmpc.envs.ENV_ID)
+    obs, _ = env.reset(seed=0)
+    agent.reset(obs, seed=0)
+    for _ in range(2):
+        obs, *_ = env.step(agent.act(obs))
+        assert set(agent.diagnostics()) <= schema

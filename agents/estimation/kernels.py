@@ -2,9 +2,9 @@
 
 - :func:`jitter_and_residuals`: the Liu-West jitter move of every particle, reflected into
   the prior box, then ``d2_i = ||x_k - f(x_{k-1}, u_{k-1}, theta_i)||^2 / sigma_w^2``.
-  ``f`` is the very source of :func:`riskmpc.envs.dynamics._rk4_components` compiled by
-  numba (its ``_accelerations`` bound to the compiled
-  :func:`riskmpc.envs.dynamics._accelerations`): no second copy of the dynamics; tests
+  ``f`` is the very source of :func:`riskmpc.envs.dynamics.rk4_components` compiled by
+  numba (given the compiled :func:`riskmpc.envs.dynamics.accelerations` and the
+  polynomial sin / cos below): no second copy of the dynamics; tests
   check it equals ``model.step``. Its sin / cos are polynomials that vectorise (below).
 - :func:`normalise`: tempered log-weights, their log-sum-exp normalisation and the ESS.
 - :func:`gather`: the resampled cloud and which of its particles are copies.
@@ -19,7 +19,6 @@ polynomial sin / cos and contiguous particle columns took the residual loop from
 from __future__ import annotations
 
 import math
-import types
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,11 +27,8 @@ from riskmpc.agents.jit import jit
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
 
-_accelerations = jit(inline=True)(dynamics._accelerations)
-_rk4_components = jit(inline=True)(types.FunctionType(
-    dynamics._rk4_components.__code__,
-    {**vars(dynamics), "_accelerations": _accelerations},
-    "_rk4_components"))
+_accelerations = jit(inline=True)(dynamics.accelerations)
+_rk4_components = jit(inline=True)(dynamics.rk4_components)
 D2_CAP = 1e300  # a non-finite or larger residual counts as this (finite) value
 
 
@@ -125,7 +121,7 @@ def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
         l_[i] = moved[i, 1] = _reflect(l, lo1, hi1)
     for i in range(n):
         p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m_[i], l_[i], dt, cart_mass,
-                                       gravity, _sin, _cos)
+                                       gravity, _sin, _cos, _accelerations)
         r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
         d2[i] = r if r <= D2_CAP else D2_CAP  # also catches NaN
     d2_min = d2[0]
@@ -187,7 +183,7 @@ def accumulate_loglik(params, m, l, transitions, log_z, log_lik, slack):
         lz = log_z[j]
         for i in range(m.shape[0]):
             p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m[i], l[i], dt, cart_mass,
-                                           gravity, _sin, _cos)
+                                           gravity, _sin, _cos, _accelerations)
             r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
             log_lik[i] -= 0.5 * (r if r <= D2_CAP else D2_CAP)
             slack[i] = min(slack[i], log_lik[i] - lz)

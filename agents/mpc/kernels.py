@@ -9,7 +9,7 @@ equivalence, w = 0) and returns the planning cost of every scenario,
 
 and, by reverse-mode differentiation (the discrete adjoint) through every RK4 stage,
 the exact gradients ``dJ_s/du (S, N)``. The accelerations are
-:func:`riskmpc.envs.dynamics._accelerations` itself, compiled by numba; only their
+:func:`riskmpc.envs.dynamics.accelerations` itself, compiled by numba; only their
 partial derivatives are written here (tested against finite differences).
 
 The planning stage cost ``l`` is the paper's ``(x - x_ref)^T Q (x - x_ref) + R u^2`` plus a
@@ -44,7 +44,7 @@ W_DT = 14        # dt [s]
 W_QF = 15        # 4 entries: diagonal of the terminal state weight Q_f
 N_WEIGHTS = 19
 
-_acc = jit(inline=True)(dynamics._accelerations)
+_acc = jit(inline=True)(dynamics.accelerations)
 
 
 @jit(inline=True)

@@ -6,7 +6,7 @@ The same problem as the risk-averse agent's, written as an epigraph NLP over the
     min_{u, t} t   s.t.   J_s(u) <= t  (s = 1..S),   |u_i| <= force bound,     (paper eq. 16)
 
 with ``J_s`` exactly :func:`riskmpc.agents.mpc.kernels.plan_costs`' scenario cost: the same
-RK4 (:func:`riskmpc.envs.dynamics._rk4_components` evaluated on CasADi symbols), the same
+RK4 (:func:`riskmpc.envs.dynamics.rk4_components` evaluated on CasADi symbols), the same
 weight vector ``weights (kernels.N_WEIGHTS,)``, terminal cost (energy shaping and per-scenario
 ``P_s``) and soft angle penalty. The only difference to our solver is the max: IPOPT takes
 the exact worst case, ours its log-sum-exp smoothing (``max <= smax <= max + tau log S``).
@@ -67,7 +67,8 @@ def scenario_cost(ca: Any, x0: Any, u: Any, theta: Any, w: Any, p: Any) -> Any:
     total = 0
     for i in range(u.shape[0]):
         total += _state_cost(ca, x, w, kernels.W_Q) + w[kernels.W_R] * u[i] ** 2
-        x = dynamics._rk4_components(*x, u[i], theta[0], theta[1], dt, M, g, ca.sin, ca.cos)
+        x = dynamics.rk4_components(*x, u[i], theta[0], theta[1], dt, M, g, ca.sin, ca.cos,
+                                    dynamics.accelerations)
     total += _state_cost(ca, x, w, kernels.W_QF)
     energy = theta[1] * x[3] ** 2 / (2 * g) - ca.cos(x[2])
     total += w[kernels.W_ENERGY] * (energy - 1) ** 2
