@@ -23,6 +23,13 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
   the planner used at *every* step k = 1..T, 0 if it left it once; null for agents
   without an ambiguity set. The time-uniform set of ``risk-averse`` promises this with
   probability >= its level; the paper's eq. 14 does not.
+- ``crlb_least`` [-] = the Cramer-Rao bound on the std of any unbiased estimate of theta
+  along the *least-informed direction* v of the episode's data: ``1 / sqrt(lambda_min)``
+  of the Fisher information ``sum_k J_k^T J_k / sigma_w^2`` of its T transitions at theta*
+  (:class:`~riskmpc.agents.estimation.FisherInformation`; inf when the data carry no
+  information, as for a pole hanging at rest: a blind region, the paper's Section 4.2);
+  ``least_informed_mass`` = |v_m|, the mass component of that unit vector (1: the data
+  identify m worst, 0: l). Computed by the harness from the trajectory, for every agent.
 - ``solver_failures`` = the agent's last reported (cumulative) count of failed solves;
   ``iterations_mean`` = mean reported solver iterations per step; ``degenerate_steps`` =
   steps whose particle filter reported a degenerate weight set.
@@ -45,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from riskmpc.envs.model import CartPoleModel
 from riskmpc.evaluation.trajectory import Trajectory
 
 SUCCESS_TOLERANCE = 0.2   # rad: settled
@@ -91,6 +99,8 @@ METRICS: dict[str, MetricInfo] = {
     "coverage": _fraction("credible region covers theta*"),
     "final_radius": MetricInfo("final ambiguity radius", ""),
     "ambiguity_coverage": _fraction("ambiguity set holds theta* at every step"),
+    "crlb_least": MetricInfo("CRLB std, least-informed direction", ""),
+    "least_informed_mass": MetricInfo("least-informed direction: mass share", "", high=1.0),
     "solver_failures": MetricInfo("solver failures", "steps", kind="count"),
     "iterations_mean": MetricInfo("solver iterations per step", ""),
     "degenerate_steps": MetricInfo("degenerate filter steps", "steps", kind="count"),
@@ -128,8 +138,22 @@ def estimation_errors(traj: Trajectory) -> np.ndarray:
     return np.linalg.norm(traj.estimate - traj.theta_true, axis=-1)
 
 
-def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
-    """All per-episode metrics of :data:`METRICS` (NaN where undefined); ``dt`` [s]."""
+def identifiability(traj: Trajectory, model: CartPoleModel) -> tuple[float, float]:
+    """``(crlb_least, least_informed_mass)`` of the episode's transitions at theta* (see
+    the module docstring); NaN for a model without process noise."""
+    from riskmpc.agents.estimation.fisher import FisherInformation
+
+    if model.noise_std == 0.0 or len(traj.actions) == 0:
+        return math.nan, math.nan
+    info = FisherInformation(model, traj.theta_true)
+    info.update(traj.states[:-1], traj.actions)
+    return float(info.crlb_std[0]), float(abs(info.least_informed_direction[0]))
+
+
+def episode_metrics(traj: Trajectory, dt: float,
+                    model: CartPoleModel | None = None) -> dict[str, float]:
+    """All per-episode metrics of :data:`METRICS` (NaN where undefined); ``dt`` [s]; the
+    identifiability metrics need the episode's ``model`` (NaN without it)."""
     q = traj.states[1:, 2]
     settled = within(q, SUCCESS_TOLERANCE)
     up = within(q, UPRIGHT_TOLERANCE)
@@ -140,6 +164,7 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
     final_est = traj.estimate[-1] if len(traj.estimate) else np.full(2, np.nan)
     rel = np.abs(final_est - traj.theta_true) / traj.theta_true
     act = traj.act_time
+    crlb, mass_share = identifiability(traj, model) if model is not None else (math.nan, math.nan)
     return {
         "total_cost": float(np.sum(traj.stage_costs)),
         "tracking_error": float(np.mean((q - math.pi) ** 2)),
@@ -154,6 +179,8 @@ def episode_metrics(traj: Trajectory, dt: float) -> dict[str, float]:
         "coverage": float(traj.covered),
         "final_radius": float(traj.radius[-1]) if traj.radius.size else math.nan,
         "ambiguity_coverage": _held_throughout(traj),
+        "crlb_least": crlb,
+        "least_informed_mass": mass_share,
         "solver_failures": _last_finite(traj.solver_failures),
         "iterations_mean": _nanmean(traj.iterations),
         "degenerate_steps": _nansum(traj.degenerate),

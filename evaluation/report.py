@@ -144,7 +144,8 @@ def _report_md(config: dict[str, Any], values: Values, common: set[int],
             "Two-sided Wilcoxon signed-rank tests on the episodes both agents finished; "
             "effect: the median paired difference with its distribution-free 95% interval; "
             f"p (Holm): adjusted over the family of all {family_size} tests in this report "
-            "(this table and the claims).", "", tests_md, ""]
+            "(this table and the claims).", "", tests_md, "",
+            *tables.identifiability(values, common)]
 
 
 def _beats_oracle_line(values: Values, oracle: str | None) -> str:

@@ -6,6 +6,7 @@ import csv
 import io
 import json
 import math
+import statistics
 from typing import Any
 
 from riskmpc.evaluation.claims import Claim, verdict
@@ -165,3 +166,40 @@ def provenance_markdown(sessions: list[dict[str, Any]]) -> str:
            for s in sessions):
         parts += ["", "The sessions differ in agent configs or versions: see provenance.json."]
     return "\n".join(parts)
+
+
+def identifiability(values: Values, common: set[int]) -> list[str]:
+    """The report's identifiability section: per agent, over the ``common`` episodes, the
+    median Cramer-Rao bound along the least-informed direction of its own data (metric
+    ``crlb_least``), the median ratio of its final estimation error to that bound, in how
+    many episodes that direction is mostly the mass, and in how many its data carried no
+    information at all (a blind region). Empty for a run without the metric."""
+    rows = []
+    for agent, metrics in values.items():
+        crlb = [metrics["crlb_least"].get(e, math.nan) for e in sorted(common)
+                if e in metrics["crlb_least"]]
+        if not crlb:
+            continue
+        finite = [c for c in crlb if math.isfinite(c)]
+        errors = [metrics["estimation_error"].get(e, math.nan) / metrics["crlb_least"][e]
+                  for e in sorted(common) if math.isfinite(metrics["crlb_least"].get(e, math.nan))]
+        errors = [r for r in errors if math.isfinite(r)]
+        mass = sum(metrics["least_informed_mass"].get(e, 0.0) > math.sqrt(0.5) for e in common)
+        rows.append(f"| `{agent}` | {fmt(_median(finite))} | {fmt(_median(errors))} | "
+                    f"{mass}/{len(crlb)} | {len(crlb) - len(finite)}/{len(crlb)} |")
+    if not rows:
+        return []
+    return ["## Identifiability", "",
+            "Fisher information of theta in each episode's own data, at theta* (metric "
+            "`crlb_least` in [episodes.csv](episodes.csv)): the Cramer-Rao bound on the std "
+            "of any unbiased estimate along the direction the data pin down worst. A final "
+            "error ||theta_hat - theta*|| of the order of the CRLB is about as good as the "
+            "data allow; no information means the data cannot identify theta (a blind "
+            "region, such as a pole hanging at rest).", "",
+            "| agent | CRLB, least-informed direction (median) | final error / CRLB (median) "
+            "| least-informed is mostly m | no information |",
+            "|---|---|---|---|---|", *rows, ""]
+
+
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else math.nan

@@ -191,3 +191,39 @@ def test_credible_regions_are_calibrated():
     assert (low, high) == (80, 98)
     for kind, count in hits.items():
         assert low <= count <= high, (kind, hits)
+
+
+def test_fisher_information_of_a_whole_trajectory_at_once_equals_step_by_step():
+    model, xs, us = record(8, TRUTH, 30)
+    one, batch = FisherInformation(model, theta=TRUTH), FisherInformation(model, theta=TRUTH)
+    for k, u in enumerate(us):
+        one.update(xs[k], u)
+    batch.update(xs[:-1], us)
+    assert batch.n_updates == one.n_updates == 30
+    np.testing.assert_allclose(batch.matrix, one.matrix, rtol=1e-12)
+    with pytest.raises(ValueError, match="shape"):
+        batch.update(xs[:-1], us[:-1])
+
+
+def test_episode_metrics_report_the_crlb_of_the_least_informed_direction():
+    """The harness's identifiability metrics: inf (null in results.jsonl) for a pole that
+    hangs at rest (no information), the CRLB of the episode's data otherwise."""
+    from riskmpc.evaluation.metrics import episode_metrics
+    from riskmpc.evaluation.trajectory import TrajectoryRecorder
+
+    model, xs, us = record(9, TRUTH, 40)
+    rest = TrajectoryRecorder(np.zeros(4), np.asarray(TRUTH))
+    moved = TrajectoryRecorder(xs[0], np.asarray(TRUTH))
+    for k, u in enumerate(us):
+        info = {"applied_force": u, "stage_cost": 0.0, "constraint_violation": False}
+        rest.add(state=np.zeros(4), info={**info, "applied_force": 0.0}, diagnostics={},
+                 act_time=0.0, step_time=0.0)
+        moved.add(state=xs[k + 1], info=info, diagnostics={}, act_time=0.0, step_time=0.0)
+    blind = episode_metrics(rest.finish(None), model.dt, model)
+    assert blind["crlb_least"] == np.inf
+    m = episode_metrics(moved.finish(None), model.dt, model)
+    fi = FisherInformation(model, theta=TRUTH)
+    fi.update(xs[:-1], us)
+    assert m["crlb_least"] == pytest.approx(fi.crlb_std[0]) and 0 < m["crlb_least"] < 0.1
+    assert m["least_informed_mass"] == pytest.approx(abs(fi.least_informed_direction[0]))
+    assert np.isnan(episode_metrics(moved.finish(None), model.dt)["crlb_least"])  # no model

@@ -51,22 +51,28 @@ class FisherInformation:
         self.matrix = np.zeros((2, 2))
         self.n_updates = 0
 
-    def sensitivity(self, x_prev: ArrayLike, u_prev: float,
+    def sensitivity(self, x_prev: ArrayLike, u_prev: ArrayLike,
                     theta: ArrayLike | None = None) -> NDArray[np.float64]:
-        """``J = d f / d theta``, shape ``(4, 2)`` [state units per kg, per m]."""
+        """``J = d f / d theta`` of transitions from ``x_prev (..., 4)`` under forces
+        ``u_prev (...)`` [N]: shape ``(..., 4, 2)`` [state units per kg, per m]."""
         theta = self.theta if theta is None else self._theta(theta)
         x = np.asarray(x_prev, dtype=float)
-        if x.shape != (4,) or not np.all(np.isfinite(x)) or not np.isfinite(u_prev):
-            raise ValueError(f"x_prev must be 4 finite numbers and u_prev finite, got {x_prev!r}, {u_prev!r}")
-        offsets = np.concatenate([np.diag(self._steps), -np.diag(self._steps)])
-        nxt = self.model.step(x, float(u_prev), theta + offsets)
-        return ((nxt[:2] - nxt[2:]) / (2.0 * self._steps[:, None])).T
+        u = np.asarray(u_prev, dtype=float)
+        if x.shape[-1:] != (4,) or u.shape != x.shape[:-1] or not (
+                np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            raise ValueError(f"x_prev must be finite with shape (..., 4) and u_prev finite with "
+                             f"shape (...), got shapes {x.shape} and {u.shape}")
+        offsets = np.concatenate([np.diag(self._steps), -np.diag(self._steps)])  # (4, 2)
+        nxt = self.model.step(x[..., None, :], u[..., None], theta + offsets)  # (..., 4, 4)
+        diff = (nxt[..., :2, :] - nxt[..., 2:, :]) / (2.0 * self._steps[:, None])
+        return np.swapaxes(diff, -1, -2)
 
-    def update(self, x_prev: ArrayLike, u_prev: float, theta: ArrayLike | None = None) -> None:
-        """Add the information of the transition from ``x_prev (4,)`` under ``u_prev`` [N]."""
-        jac = self.sensitivity(x_prev, u_prev, theta)
-        self.matrix = self.matrix + jac.T @ jac / self.model.noise_std ** 2
-        self.n_updates += 1
+    def update(self, x_prev: ArrayLike, u_prev: ArrayLike, theta: ArrayLike | None = None) -> None:
+        """Add the information of the transitions from ``x_prev (..., 4)`` under
+        ``u_prev (...)`` [N] (one transition, or a whole trajectory at once)."""
+        jac = self.sensitivity(x_prev, u_prev, theta).reshape(-1, 4, 2)
+        self.matrix = self.matrix + np.einsum("tij,tik->jk", jac, jac) / self.model.noise_std ** 2
+        self.n_updates += len(jac)
 
     @property
     def eigenvalues(self) -> NDArray[np.float64]:
