@@ -11,6 +11,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from riskmpc.evaluation import logs
 from riskmpc.evaluation.interrupts import exit_code, handling_signals, signal_name
 
 SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
@@ -22,17 +23,28 @@ SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
 
 def build_parser() -> argparse.ArgumentParser:
     """The full ``riskmpc`` parser with every subcommand."""
-    from importlib import metadata  # here, not at import: main() guards Ctrl-C sooner
+    from riskmpc import __version__  # here, not at import: main() guards Ctrl-C sooner
 
     parser = argparse.ArgumentParser(
         prog="riskmpc",
         description="Learning-based, risk-averse MPC on a cart-pole with hidden mass and length.")
     parser.add_argument("--version", action="version",
-                        version=f"riskmpc {metadata.version('riskmpc')}")
+                        version=f"riskmpc {__version__}")
+    _add_verbosity(parser, argparse.SUPPRESS)
     subparsers = parser.add_subparsers(title="commands", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(name).register(subparsers)
+    for sub in subparsers.choices.values():  # also after the command: riskmpc evaluate -q
+        _add_verbosity(sub, argparse.SUPPRESS)
     return parser
+
+
+def _add_verbosity(parser: argparse.ArgumentParser, default: object) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("-v", "--verbose", action="count", default=default,
+                       help="more detail on stderr (-v: debug messages)")
+    group.add_argument("-q", "--quiet", action="store_true", default=default,
+                       help="only warnings and errors on stderr (no progress)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -45,6 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             parser = build_parser()
             args = parser.parse_args(argv)
+            logs.configure(-1 if getattr(args, "quiet", False) else getattr(args, "verbose", 0))
             if not hasattr(args, "func"):
                 parser.print_help()
                 return 2

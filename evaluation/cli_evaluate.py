@@ -9,6 +9,7 @@ from pathlib import Path
 
 from riskmpc.evaluation.backends import BACKENDS
 from riskmpc.evaluation.interrupts import exit_code, signal_name
+from riskmpc.evaluation.logs import LOGGER
 from riskmpc.evaluation.presets import PresetError, load_run_config, preset_names
 from riskmpc.evaluation.store import StoreError
 
@@ -52,7 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="complete the run in --out: run exactly the missing (agent, episode) "
                         "pairs")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress (a bar on a terminal, a line per tenth of the run in a log)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an invalid input or OS error (normally one line)")
@@ -76,7 +78,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     config, warnings = load_run_config(args.preset, agents=args.agents, episodes=args.episodes,
                                        seed=args.seed)
     for warning in warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+        LOGGER.warning("warning: %s", warning)
     if args.resume and args.out is None:
         raise PresetError("--resume needs --out DIR (the run to complete)")
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())

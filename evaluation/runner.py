@@ -12,6 +12,7 @@ from typing import Any, Callable
 from riskmpc.evaluation.agent_builder import check_agents
 from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_server
 from riskmpc.evaluation.episode import iter_tasks
+from riskmpc.evaluation import logs
 from riskmpc.evaluation.presets import RunConfig
 from riskmpc.evaluation.store import ResultsStore
 from riskmpc.evaluation.trajectory import Trajectory
@@ -66,7 +67,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
         KeyboardInterrupt: Ctrl-C (or SIGTERM, see :mod:`riskmpc.evaluation.interrupts`);
             the workers are stopped and the finished episodes are kept.
     """
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or logs.LOGGER.warning
     check_backend(backend, workers, scheduler)
     if backend == "process":  # loads the agents in the background while the checks run
         start_fork_server(list(config.agents))
@@ -128,8 +129,5 @@ def _store(store: ResultsStore, rec: dict[str, Any], trajectory: Trajectory | No
     return 1
 
 
-def _progress(total: int, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr,
-                disable=not enabled or total == 0, dynamic_ncols=True)
+def _progress(total: int, enabled: bool) -> Any:
+    return logs.progress(total, enabled and total > 0)

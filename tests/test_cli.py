@@ -42,7 +42,7 @@ def test_evaluate_then_report_end_to_end(tmp_path):
     runs = list((tmp_path / "runs").iterdir())
     assert len(runs) == 1 and runs[0].name.startswith("tiny-")  # default --out
     assert f"results and report in {Path('runs') / runs[0].name}/" in res.stdout
-    assert "total cost" in res.stdout and "episodes: 100%" in res.stderr  # table, progress
+    assert "total cost" in res.stdout and "episodes: 2/2 ep (100%)" in res.stderr  # table, progress
     records = [json.loads(line) for line in (runs[0] / "results.jsonl").read_text().splitlines()]
     assert [(r["agent"], r["episode"], r["steps"]) for r in records] == [("random", 0, 20),
                                                                         ("random", 1, 20)]
@@ -99,3 +99,35 @@ def test_failed_episodes_exit_1(tmp_path):
     assert "failing episode 0 failed: RuntimeError: boom at step 5" in res.stderr or \
         "failing episode 1 failed: RuntimeError: boom at step 5" in res.stderr
     assert "2 episode(s) failed" in res.stderr and "random" in res.stdout
+
+
+def test_progress_in_a_log_is_a_line_per_tenth_and_quiet_hides_it(tmp_path, capsys):
+    from riskmpc.evaluation.cli import main
+
+    preset = tmp_path / "short.toml"
+    preset.write_text("max_steps = 5\n[env]\nparams = [0.2, 0.5]\n")
+    common = [str(preset), "--agents", "random", "--episodes", "20", "--backend", "serial",
+              "--no-figures"]
+    assert main(["evaluate", *common, "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err  # stderr is not a terminal here: no bar redrawn
+    lines = [line for line in err.splitlines() if line.startswith("episodes:")]
+    assert "\r" not in err and len(lines) == 10 and lines[-1].startswith("episodes: 20/20 ep (100%)")
+    assert main(["evaluate", *common, "--out", str(tmp_path / "b"), "-q"]) == 0
+    assert "episodes:" not in capsys.readouterr().err
+    assert main(["-v", "evaluate", *common, "--out", str(tmp_path / "c")]) == 0
+    assert capsys.readouterr().err.count("episodes:") == 30  # debug: one per episode too
+
+
+def test_python_dash_m_riskmpc_and_the_version():
+    import subprocess
+    import sys
+
+    import riskmpc
+
+    res = subprocess.run([sys.executable, "-m", "riskmpc", "--version"], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0 and res.stdout.strip() == f"riskmpc {riskmpc.__version__}"
+    from importlib import metadata, resources
+
+    assert riskmpc.__version__ == metadata.version("riskmpc")
+    assert resources.files("riskmpc").joinpath("py.typed").is_file()
