@@ -18,7 +18,8 @@ SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
                                      "riskmpc.evaluation.cli_evaluate",
                                      "riskmpc.evaluation.cli_report",
                                      "riskmpc.evaluation.cli_train_rl",
-                                     "riskmpc.evaluation.cli_bench")
+                                     "riskmpc.evaluation.cli_bench",
+                                     "riskmpc.evaluation.cli_replay")
 
 
 def build_parser() -> argparse.ArgumentParser:
