@@ -6,12 +6,13 @@
     print(write_report(result.out))
 
 Modules: ``presets`` (run configs, TOML), ``seeding`` (common random numbers),
+``rollout`` (the one episode loop), ``agent_builder`` (how the harness builds agents),
 ``episode`` (one (agent, episode) task), ``trajectory`` and ``metrics`` (what an episode
 records and scores), ``backends`` (serial / process / dask; ``workers`` and ``lifeline``:
 the process pool), ``store`` (the results folder), ``interrupts`` (SIGINT, SIGTERM),
-``runner`` (:func:`evaluate`), ``summary``, ``plots`` and ``report``, and the ``cli_*``
-subcommands. Names below are imported on first use, so ``riskmpc agents``
-stays quick to start.
+``runner`` (:func:`evaluate`), ``summary``, ``plots``, ``report`` and ``replay``, ``logs``
+(messages and progress) and the ``cli_*`` subcommands. Names below are imported on first
+use, so ``riskmpc agents`` stays quick to start.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ _EXPORTS = {"evaluate": "runner", "RunResult": "runner",
             "RunConfig": "presets", "EnvSpec": "presets", "PresetError": "presets",
             "write_report": "report", "ResultsStore": "store", "StoreError": "store",
             "episode_seeds": "seeding", "METRICS": "metrics", "episode_metrics": "metrics",
-            "Trajectory": "trajectory", "run_task": "episode", "Task": "episode"}
+            "Trajectory": "trajectory", "run_task": "episode", "Task": "episode",
+            "run_episode": "rollout", "Step": "rollout"}
 
 __all__ = sorted(_EXPORTS)
 

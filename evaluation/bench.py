@@ -49,7 +49,7 @@ def timed_episode(task: Task) -> np.ndarray:
     env, obs, theta_true, seeds = start_episode(task)
     agent = build_task_agent(task, env.unwrapped.model, theta_true)
     times: list[tuple[float, float]] = []
-    run_episode(env, agent, obs, seed=seeds.agent,
+    run_episode(env, agent, obs, seed=seeds.agent, cpu_time=True,
                 observers=[lambda step: times.append((step.act_time, step.act_cpu_time))])
     return np.array(times)
 

@@ -21,10 +21,10 @@ top of it; ``riskmpc.agents`` must not import the harness (RL training receives 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -33,9 +33,9 @@ from numpy.typing import ArrayLike, NDArray
 from riskmpc.agents.base import Agent
 
 
-@dataclass(frozen=True)
-class Step:
-    """One control step ``k`` of an episode, as an observer sees it.
+class Step(NamedTuple):
+    """One control step ``k`` of an episode, as an observer sees it (a named tuple: made
+    every step, it must be cheap).
 
     Attributes:
         index: k, from 0.
@@ -45,7 +45,8 @@ class Step:
         reward, terminated, truncated, info: the rest of ``env.step``'s return.
         act_time: wall time of ``agent.act`` [s] (``time.perf_counter``).
         act_cpu_time: this thread's CPU time of ``agent.act`` [s] (``time.thread_time``:
-            leaves out the time the process waited for a core).
+            leaves out the time the process waited for a core); NaN unless
+            :func:`run_episode` was asked for it (``cpu_time=True``).
         env_time: wall time of ``env.step`` [s].
     """
 
@@ -62,21 +63,27 @@ class Step:
     env_time: float
 
 
+def _no_clock() -> float:
+    return math.nan
+
+
 #: Called with every :class:`Step`, in order, right after ``env.step``.
 StepObserver = Callable[[Step], None]
 
 
 def run_episode(env: gym.Env, agent: Agent, observation: ArrayLike, *, seed: int | None,
-                observers: Iterable[StepObserver] = ()) -> int:
+                observers: Iterable[StepObserver] = (), cpu_time: bool = False) -> int:
     """Run ``agent`` on ``env`` from ``observation`` (the env just reset) until the episode
     terminates or is truncated; returns the number of steps.
 
     Calls ``agent.reset(observation, seed=seed)`` first, then per step ``agent.act``,
-    ``env.step`` and each observer. Exceptions of the agent, the env or an observer
-    propagate (the harness turns them into error records).
+    ``env.step`` and each observer. ``cpu_time``: also measure ``act``'s thread CPU time
+    (``Step.act_cpu_time``; a few microseconds per step). Exceptions of the agent, the env
+    or an observer propagate (the harness turns them into error records).
     """
     observers = tuple(observers)
-    wall, cpu = time.perf_counter, time.thread_time
+    wall = time.perf_counter
+    cpu = time.thread_time if cpu_time else _no_clock
     obs = observation
     agent.reset(obs, seed=seed)
     k = 0

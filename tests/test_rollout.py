@@ -32,7 +32,7 @@ def test_observers_see_every_step_in_order_and_the_loop_stops_at_the_time_limit(
     np.testing.assert_array_equal(seen[0].observation, obs)
     for a, b in zip(seen, seen[1:]):
         np.testing.assert_array_equal(a.next_observation, b.observation)
-    assert all(s.act_time >= 0 and s.act_cpu_time >= 0 and s.env_time >= 0 for s in seen)
+    assert all(s.act_time >= 0 and s.env_time >= 0 and np.isnan(s.act_cpu_time) for s in seen)
     assert [u for _, u, _ in transitions.steps] == [s.info["applied_force"] for s in seen]
 
 
