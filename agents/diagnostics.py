@@ -62,9 +62,10 @@ class Diagnostics(TypedDict, total=False):
     Recorded per step in the trajectory (see ``riskmpc.evaluation.trajectory``):
     ``estimate``, ``estimate_low``, ``estimate_high``, ``ambiguity_low``,
     ``ambiguity_high``, ``radius``, ``solve_time``, ``iterations``, ``solver_failures``,
-    ``ess``, ``degenerate``. Read once, after the last step: ``credible_region`` (its
-    ``contains(theta*)`` is the episode's coverage) and the presence of
-    ``ambiguity_set`` (then ``radius`` is an ambiguity radius and the report draws it).
+    ``ess``, ``degenerate``, ``misspecified``. Read once, after the last step:
+    ``credible_region`` (its ``contains(theta)`` at the final true theta is the episode's
+    coverage) and the presence of ``ambiguity_set`` (then ``radius`` is an ambiguity
+    radius and the report draws it).
 
     Keys:
         estimate: ``(2,)`` point estimate of theta [kg, m] (posterior mean).
@@ -83,9 +84,12 @@ class Diagnostics(TypedDict, total=False):
         n_scenarios: parameter scenarios planned over in this step.
         ess: effective sample size of the particle filter after this step [particles].
         degenerate: the filter's weights collapsed in this step (it reset them).
-        misspecified: the estimator's test rejects the model: no theta of the prior
-            support explains the data seen so far (issue 13).
-        misspecification_step: the step k at which it first rejected the model, else None.
+        misspecified: the misspecification test has rejected the model at some step so far
+            (no theta of the estimators' support explains the data).
+        misspecification_step: the first such step (counted in transitions), else None.
+        recoveries: how often the agent widened its support or forgot transitions since.
+        support_low, support_high: ``(2,)`` [kg, m] the estimators' current support box
+            (the prior box until a recovery widens it).
 
     Agent-specific (not recorded): ``selected_energy_weight`` (the oracle's chosen
     swing-up energy weight), ``policy_path`` and ``deterministic`` (the SAC agent's).
@@ -112,6 +116,9 @@ class Diagnostics(TypedDict, total=False):
     degenerate: bool
     misspecified: bool
     misspecification_step: int | None
+    recoveries: int
+    support_low: NDArray[np.float64]
+    support_high: NDArray[np.float64]
     selected_energy_weight: float | None
     policy_path: str
     deterministic: bool

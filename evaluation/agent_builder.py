@@ -36,20 +36,25 @@ def stand_in_theta(model: CartPoleModel) -> NDArray[np.float64]:
     return (model.prior_low + model.prior_high) / 2
 
 
-def agent_kwargs(cls: Any, config: dict[str, Any], theta: ArrayLike) -> dict[str, Any]:
-    """The keyword arguments that build ``cls``: ``config``, plus ``params=theta`` as a
-    tuple ``(m, l)`` if the agent requires the true parameters."""
+def agent_kwargs(cls: Any, config: dict[str, Any], theta: ArrayLike,
+                 param_schedule: Any = None) -> dict[str, Any]:
+    """The keyword arguments that build ``cls``: ``config``, plus, if the agent requires
+    the true parameters, ``params=theta`` as a tuple ``(m, l)`` and, when theta changes
+    during the episode, ``param_schedule`` (the env's ``((time [s], (m, l)), ...)``)."""
     kwargs = dict(config)
     if agent_traits(cls).requires_true_params:
         kwargs["params"] = tuple(np.asarray(theta, dtype=float).tolist())
+        if param_schedule is not None:
+            kwargs["param_schedule"] = param_schedule
     return kwargs
 
 
-def build_agent(cls: Any, model: CartPoleModel, config: dict[str, Any], theta: ArrayLike) -> Any:
+def build_agent(cls: Any, model: CartPoleModel, config: dict[str, Any], theta: ArrayLike,
+                param_schedule: Any = None) -> Any:
     """An agent of class (or factory) ``cls`` built from the public ``model`` and
-    ``config`` for an episode whose true theta is ``theta (2,)`` [kg, m] (seen only by an
-    agent that requires it)."""
-    return cls(model, **agent_kwargs(cls, config, theta))
+    ``config`` for an episode whose true theta is ``theta (2,)`` [kg, m] and, if it
+    changes, ``param_schedule`` (both seen only by an agent that requires them)."""
+    return cls(model, **agent_kwargs(cls, config, theta, param_schedule))
 
 
 def check_agents(config: RunConfig) -> dict[str, str]:

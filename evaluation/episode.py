@@ -79,7 +79,7 @@ def tasks_for(config: RunConfig, keys: Iterable[tuple[str, int]]) -> list[Task]:
 def _make_env(env: EnvSpec, max_steps: int) -> gym.Env:
     # reset(seed=...) restarts every random stream, so one env per process is reused
     return gym.make(ENV_ID, model=env.model(), max_episode_steps=max_steps,
-                    disable_env_checker=True)
+                    disable_env_checker=True, **env.env_kwargs())
 
 
 def start_episode(task: Task) -> tuple[gym.Env, NDArray[np.float64], NDArray[np.float64],
@@ -96,8 +96,10 @@ def start_episode(task: Task) -> tuple[gym.Env, NDArray[np.float64], NDArray[np.
 
 
 def build_task_agent(task: Task, model: Any, theta_true: NDArray[np.float64]) -> Agent:
-    """A fresh agent of ``task`` (its preset config; the oracle gets ``theta_true``)."""
-    return build_agent(agent_class(task.agent), model, task.agent_config, theta_true)
+    """A fresh agent of ``task`` (its preset config; the oracle gets ``theta_true`` and
+    the env's ``param_schedule``)."""
+    return build_agent(agent_class(task.agent), model, task.agent_config, theta_true,
+                       task.env.param_schedule)
 
 
 def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]:
@@ -107,7 +109,8 @@ def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]
     record: dict[str, Any] = {"agent": task.agent, "episode": task.episode,
                               "seeds": {"env": seeds.env, "theta": seeds.theta,
                                         "agent": seeds.agent}, "oracle": False,
-                              "theta_true": theta_true.tolist()}
+                              "theta_true": theta_true.tolist(),
+                              "theta_in_prior": env.unwrapped.params_in_prior}
     return record, env, obs, theta_true
 
 
@@ -171,6 +174,8 @@ def _rollout(agent: Agent, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray
     """The episode's trajectory and whether the agent reports an ambiguity set."""
     recording = _Recording(agent, obs, theta_true)
     run_episode(env, agent, obs, seed=agent_seed, observers=[recording])
+    theta_final = env.unwrapped.hidden_params.as_array()  # differs with a param_schedule
     region = recording.diagnostics.get("credible_region")
-    covered = None if region is None else bool(region.contains(theta_true))
-    return recording.recorder.finish(covered), "ambiguity_set" in recording.diagnostics
+    covered = None if region is None else bool(region.contains(theta_final))
+    return (recording.recorder.finish(covered, theta_final),
+            "ambiguity_set" in recording.diagnostics)
