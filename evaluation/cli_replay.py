@@ -29,11 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gymnasium.error import DependencyNotInstalled
+
     from riskmpc.evaluation.store import ResultsStore, StoreError
 
     try:
         return _replay(args, ResultsStore)
-    except (StoreError, ValueError, ImportError, OSError) as exc:
+    except (StoreError, ValueError, ImportError, DependencyNotInstalled, OSError) as exc:
         print(f"riskmpc replay: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

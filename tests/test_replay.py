@@ -73,3 +73,25 @@ def test_replay_draws_a_stored_episode(tmp_path, capsys):
     assert main(["replay", str(run), "--agent", "random", "--episode", "3", "--out", str(out)]) == 2
     assert "no episode 3 of agent 'random'" in capsys.readouterr().err
     assert main(["replay", str(run), "--agent", "random", "--out", str(tmp_path / "a.avi")]) == 2
+
+
+def test_replay_without_pygame_is_one_line(tmp_path, capsys, monkeypatch):
+    from gymnasium.error import DependencyNotInstalled
+
+    from riskmpc.envs import rendering
+    from riskmpc.evaluation.cli import main
+
+    preset = tmp_path / "tiny.toml"
+    preset.write_text("max_steps = 3\n[env]\nparams = [0.2, 0.5]\n")
+    assert main(["evaluate", str(preset), "--agents", "random", "--episodes", "1", "--backend",
+                 "serial", "--no-figures", "--out", str(tmp_path / "run"), "-q"]) == 0
+
+    def missing(self, *args):
+        raise DependencyNotInstalled('pygame is not installed; pip install "riskmpc[render]"')
+
+    monkeypatch.setattr(rendering.CartPoleRenderer, "__init__", missing)
+    capsys.readouterr()
+    assert main(["replay", str(tmp_path / "run"), "--agent", "random",
+                 "--out", str(tmp_path / "e.gif")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "riskmpc[render]" in err and "Traceback" not in err
