@@ -86,7 +86,7 @@ def test_replay_without_pygame_is_one_line(tmp_path, capsys, monkeypatch):
     assert main(["evaluate", str(preset), "--agents", "random", "--episodes", "1", "--backend",
                  "serial", "--no-figures", "--out", str(tmp_path / "run"), "-q"]) == 0
 
-    def missing(self, *args):
+    def missing(self, *args, **kwargs):
         raise DependencyNotInstalled('pygame is not installed; pip install "riskmpc[render]"')
 
     monkeypatch.setattr(rendering.CartPoleRenderer, "__init__", missing)
