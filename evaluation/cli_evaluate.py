@@ -14,6 +14,7 @@ from typing import Any
 from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
                                             add_output_flags, add_preset_options)
 from riskmpc.evaluation.interrupts import exit_code, signal_name
+from riskmpc.evaluation.logs import LOGGER
 from riskmpc.evaluation.presets import PresetError, RunConfig, load_run_config
 from riskmpc.evaluation.store import StoreError
 
@@ -71,7 +72,7 @@ def _evaluate(args: argparse.Namespace) -> int:
                                            episodes=args.episodes, seed=args.seed,
                                            overrides=args.overrides)
     for warning in warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+        LOGGER.warning("warning: %s", warning)
     out = args.out or default_out(config.name)
     result, code = run_and_report(
         "evaluate", "run", args, out, "config.json",

@@ -52,7 +52,9 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
 
 def add_output_flags(parser: argparse.ArgumentParser) -> None:
     """``--no-progress``, ``--no-figures``, ``--debug``."""
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress (a bar on a terminal, a line per tenth of the run in "
+                             "a log)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an invalid input or OS error (normally one "

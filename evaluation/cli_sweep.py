@@ -12,6 +12,7 @@ from riskmpc.evaluation.cli_evaluate import (EXIT_CODES, EXIT_FAILED_EPISODES, g
                                              run_and_report)
 from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
                                             add_output_flags, add_preset_options)
+from riskmpc.evaluation.logs import LOGGER
 from riskmpc.evaluation.presets import PresetError
 
 
@@ -58,7 +59,7 @@ def _sweep(args: argparse.Namespace) -> int:
                              seed=args.seed, overrides=args.overrides)
     plan, warnings = plan_sweep(name, raw, axes, args.reference)
     for warning in warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+        LOGGER.warning("warning: %s", warning)
     if args.resume and args.out is None:
         raise PresetError("--resume needs --out DIR (the sweep to complete)")
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())

@@ -36,8 +36,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, is_import_path,
-                                     load_agent_class)
+from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, agent_traits,
+                                     is_import_path, load_agent_class)
 
 VARIANT_KEY = "agent"
 
@@ -168,11 +168,15 @@ def _check_tables(tables: dict[str, dict[str, Any]], installed: list[str],
 
 
 def _all_agents(installed: list[str]) -> list[str]:
-    """Every installed agent but the benchmark peers (``benchmark_peer = True``)."""
+    """Every installed agent but the benchmark peers (``AgentTraits.benchmark_peer``)."""
     selected = []
     for name in installed:
         cls = _class_or_none(name)  # a broken plug-in stays in the run and fails alone
-        if getattr(cls, "benchmark_peer", False) is not True:
+        try:
+            peer = cls is not None and agent_traits(cls).benchmark_peer
+        except TypeError:  # traits that are no AgentTraits: the plug-in fails when built
+            peer = False
+        if peer is not True:
             selected.append(name)
     return selected
 

@@ -46,9 +46,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, is_interrupt,
-                                     list_agents, load_agent_class)
+from riskmpc.agents.registry import list_agents
 from riskmpc.envs.model import CartPoleModel, ParamSchedule
 from riskmpc.evaluation.overrides import OverrideError, apply_overrides
 from riskmpc.evaluation.preset_agents import select_agents
@@ -242,35 +240,6 @@ def parse_run_config(name: str, raw: dict[str, Any]) -> tuple[RunConfig, list[st
     return RunConfig(name=name, episodes=episodes, seed=seed, max_steps=max_steps, env=env,
                      agents=selection.names, agent_configs=configs,
                      variants=selection.variants), list(selection.warnings)
-
-
-def check_agents(config: RunConfig) -> dict[str, str]:
-    """Build every selected agent once to check its config before anything runs.
-
-    Returns ``{agent: error}`` for agents that cannot be loaded (a broken plug-in or a
-    name registered twice): they fail alone, their episodes are recorded with this error.
-    Raises :class:`PresetError` for an invalid agent config (unknown key or bad value).
-    """
-    model = config.env.model()
-    broken: dict[str, str] = {}
-    for name in config.agents:
-        try:
-            cls = load_agent_class(config.agent_class(name))
-        except (AgentLoadError, DuplicateAgentError) as exc:
-            broken[name] = str(exc)
-            continue
-        kwargs = dict(config.agent_configs.get(name, {}))
-        if getattr(cls, "requires_true_params", False):
-            kwargs["params"] = tuple((model.prior_low + model.prior_high) / 2)
-        try:
-            cls(model, **kwargs)
-        except ConfigError as exc:
-            raise PresetError(f"[agent.{name}]: {exc}") from None
-        except BaseException as exc:  # a plug-in whose constructor crashes fails alone too
-            if is_interrupt(exc):
-                raise
-            broken[name] = f"agent {name!r} could not be built: {type(exc).__name__}: {exc}"
-    return broken
 
 
 # --- helpers -----------------------------------------------------------------------------

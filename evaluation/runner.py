@@ -9,11 +9,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from riskmpc.evaluation import provenance
+from riskmpc.evaluation import logs, provenance
+from riskmpc.evaluation.agent_builder import check_agents
 from riskmpc.evaluation.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
                                          start_fork_server)
 from riskmpc.evaluation.episode import iter_tasks
-from riskmpc.evaluation.presets import PresetError, RunConfig, check_agents, parse_run_config
+from riskmpc.evaluation.presets import PresetError, RunConfig, parse_run_config
 from riskmpc.evaluation.store import ResultsStore, StoreError, read_config
 from riskmpc.evaluation.trajectory import Trajectory
 
@@ -117,7 +118,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
         KeyboardInterrupt: Ctrl-C (or SIGTERM, see :mod:`riskmpc.evaluation.interrupts`);
             the workers are stopped and the finished episodes are kept.
     """
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or logs.LOGGER.warning
     check_backend(backend, workers, scheduler)
     if backend == "process":  # loads the agents in the background while the checks run
         start_fork_server([config.agent_class(a) for a in config.agents])
@@ -186,8 +187,5 @@ def _store(store: ResultsStore, rec: dict[str, Any], trajectory: Trajectory | No
     return 1
 
 
-def _progress(total: int, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr,
-                disable=not enabled or total == 0, dynamic_ncols=True)
+def _progress(total: int, enabled: bool) -> Any:
+    return logs.progress(total, enabled and total > 0)

@@ -9,7 +9,7 @@ equivalence, w = 0) and returns the planning cost of every scenario,
 
 and, by reverse-mode differentiation (the discrete adjoint) through every RK4 stage,
 the exact gradients ``dJ_s/du (S, N)``. The accelerations are
-:func:`riskmpc.envs.dynamics._accelerations` itself, compiled by numba; only their
+:func:`riskmpc.envs.dynamics.accelerations` itself, compiled by numba; only their
 partial derivatives are written here (tested against finite differences).
 
 The planning stage cost ``l`` is the paper's ``(x - x_ref)^T Q (x - x_ref) + R u^2`` plus a
@@ -47,7 +47,7 @@ W_PLIM = 19      # p_lim [m]: the soft track constraint starts here
 W_TRACK = 20     # w_track: penalty weight of |p| beyond p_lim (0: no track)
 N_WEIGHTS = 21
 
-_acc = jit(inline=True)(dynamics._accelerations)
+_acc = jit(inline=True)(dynamics.accelerations)
 
 
 @jit(inline=True)

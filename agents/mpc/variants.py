@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES
 from riskmpc.agents.mpc.agent import MISSPECIFICATION_KEYS, MPCAgent
 from riskmpc.agents.mpc.aggregation import Aggregator
@@ -223,7 +224,7 @@ class OracleMPC(MPCAgent):
     """
 
     name = "oracle"
-    requires_true_params = True
+    traits = AgentTraits(requires_true_params=True)
     uses_filter = False
     learns = False
     #: no filter, no credible regions, one scenario (the true theta), averaged
@@ -324,7 +325,7 @@ class OracleMPC(MPCAgent):
     def _lqr_terms(self, thetas: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return self._exact_lqr
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
         """As :meth:`MPCAgent.diagnostics` (of the selected candidate), with ``estimate`` =
         the known theta and ``selected_energy_weight``."""
         agent = self._delegate if self._delegate is not None else self
