@@ -24,7 +24,7 @@
   or not: a key the agent does not use and a NAME one typo away from an installed agent
   are errors; a table for an agent that is not installed (an absent plug-in) is only a
   warning. Values are checked when the agents are built
-  (:func:`riskmpc.evaluation.presets.check_agents`).
+  (:func:`riskmpc.evaluation.agent_builder.check_agents`).
 """
 
 from __future__ import annotations

@@ -286,7 +286,7 @@ def _parse_env(table: Any) -> EnvSpec:
         raise PresetError(f"env.noise_std must be a number >= 0, got {noise!r}")
     spec = EnvSpec(params=theta, noise_std=float(noise),
                    force_limit=_positive_number(table, "force_limit", defaults.force_limit),
-                   track_limit=(None if "track_limit" not in table
+                   track_limit=(None if table.get("track_limit") is None  # None: a stored config
                                 else _positive_number(table, "track_limit", 1.0)),
                    terminate_on_track_limit=_flag(table, "terminate_on_track_limit"),
                    param_schedule=_schedule(table.get("param_schedule")),

@@ -45,7 +45,8 @@ from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_ser
 from riskmpc.evaluation.episode import Task, iter_tasks
 from riskmpc.evaluation.overrides import (OverrideError, key_path, parse_value,
                                           set_key, split_assignment)
-from riskmpc.evaluation.presets import PresetError, RunConfig, check_agents, parse_run_config
+from riskmpc.evaluation.agent_builder import check_agents
+from riskmpc.evaluation.presets import PresetError, RunConfig, parse_run_config
 from riskmpc.evaluation.provenance import SessionRecorder
 from riskmpc.evaluation.runner import RunAborted, _missing, _progress, _store, os_error_message
 from riskmpc.evaluation.store import ResultsStore, StoreError, write_atomic

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-import riskmpc.envs
+import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.envs import ENV_ID, CartPoleModel, CartPoleParams, HiddenCartPoleEnv
 
 

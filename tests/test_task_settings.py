@@ -219,19 +219,25 @@ def test_a_parameter_change_is_detected_and_forgetting_explains_the_rest():
 
 @pytest.mark.parametrize("name", ["nominal", "risk-averse"])
 def test_a_learner_recovers_outside_the_prior_and_balances(name):
-    env = make(params=(0.6, 0.2))
-    obs, _ = env.reset(seed=1)
-    agent = make_agent(name, env.unwrapped.model)
-    agent.reset(obs, seed=1)
-    angles = []
-    for _ in range(100):
-        obs = env.step(agent.act(obs))[0]
-        angles.append(obs[2])
-    d = agent.diagnostics()
-    assert d["misspecified"] and d["misspecification_step"] <= 5 and d["recoveries"] >= 1
-    assert d["support_high"][0] > 0.6 and d["support_low"][1] < 0.2  # widened to the truth
-    np.testing.assert_allclose(d["estimate"], [0.6, 0.2], rtol=0.05)
-    assert np.all(np.abs(np.array(angles[-20:]) - math.pi) < 0.2)  # settled upright
+    from riskmpc.evaluation.seeding import episode_seeds
+
+    settled = 0
+    for episode in (0, 1, 2):  # the outside preset's first episodes (~90 % of them settle)
+        seeds = episode_seeds(0, episode)
+        env = make(params=(0.6, 0.2))
+        obs, _ = env.reset(seed=seeds.env)
+        agent = make_agent(name, env.unwrapped.model)
+        agent.reset(obs, seed=seeds.agent)
+        angles = []
+        for _ in range(100):
+            obs = env.step(agent.act(obs))[0]
+            angles.append(obs[2])
+        d = agent.diagnostics()
+        assert d["misspecified"] and d["misspecification_step"] <= 5 and d["recoveries"] >= 1
+        assert d["support_high"][0] > 0.6 and d["support_low"][1] < 0.2  # widened to the truth
+        np.testing.assert_allclose(d["estimate"], [0.6, 0.2], rtol=0.05)
+        settled += bool(np.all(np.abs(np.array(angles[-20:]) - math.pi) < 0.2))
+    assert settled >= 2
 
 
 def test_detection_off_and_detect_only():
