@@ -69,7 +69,8 @@ def _sweep(args: argparse.Namespace) -> int:
         "sweep", "sweep", args, out, "sweep.json",
         lambda: run_sweep(plan, out, backend=args.backend, workers=args.workers,
                           scheduler=args.scheduler, resume=args.resume,
-                          progress=not args.no_progress, command=command),
+                          progress=not args.no_progress, command=command,
+                          connect_timeout=args.connect_timeout),
         lambda: write_sweep_report(out, figures=not args.no_figures))
     if code is not None:
         return code

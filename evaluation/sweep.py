@@ -41,7 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from riskmpc.evaluation.backends import check_backend, run_tasks, start_fork_server
+from riskmpc.evaluation.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
+                                         start_fork_server)
 from riskmpc.evaluation.episode import Task, iter_tasks
 from riskmpc.evaluation.overrides import (OverrideError, key_path, parse_value,
                                           set_key, split_assignment)
@@ -192,12 +193,13 @@ def _in_prior(config: RunConfig) -> bool:
 
 def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False,
-              progress: bool = True, command: str = "",
+              progress: bool = True, command: str = "", connect_timeout: float = 10.0,
               log: Callable[[str], None] | None = None) -> SweepResult:
     """Run every (cell, agent, episode) of ``plan`` that ``out`` does not hold yet.
 
     Without ``resume``, ``out`` must not hold a sweep; with it, ``out`` must hold this
-    sweep (the same ``sweep.json``). Raises what
+    sweep (the same ``sweep.json``). A Dask scheduler is connected to (within
+    ``connect_timeout`` seconds) before ``out`` is made. Raises what
     :func:`riskmpc.evaluation.runner.evaluate` raises (``PresetError``, ``StoreError``,
     ``OSError``, ``RunAborted``, ``KeyboardInterrupt``), with the same meaning.
     """
@@ -207,8 +209,11 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
         start_fork_server(sorted({c.config.agent_class(a) for c in plan.cells
                                   for a in c.config.agents}))
     broken = _check_cells(plan)
-    _open_index(plan, Path(out), resume)
+    dask = connect_dask(scheduler, workers, connect_timeout) if backend == "dask" else None
     with ExitStack() as stack:
+        if dask is not None:
+            stack.callback(dask.close)
+        _open_index(plan, Path(out), resume)
         stores = {}
         for cell in plan.cells:
             stores[cell.name] = _cell_store(Path(out) / CELLS / cell.name, cell.config, resume)
@@ -218,7 +223,7 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
         for note in [n for s in stores.values() for n in s.notes] + broken:
             log(note)
         try:
-            return _run(plan, Path(out), stores, backend, workers, scheduler, progress, log)
+            return _run(plan, Path(out), stores, backend, workers, dask, progress, log)
         except OSError as exc:
             raise RunAborted(f"{os_error_message(exc, Path(out))}; the finished episodes are "
                              f"kept in {out}: fix that, then complete the sweep with --resume"
@@ -280,7 +285,7 @@ def _cell_tasks(plan: SweepPlan, stores: dict[str, ResultsStore]) -> Iterator[Ta
 
 
 def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: str,
-         workers: int | None, scheduler: str | None, progress: bool,
+         workers: int | None, dask: DaskConnection | None, progress: bool,
          log: Callable[[str], None]) -> SweepResult:
     skipped = sum(len(s.done()) for s in stores.values())
     total = sum(1 for c in plan.cells for _ in _missing(c.config, stores[c.name].done()))
@@ -289,7 +294,7 @@ def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: s
     bar = _progress(total, progress)
     try:
         with closing(run_tasks(_cell_tasks(plan, stores), backend, workers=workers,
-                               scheduler=scheduler)) as outcomes:
+                               dask=dask)) as outcomes:
             for outcome in outcomes:
                 record = dict(outcome.record)
                 cell = record.pop("cell")
