@@ -240,13 +240,22 @@ def _lost_scheduler(work: Path) -> list[str]:
 
 
 def archive_cases(work: Path, size: int = 2**30) -> list[str]:
-    """Each hostile archive read in a fresh process: its message and peak RSS [MB]."""
+    """Each hostile archive read in a fresh process: its message and peak RSS [MB].
+
+    The peak is the process's own ``VmHWM`` (``/proc/self/status``), which starts anew at
+    exec; ``ru_maxrss`` would also count the RSS of the parent it was forked from (a
+    500 MB test session made every refusal look like 500 MB)."""
     failures: list[str] = []
     code = ("import resource, sys\n"
             "from riskmpc.agents.rl.policy_archive import read_policy_arrays\n"
             "try:\n    read_policy_arrays(sys.argv[1]); print('ACCEPTED')\n"
             "except ValueError as exc:\n    print(str(exc)[:160])\n"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
+            "try:\n"
+            "    peak = next(int(line.split()[1]) for line in open('/proc/self/status')\n"
+            "                if line.startswith('VmHWM:'))\n"
+            "except (OSError, StopIteration):\n"
+            "    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            "print(peak / 1024)\n")
     shipped = Path(__file__).parents[1] / "agents/rl/policies/sac_hidden_cartpole.zip"
     for kind in ("shipped", *archive_bombs.KINDS):
         path = shipped if kind == "shipped" else archive_bombs.build(kind, work, size)
