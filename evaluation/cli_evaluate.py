@@ -83,11 +83,17 @@ def _evaluate(args: argparse.Namespace) -> int:
         lambda: write_report(out, figures=not args.no_figures))
     if code is not None:
         return code
-    print(f"\n{result.ran} episode(s) run, {result.skipped} already done; results and report "
-          f"in {out}/ (report.md)")
+    return finish("evaluate", result, f"results and report in {out}/ (report.md)",
+                  f"{out}/report.md and {out}/results.jsonl")
+
+
+def finish(command: str, result: Any, written: str, failures: str) -> int:
+    """Print what ran and where it went (``written``); the exit code: 1 when an episode
+    failed (named on stderr with where to look, ``failures``), else 0."""
+    print(f"\n{result.ran} episode(s) run, {result.skipped} already done; {written}")
     if result.failed_total:
-        print(f"riskmpc evaluate: {result.failed_total} episode(s) failed; see "
-              f"{out}/report.md and {out}/results.jsonl", file=sys.stderr)
+        print(f"riskmpc {command}: {result.failed_total} episode(s) failed; see {failures}",
+              file=sys.stderr)
         return EXIT_FAILED_EPISODES
     return 0
 

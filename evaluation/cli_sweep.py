@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import sys
 import time
 from pathlib import Path
 
-from riskmpc.evaluation.cli_evaluate import (EXIT_CODES, EXIT_FAILED_EPISODES, guarded,
-                                             run_and_report)
+from riskmpc.evaluation.cli_evaluate import EXIT_CODES, finish, guarded, run_and_report
 from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
                                             add_output_flags, add_preset_options)
 from riskmpc.evaluation.logs import LOGGER
@@ -74,10 +72,5 @@ def _sweep(args: argparse.Namespace) -> int:
         lambda: write_sweep_report(out, figures=not args.no_figures))
     if code is not None:
         return code
-    print(f"\n{result.ran} episode(s) run, {result.skipped} already done; sweep.csv, sweep.md "
-          f"and heatmaps/ in {out}/")
-    if result.failed_total:
-        print(f"riskmpc sweep: {result.failed_total} episode(s) failed; see the cells' "
-              f"results.jsonl in {out}/cells/", file=sys.stderr)
-        return EXIT_FAILED_EPISODES
-    return 0
+    return finish("sweep", result, f"sweep.csv, sweep.md and heatmaps/ in {out}/",
+                  f"the cells' results.jsonl in {out}/cells/")
