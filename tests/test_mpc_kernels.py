@@ -113,18 +113,16 @@ def test_aggregated_gradient_matches_finite_differences(kind):
     x0, u, thetas, p = problem(5)
     w = weights("energy")
     agg = aggregators(len(thetas))[kind]
-    extra = agg.initial_extra(kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD)) + 0.3
 
     def objective(z):
         grads = np.empty((len(thetas), len(u)))
-        costs = kernels.plan_costs(x0, z[:len(u)], thetas, w, p, grads)
-        return agg(costs, grads, z[len(u):])
+        costs = kernels.plan_costs(x0, z, thetas, w, p, grads)
+        return agg(costs, grads)
 
-    z = np.concatenate([u, extra])
-    _, grad = objective(z)
+    _, grad = objective(u)
     h = 1e-6
-    fd = np.array([(objective(z + h * e)[0] - objective(z - h * e)[0]) / (2 * h)
-                   for e in np.eye(len(z))])
+    fd = np.array([(objective(u + h * e)[0] - objective(u - h * e)[0]) / (2 * h)
+                   for e in np.eye(len(u))])
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
 
 
@@ -134,10 +132,9 @@ def test_worst_case_bounds_mean_and_smoothing_error():
         costs = rng.uniform(0, 100, 9)
         grads = np.zeros((9, 3))
         agg = aggregators(9)
-        mean = agg["mean"](costs, grads, np.empty(0))[0]
-        smax = agg["max"](costs, grads, np.empty(0))[0]
-        t = agg["cvar"].initial_extra(costs)
-        cvar = agg["cvar"](costs, grads, t)[0]
+        mean = agg["mean"](costs, grads)[0]
+        smax = agg["max"](costs, grads)[0]
+        cvar = agg["cvar"](costs, grads)[0]
         assert mean <= smax
         assert costs.max() <= smax <= costs.max() + 0.7 * math.log(9) + 1e-12
         # exact CVaR_0.3 of 9 equally likely costs: mean of the worst 2.7 of them
@@ -145,3 +142,29 @@ def test_worst_case_bounds_mean_and_smoothing_error():
         exact = (top[0] + top[1] + 0.7 * top[2]) / 2.7
         assert exact - 1e-9 <= cvar <= exact + 0.7 * math.log(2) / 0.3 + 1e-9
         assert mean - 1e-9 <= exact <= costs.max() + 1e-9
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.2, 0.3, 1.0])
+def test_cvar_objective_is_the_minimum_over_its_threshold(alpha):
+    """The smoothed CVaR is ``min_t t + E[tau softplus((J - t) / tau)] / alpha``, taken
+    inside the objective: it equals a bounded scalar minimisation over t, and the plan's
+    gradient is the envelope gradient (d/dt vanishes at the optimum)."""
+    from scipy.optimize import minimize_scalar
+
+    rng = np.random.default_rng(1)
+    for scale in (1e-3, 1.0, 1e4):
+        costs = rng.uniform(0, 100, 7) * scale
+        weights = rng.dirichlet(np.ones(7))
+        tau = 0.01 * np.mean(costs)
+        agg = Aggregator("cvar", weights, alpha=alpha, tau=tau)
+
+        def over_t(t):
+            return t + weights @ (tau * np.logaddexp(0.0, (costs - t) / tau)) / alpha
+
+        ref = minimize_scalar(over_t, bounds=(costs.min() - 40 * tau, costs.max() + 40 * tau),
+                              method="bounded", options={"xatol": 1e-12 * scale})
+        value, grad = agg(costs, np.eye(7))  # grads = identity: grad is d value / d J
+        assert value == pytest.approx(ref.fun, rel=1e-9)
+        assert value <= ref.fun + 1e-12 * scale
+        # d value / d J_s is the tail weight of scenario s: non-negative, summing to one
+        assert np.all(grad >= 0) and grad.sum() == pytest.approx(1.0, rel=1e-9)

@@ -18,25 +18,24 @@ from riskmpc.envs.model import CartPoleModel
 MODEL = CartPoleModel()
 
 
-def planner_problem(seed, n_extra=0):
+def planner_problem(seed, kind="max"):
     """The objective of one planning step: random state, scenarios and smooth max / CVaR."""
     rng = np.random.default_rng(seed)
     plan = PlanSolver(MODEL, 8, PlanningCost("energy", 20.0), "optimal", 200, None)
     x0 = rng.normal(size=4) * [0.5, 1.0, 2.0, 2.0]
     thetas = MODEL.sample_prior(rng, 5)
     p = np.zeros((5, 4, 4))
-    kind = "cvar" if n_extra else "max"
     agg = Aggregator(kind, np.full(5, 0.2), smoothing=0.01).calibrated(
         plan.scenario_costs(x0, np.zeros(8), thetas, p))
     grads = np.empty((5, 8))
 
     def fun(z):
         from riskmpc.agents.mpc import kernels
-        costs = kernels.plan_costs(x0, z[:8], thetas, plan.weights, p, grads)
-        return agg(costs, grads, z[8:])
+        costs = kernels.plan_costs(x0, z, thetas, plan.weights, p, grads)
+        return agg(costs, grads)
 
-    low = np.concatenate([np.full(8, -10.0), np.full(n_extra, -np.inf)])
-    z0 = np.concatenate([rng.uniform(-12, 12, 8), np.zeros(n_extra)])  # partly out of bounds
+    low = np.full(8, -10.0)
+    z0 = rng.uniform(-12, 12, 8)  # partly out of bounds
     return fun, z0, low, -low
 
 
@@ -45,7 +44,7 @@ def planner_problem(seed, n_extra=0):
 def test_direct_driver_equals_scipy_minimize(seed, tolerance):
     # with a SciPy whose routine is not the known one (lbfgsb.DIRECT False) the driver is
     # minimize itself, and this still checks the iteration count and the callback
-    fun, z0, low, high = planner_problem(seed, n_extra=seed % 2)
+    fun, z0, low, high = planner_problem(seed, kind=("max", "cvar")[seed % 2])
     for maxiter in (3, 200):
         steps = []
         x, nit, nfev = minimize_lbfgsb(fun, z0, low, high, maxiter=maxiter, maxfun=810,

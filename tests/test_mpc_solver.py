@@ -73,7 +73,7 @@ def test_suboptimal_policy_never_worse_than_warm_start(kind, seed):
     # the reported value is the objective of the returned plan
     costs = solver.scenario_costs(x0, result.plan, thetas, np.zeros((5, 4, 4)))
     calibrated = agg.calibrated(solver.scenario_costs(x0, warm, thetas, np.zeros((5, 4, 4))))
-    value, _ = calibrated(costs, np.zeros((5, 10)), result.extra)
+    value, _ = calibrated(costs, np.zeros((5, 10)))
     assert value == pytest.approx(result.value, rel=1e-12)
     # more iterations improve further (or stay)
     longer = PlanSolver(MODEL, 10, PlanningCost("energy", 100.0), "optimal", 100, None)

@@ -12,8 +12,14 @@ during the solve, and the sub-optimal comparison of paper eq. 20 is exact):
   ``max_s J_s <= smax <= max_s J_s + tau * log S`` (worst case over the scenarios of the
   ambiguity set or the tube, paper eq. 16).
 - ``cvar``: ``CVaR_alpha(J) = min_t t + E[(J - t)_+] / alpha`` (paper Section 3) with
-  ``(z)_+`` replaced by ``tau * softplus(z / tau)``; ``t`` is one extra decision variable,
-  and ``CVaR <= min_t objective <= CVaR + tau * log(2) / alpha``.
+  ``(z)_+`` replaced by ``tau * softplus(z / tau)``, so ``CVaR <= objective <= CVaR +
+  tau * log(2) / alpha``. The minimum over ``t`` is taken exactly inside every evaluation
+  (bisection on the strictly convex ``t``-problem, to floating-point resolution), so the
+  plan is the only decision variable; by the envelope theorem the gradient is that of the
+  objective at the optimal ``t``. (Optimising ``t`` jointly with the plan, as before,
+  left the few iterations of the sub-optimal policy to a variable in cost units beside
+  forces in newtons: near upright the CVaR agent chattered and dropped the short heavy
+  pole of the ``outside`` preset; 5 of 6 episodes against 0 of 6 with 15 iterations.)
 """
 
 from __future__ import annotations
@@ -24,7 +30,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import expit
 
 from riskmpc.agents.jit import jit
 
@@ -41,6 +46,9 @@ class Aggregator:
         smoothing: relative temperature (> 0) for "max" and "cvar".
         alpha: CVaR tail fraction in (0, 1] ("cvar" only).
         tau: the absolute temperature [cost units], set by :meth:`calibrated`.
+
+    Raises:
+        ValueError: an unknown ``kind`` or ``alpha`` outside (0, 1] for "cvar".
     """
 
     kind: str
@@ -60,37 +68,44 @@ class Aggregator:
         scale = float(np.mean(np.abs(costs))) if np.all(np.isfinite(costs)) else 1.0
         return replace(self, tau=self.smoothing * max(scale, 1e-9))
 
-    @property
-    def n_extra(self) -> int:
-        """Number of extra decision variables appended to the plan (``t`` for CVaR)."""
-        return 1 if self.kind == "cvar" else 0
-
-    def __call__(self, costs: NDArray[np.float64], grads: NDArray[np.float64],
-                 extra: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-        """Objective and its gradient w.r.t. ``[u (N,), extra]``; ``grads: (S, N)``."""
-        t = float(extra[0]) if self.kind == "cvar" else 0.0
-        return _aggregate(_KINDS[self.kind], costs, grads, self.weights, self.tau, self.alpha, t)
-
-    def initial_extra(self, costs: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The extra variables that minimise the objective for fixed ``costs (S,)``."""
-        if self.kind != "cvar":
-            return np.empty(0)
-        # d/dt = 1 - sum_s w_s sigmoid((J_s - t)/tau) / alpha is increasing in t: bisect
-        lo, hi = costs.min() - 40.0 * self.tau, costs.max() + 40.0 * self.tau
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            if self.weights @ expit((costs - mid) / self.tau) > self.alpha:
-                lo = mid
-            else:
-                hi = mid
-        return np.array([0.5 * (lo + hi)])
+    def __call__(self, costs: NDArray[np.float64],
+                 grads: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+        """Objective and its gradient ``(N,)`` w.r.t. the plan, from the scenario costs
+        ``costs (S,)`` and their gradients ``grads (S, N)``."""
+        return _aggregate(_KINDS[self.kind], costs, grads, self.weights, self.tau, self.alpha)
 
 
 @jit
-def _aggregate(kind, costs, grads, weights, tau, alpha, t):
-    """Compiled :meth:`Aggregator.__call__`: value and gradient ``(N + n_extra,)``."""
+def _sigmoid(z):
+    return 1.0 / (1.0 + math.exp(-z)) if z > -700.0 else 0.0
+
+
+@jit
+def cvar_threshold(costs, weights, tau, alpha):
+    """The ``t`` that minimises ``t + sum_s w_s tau softplus((J_s - t) / tau) / alpha``
+    over ``costs J (S,)`` [cost units]: the root of ``sum_s w_s sigmoid((J_s - t) / tau) =
+    alpha`` (the left side decreases in ``t``), bisected to floating-point resolution in
+    ``[min J - 40 tau, max J + 40 tau]``."""
+    lo, hi = costs.min() - 40.0 * tau, costs.max() + 40.0 * tau
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            break
+        tail = 0.0
+        for s in range(len(costs)):
+            tail += weights[s] * _sigmoid((costs[s] - mid) / tau)
+        if tail > alpha:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+@jit
+def _aggregate(kind, costs, grads, weights, tau, alpha):
+    """Compiled :meth:`Aggregator.__call__`: value and gradient ``(N,)``."""
     n_scen, n = grads.shape
-    grad = np.zeros(n + (1 if kind == 2 else 0))
+    grad = np.zeros(n)
     coef = np.empty(n_scen)
     if kind == 0:
         value = 0.0
@@ -106,17 +121,14 @@ def _aggregate(kind, costs, grads, weights, tau, alpha, t):
         value = top + tau * math.log(total)
         for s in range(n_scen):
             coef[s] /= total
-    else:
+    else:  # the envelope theorem: d/dt of the objective vanishes at the optimal t
+        t = cvar_threshold(costs, weights, tau, alpha)
         value = t
-        dt = 1.0
         for s in range(n_scen):
             z = (costs[s] - t) / tau
             soft = z + math.log1p(math.exp(-z)) if z > 0 else math.log1p(math.exp(z))
-            sig = 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
             value += weights[s] * tau * soft / alpha
-            coef[s] = weights[s] * sig / alpha
-            dt -= coef[s]
-        grad[n] = dt
+            coef[s] = weights[s] * _sigmoid(z) / alpha
     for s in range(n_scen):
         for i in range(n):
             grad[i] += coef[s] * grads[s, i]

@@ -200,7 +200,7 @@ class IpoptPlanSolver:
         except RuntimeError:
             failed = True
         failed = failed or not math.isfinite(warm_value)
-        return PlanResult(plan=plan.copy(), extra=np.empty(0), value=value, warm_value=warm_value,
+        return PlanResult(plan=plan.copy(), value=value, warm_value=warm_value,
                           iterations=iterations, evaluations=len(starts), failed=failed,
                           solve_time=time.perf_counter() - start)
 

@@ -1,8 +1,7 @@
 """The one MPC solver core: a force plan over N steps, L-BFGS-B with exact gradients.
 
 Decision variables are the planned forces ``u (N,)`` [N] (the paper's parameterised
-policy with ``mu(x, v_i) = v_i``), bounded by the model's force bound, plus the extra
-variables of the risk measure (``t`` for CVaR). The objective aggregates the scenario
+policy with ``mu(x, v_i) = v_i``), bounded by the model's force bound. The objective aggregates the scenario
 costs of :func:`riskmpc.agents.mpc.kernels.plan_costs` with an
 :class:`~riskmpc.agents.mpc.aggregation.Aggregator`. The solve starts from the best of
 the warm start (paper eq. 19, built by the agent) and any extra initial guesses, and
@@ -86,7 +85,7 @@ class PlanResult:
     """Outcome of one solve.
 
     Attributes:
-        plan: (N,) forces [N]. extra: the risk measure's extra variables at the optimum.
+        plan: (N,) forces [N].
         value: objective of ``plan``; warm_value: objective of the warm start (eq. 20:
         value <= warm_value). iterations: L-BFGS-B iterations. evaluations: objective
         evaluations. failed: the solver raised or produced non-finite numbers (the plan
@@ -94,7 +93,6 @@ class PlanResult:
     """
 
     plan: NDArray[np.float64]
-    extra: NDArray[np.float64]
     value: float
     warm_value: float
     iterations: int
@@ -131,16 +129,7 @@ class PlanSolver:
         self.max_iterations = int(max_iterations)
         self.time_budget = time_budget
         self._no_grad = np.zeros((0, 0))
-        self._bounds_cache: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
-
-    def _bounds(self, n_extra: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(low, high)`` of the decision vector: the force bound, then ``n_extra``
-        unbounded variables of the risk measure."""
-        if n_extra not in self._bounds_cache:
-            bound, free = self.model.force_bound, np.full(n_extra, np.inf)
-            self._bounds_cache[n_extra] = (np.concatenate([np.full(self.horizon, -bound), -free]),
-                                           np.concatenate([np.full(self.horizon, bound), free]))
-        return self._bounds_cache[n_extra]
+        self._high = np.full(self.horizon, model.force_bound)  # the plan's bounds [N]
 
     def scenario_costs(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
                        thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -177,8 +166,8 @@ class PlanSolver:
             if self.time_budget is not None and time.perf_counter() - start > self.time_budget:
                 raise _Budget
             evaluations += 1
-            costs = kernels.plan_costs(x0, z[:n], thetas, self.weights, terminal_p, grads)
-            value, grad = aggregator(costs, grads, z[n:])
+            costs = kernels.plan_costs(x0, z, thetas, self.weights, terminal_p, grads)
+            value, grad = aggregator(costs, grads)
             record(value, z)
             return value, grad
 
@@ -189,11 +178,10 @@ class PlanSolver:
             costs = self.scenario_costs(x0, plan, thetas, terminal_p)
             if not starts:
                 aggregator = aggregator.calibrated(costs)
-            z = np.concatenate([plan, aggregator.initial_extra(costs)])
-            value = aggregator(costs, np.zeros((len(thetas), n)), z[n:])[0]
+            value = aggregator(costs, np.zeros((len(thetas), n)))[0]
             evaluations += 1
-            record(value, z)
-            starts.append((value if math.isfinite(value) else math.inf, z))
+            record(value, plan)
+            starts.append((value if math.isfinite(value) else math.inf, plan))
         warm_value = starts[0][0]
         z0 = min(starts, key=lambda item: item[0])[1]
         iterations, failed = [0], not math.isfinite(warm_value)
@@ -202,9 +190,8 @@ class PlanSolver:
             iterations[0] += 1
 
         try:
-            low, high = self._bounds(aggregator.n_extra)
             tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
-            minimize_lbfgsb(objective, z0, low, high, maxiter=self.max_iterations,
+            minimize_lbfgsb(objective, z0, -self._high, self._high, maxiter=self.max_iterations,
                             maxfun=4 * self.max_iterations + 10, callback=count, **tolerance)
         except _Budget:
             pass
@@ -213,8 +200,7 @@ class PlanSolver:
         if best[1] is None:
             failed = True
             best = [warm_value, starts[0][1]]
-        z = best[1]
-        return PlanResult(plan=z[:n].copy(), extra=z[n:].copy(), value=float(best[0]),
+        return PlanResult(plan=best[1].copy(), value=float(best[0]),
                           warm_value=float(warm_value), iterations=iterations[0],
                           evaluations=evaluations, failed=failed,
                           solve_time=time.perf_counter() - start)
