@@ -152,12 +152,12 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
     done = store.done()
     ran = 0
     failed_agents: dict[str, int] = {}
-    bar = _progress(sum(1 for _ in _missing(config, done)), progress)
+    bar = progress_bar(sum(1 for _ in missing_pairs(config, done)), progress)
     try:
-        with closing(run_tasks(iter_tasks(config, _missing(config, done)), backend,
+        with closing(run_tasks(iter_tasks(config, missing_pairs(config, done)), backend,
                                workers=workers, dask=dask)) as outcomes:
             for outcome in outcomes:
-                ran += _store(store, outcome.record, outcome.trajectory, failed_agents, bar)
+                ran += store_outcome(store, outcome.record, outcome.trajectory, failed_agents, bar)
     finally:
         bar.close()
     for agent, count in failed_agents.items():
@@ -167,15 +167,17 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
                      skipped=len(done), failed_total=failed_total, notes=tuple(notes))
 
 
-def _missing(config: RunConfig, done: set[tuple[str, int]]) -> Iterator[tuple[str, int]]:
-    """The (agent, episode) pairs of ``config`` without a record, episode by episode."""
+def missing_pairs(config: RunConfig, done: set[tuple[str, int]]) -> Iterator[tuple[str, int]]:
+    """The (agent, episode) pairs of ``config`` without a record in ``done``, episode by
+    episode (what a resumed run or sweep cell still has to run)."""
     return ((a, e) for e in range(config.episodes) for a in config.agents if (a, e) not in done)
 
 
-def _store(store: ResultsStore, rec: dict[str, Any], trajectory: Trajectory | None,
-           failed_agents: dict[str, int], bar: Any) -> int:
-    """Store one outcome (1) or skip a duplicate (0); the first error of each agent is
-    written out, not all."""
+def store_outcome(store: ResultsStore, rec: dict[str, Any], trajectory: Trajectory | None,
+                  failed_agents: dict[str, int], bar: Any) -> int:
+    """Store one outcome's record and trajectory in ``store``: 1, or 0 for a duplicate.
+    Counts failures per agent in ``failed_agents`` and writes the first error of each
+    agent (not all) through ``bar``, the :func:`progress_bar`, which it advances."""
     if not store.add(rec, trajectory):
         return 0
     if rec["status"] != "ok":
@@ -187,5 +189,7 @@ def _store(store: ResultsStore, rec: dict[str, Any], trajectory: Trajectory | No
     return 1
 
 
-def _progress(total: int, enabled: bool) -> Any:
+def progress_bar(total: int, enabled: bool) -> Any:
+    """The progress display of ``total`` episodes (:func:`riskmpc.evaluation.logs.progress`);
+    a silent one when disabled or when nothing is left to run."""
     return logs.progress(total, enabled and total > 0)

@@ -49,7 +49,8 @@ from riskmpc.evaluation.overrides import (OverrideError, key_path, parse_value,
 from riskmpc.evaluation.agent_builder import check_agents
 from riskmpc.evaluation.presets import PresetError, RunConfig, parse_run_config
 from riskmpc.evaluation.provenance import SessionRecorder
-from riskmpc.evaluation.runner import RunAborted, _missing, _progress, _store, os_error_message
+from riskmpc.evaluation.runner import (RunAborted, missing_pairs, os_error_message, progress_bar,
+                                      store_outcome)
 from riskmpc.evaluation.store import ResultsStore, StoreError, write_atomic
 
 INDEX = "sweep.json"
@@ -279,7 +280,7 @@ def _cell_store(root: Path, config: RunConfig, resume: bool) -> ResultsStore:
 def _cell_tasks(plan: SweepPlan, stores: dict[str, ResultsStore]) -> Iterator[Task]:
     """The missing tasks, cell by cell, each marked with its cell."""
     for cell in plan.cells:
-        keys = _missing(cell.config, stores[cell.name].done())
+        keys = missing_pairs(cell.config, stores[cell.name].done())
         for task in iter_tasks(cell.config, keys):
             yield dataclasses.replace(task, cell=cell.name)
 
@@ -288,17 +289,17 @@ def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: s
          workers: int | None, dask: DaskConnection | None, progress: bool,
          log: Callable[[str], None]) -> SweepResult:
     skipped = sum(len(s.done()) for s in stores.values())
-    total = sum(1 for c in plan.cells for _ in _missing(c.config, stores[c.name].done()))
+    total = sum(1 for c in plan.cells for _ in missing_pairs(c.config, stores[c.name].done()))
     ran = 0
     failed_agents: dict[str, int] = {}
-    bar = _progress(total, progress)
+    bar = progress_bar(total, progress)
     try:
         with closing(run_tasks(_cell_tasks(plan, stores), backend, workers=workers,
                                dask=dask)) as outcomes:
             for outcome in outcomes:
                 record = dict(outcome.record)
                 cell = record.pop("cell")
-                ran += _store(stores[cell], record, outcome.trajectory, failed_agents, bar)
+                ran += store_outcome(stores[cell], record, outcome.trajectory, failed_agents, bar)
     finally:
         bar.close()
     for agent, count in failed_agents.items():
