@@ -217,19 +217,19 @@ def test_a_parameter_change_is_detected_and_forgetting_explains_the_rest():
                             model.prior_high)
 
 
-@pytest.mark.parametrize("name", ["nominal", "risk-averse"])
+@pytest.mark.parametrize("name", ["nominal", "risk-averse", "stochastic", "cvar"])
 def test_a_learner_recovers_outside_the_prior_and_balances(name):
     from riskmpc.evaluation.seeding import episode_seeds
 
     settled = 0
-    for episode in (0, 1, 2):  # the outside preset's first episodes (~90 % of them settle)
+    for episode in (0, 1, 2):  # the outside preset's first episodes (8 s, as the preset)
         seeds = episode_seeds(0, episode)
-        env = make(params=(0.6, 0.2))
+        env = make(params=(0.6, 0.2), max_episode_steps=160)
         obs, _ = env.reset(seed=seeds.env)
         agent = make_agent(name, env.unwrapped.model)
         agent.reset(obs, seed=seeds.agent)
         angles = []
-        for _ in range(100):
+        for _ in range(160):
             obs = env.step(agent.act(obs))[0]
             angles.append(obs[2])
         d = agent.diagnostics()
