@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -120,6 +121,10 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     env = gym.make("riskmpc/HiddenCartPole-v0", params=(0.2, 0.5))
     ```
 
+    ``gym.make_vec("riskmpc/HiddenCartPole-v0", num_envs=N)`` steps N of them as one batch
+    (:class:`~riskmpc.envs.vector.HiddenCartPoleVectorEnv`, bit-identical to N single envs
+    under ``SyncVectorEnv``).
+
     ## Version History
 
     * v0: initial version, the paper's settings; task settings ``force_limit``,
@@ -139,33 +144,17 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
                  params: tuple[float, float] | CartPoleParams | None = None,
                  param_schedule: Any = None,
                  model: CartPoleModel | None = None) -> None:
-        if force_limit is not None:
-            force_limit = _positive("force_limit", force_limit)
-        overrides = {k: v for k, v in (("mass_bounds", mass_bounds),
-                                       ("length_bounds", length_bounds),
-                                       ("noise_std", noise_std),
-                                       ("force_bound", force_limit),
-                                       ("track_limit", track_limit)) if v is not None}
-        if model is not None and overrides:
-            names = sorted("force_limit" if k == "force_bound" else k for k in overrides)
-            raise ValueError(f"give either model or {names}, not both")
-        self.model: CartPoleModel = model if model is not None else CartPoleModel(**overrides)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} "
-                             f"or None, got {render_mode!r}")
-        if not isinstance(terminate_on_track_limit, (bool, np.bool_)):
-            raise ValueError("terminate_on_track_limit must be True or False, got "
-                             f"{terminate_on_track_limit!r}")
-        if terminate_on_track_limit and self.model.track_limit is None:
-            raise ValueError("terminate_on_track_limit needs a track_limit [m]")
+        settings = TaskSettings.parse(
+            self.metadata["render_modes"], render_mode, mass_bounds=mass_bounds,
+            length_bounds=length_bounds, noise_std=noise_std, force_limit=force_limit,
+            track_limit=track_limit, terminate_on_track_limit=terminate_on_track_limit,
+            params=params, param_schedule=param_schedule, model=model)
+        self.model: CartPoleModel = settings.model
         self.render_mode = render_mode
-        self.terminate_on_track_limit = bool(terminate_on_track_limit)
-        self._fixed_params = None if params is None else _as_params(params, "params")
-        self.param_schedule = None if param_schedule is None else ParamSchedule.parse(param_schedule)
-        bound = np.float32(self.model.force_bound)
-        self.action_space = spaces.Box(-bound, bound, shape=(1,), dtype=np.float32)
-        big = np.finfo(np.float64).max  # unbounded state; finite bounds keep the checkers quiet
-        self.observation_space = spaces.Box(-big, big, shape=(4,), dtype=np.float64)
+        self.terminate_on_track_limit = settings.terminate_on_track_limit
+        self._fixed_params = settings.params
+        self.param_schedule = settings.param_schedule
+        self.action_space, self.observation_space = settings.spaces()
         self._state: tuple[float, float, float, float] | None = None
         self._params: CartPoleParams | None = None
         self._initial_params: CartPoleParams | None = None
@@ -192,40 +181,17 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     def params_in_prior(self) -> bool:
         """Whether every true theta of the episode (the schedule's too) lies inside the
         model's prior support."""
-        thetas = [self.initial_params.as_array()]
-        if self.param_schedule is not None:
-            thetas += [p.as_array() for _, p in self.param_schedule.changes]
-        return bool(np.all(self.model.in_support(np.array(thetas))))
+        return in_prior(self.model, self.initial_params, self.param_schedule)
 
     # --- Gymnasium API ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Start an episode; ``options`` may hold ``params`` (m, l) and ``initial_state`` (4,)."""
-        if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-                raise ValueError(f"seed must be an integer or None, got {seed!r}")
-            seed = int(seed)
-        super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"params", "initial_state"}
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; "
-                             "allowed: 'params', 'initial_state'")
-        if options.get("params") is not None:
-            params = _as_params(options["params"], "options['params']")
-        elif self._fixed_params is not None:
-            params = self._fixed_params
-        else:
-            m, l = self.model.sample_prior(self.np_random)
-            params = CartPoleParams(float(m), float(l))
-        x0 = options.get("initial_state")
-        if x0 is None:
-            state = (0.0, 0.0, 0.0, 0.0)
-        else:
-            arr = np.asarray(x0, dtype=float)
-            if arr.shape != (4,) or not np.all(np.isfinite(arr)):
-                raise ValueError(f"options['initial_state'] must be 4 finite numbers, got {x0!r}")
-            state = tuple(float(v) for v in arr)
+        super().reset(seed=_as_seed(seed))
+        options = _reset_options(options, RESET_OPTIONS)
+        params = episode_params(options.get("params"), self._fixed_params, self.model,
+                                self.np_random)
+        state = initial_state(options.get("initial_state"))
         self._params = self._initial_params = params
         self._state, self._steps = state, 0
         if self.render_mode == "human":
@@ -243,7 +209,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             self._params = self.param_schedule.at(self._steps * self.model.dt) or self._initial_params
         m, l = self._params.mass, self._params.length
         model = self.model
-        cost = model.stage_cost_scalar(self._state, u)
+        cost = model.stage_cost_scalar(self._state, u)  # reward -c(x_k, u_k): state before the step
         nxt = rk4_step_scalar(self._state, u, m, l, model.dt, model.cart_mass, model.gravity)
         if model.noise_std > 0.0:
             nxt = np.add(nxt, model.noise_std * self.np_random.standard_normal(4))
@@ -252,10 +218,9 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             raise FloatingPointError(f"the state became non-finite: {obs}")
         self._state = tuple(obs.tolist())
         self._steps += 1
-        track = model.track_limit
-        off_track = track is not None and abs(self._state[0]) > track
+        angle, off_track = model.violations(self._state[0], self._state[2])
         info = {"stage_cost": float(cost),
-                "constraint_violation": bool(abs(self._state[2]) > math.pi),
+                "constraint_violation": bool(angle),
                 "track_violation": off_track,
                 "action_clipped": u != u_raw,
                 "applied_force": u}
@@ -281,6 +246,111 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+RESET_OPTIONS = ("params", "initial_state")
+
+
+@dataclass(frozen=True)
+class TaskSettings:
+    """The plant and task of a :class:`HiddenCartPoleEnv` (and of each env of its vector
+    env), checked once: the public ``model``, ``terminate_on_track_limit``, the fixed
+    ``params`` (or None: drawn from the prior) and the hidden ``param_schedule``."""
+
+    model: CartPoleModel
+    terminate_on_track_limit: bool
+    params: CartPoleParams | None
+    param_schedule: ParamSchedule | None
+
+    #: The constructor's keyword arguments that :meth:`parse` takes.
+    KEYWORDS = ("mass_bounds", "length_bounds", "noise_std", "force_limit", "track_limit",
+                "terminate_on_track_limit", "params", "param_schedule", "model")
+
+    @classmethod
+    def parse(cls, render_modes: list[str], render_mode: str | None, *,
+              mass_bounds: tuple[float, float] | None = None,
+              length_bounds: tuple[float, float] | None = None, noise_std: float | None = None,
+              force_limit: float | None = None, track_limit: float | None = None,
+              terminate_on_track_limit: bool = False, params: Any = None,
+              param_schedule: Any = None, model: CartPoleModel | None = None) -> TaskSettings:
+        """The constructor's arguments checked (``ValueError`` naming the bad one)."""
+        if force_limit is not None:
+            force_limit = _positive("force_limit", force_limit)
+        overrides = {k: v for k, v in (("mass_bounds", mass_bounds),
+                                       ("length_bounds", length_bounds),
+                                       ("noise_std", noise_std),
+                                       ("force_bound", force_limit),
+                                       ("track_limit", track_limit)) if v is not None}
+        if model is not None and overrides:
+            names = sorted("force_limit" if k == "force_bound" else k for k in overrides)
+            raise ValueError(f"give either model or {names}, not both")
+        model = model if model is not None else CartPoleModel(**overrides)
+        if render_mode is not None and render_mode not in render_modes:
+            raise ValueError(f"render_mode must be one of {render_modes} or None, got {render_mode!r}")
+        if not isinstance(terminate_on_track_limit, (bool, np.bool_)):
+            raise ValueError("terminate_on_track_limit must be True or False, got "
+                             f"{terminate_on_track_limit!r}")
+        if terminate_on_track_limit and model.track_limit is None:
+            raise ValueError("terminate_on_track_limit needs a track_limit [m]")
+        return cls(model, bool(terminate_on_track_limit),
+                   None if params is None else _as_params(params, "params"),
+                   None if param_schedule is None else ParamSchedule.parse(param_schedule))
+
+    def spaces(self) -> tuple[spaces.Box, spaces.Box]:
+        """``(action space, observation space)`` of one env: ``Box(-F, F, (1,), float32)``
+        with F the force limit, and the unbounded state ``Box((4,), float64)``."""
+        bound = np.float32(self.model.force_bound)
+        big = np.finfo(np.float64).max  # unbounded state; finite bounds keep the checkers quiet
+        return (spaces.Box(-bound, bound, shape=(1,), dtype=np.float32),
+                spaces.Box(-big, big, shape=(4,), dtype=np.float64))
+
+
+def episode_params(option: Any, fixed: CartPoleParams | None, model: CartPoleModel,
+                   rng: np.random.Generator) -> CartPoleParams:
+    """The true theta of a new episode: the reset option ``params`` if given, else the
+    constructor's fixed ``params``, else a draw from the model's prior with ``rng``."""
+    if option is not None:
+        return _as_params(option, "options['params']")
+    if fixed is not None:
+        return fixed
+    m, l = model.sample_prior(rng)
+    return CartPoleParams(float(m), float(l))
+
+
+def initial_state(x0: Any) -> tuple[float, float, float, float]:
+    """The reset option ``initial_state`` checked, or the pole hanging down at rest."""
+    if x0 is None:
+        return (0.0, 0.0, 0.0, 0.0)
+    arr = np.asarray(x0, dtype=float)
+    if arr.shape != (4,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"options['initial_state'] must be 4 finite numbers, got {x0!r}")
+    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+
+
+def in_prior(model: CartPoleModel, initial: CartPoleParams, schedule: ParamSchedule | None) -> bool:
+    """Whether the episode's every true theta (``initial`` and the schedule's) lies in the
+    model's prior support."""
+    thetas = [initial.as_array()]
+    if schedule is not None:
+        thetas += [p.as_array() for _, p in schedule.changes]
+    return bool(np.all(model.in_support(np.array(thetas))))
+
+
+def _as_seed(seed: Any) -> int | None:
+    if seed is not None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise ValueError(f"seed must be an integer or None, got {seed!r}")
+        seed = int(seed)
+    return seed
+
+
+def _reset_options(options: dict[str, Any] | None, allowed: tuple[str, ...]) -> dict[str, Any]:
+    options = dict(options or {})
+    unknown = set(options) - set(allowed)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; "
+                         f"allowed: {', '.join(repr(a) for a in allowed)}")
+    return options
 
 
 def _as_params(value: Any, name: str) -> CartPoleParams:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -201,9 +202,8 @@ class CartPoleModel:
                                  gravity=self.gravity)
 
     def _cost(self, p, p_dot, q, q_dot, u):
-        w, t = self.state_weights, self.target
-        return (w[0] * (p - t[0]) ** 2 + w[1] * (p_dot - t[1]) ** 2 + w[2] * (q - t[2]) ** 2
-                + w[3] * (q_dot - t[3]) ** 2 + self.control_weight * u * u)
+        return stage_cost_terms(p, p_dot, q, q_dot, u, self.state_weights, self.target,
+                                self.control_weight)
 
     def stage_cost(self, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
         """Paper's ``c(x, u) = (x - x*)^T Q (x - x*) + R u^2``; ``x: (..., 4)``, ``u: (...)``."""
@@ -213,3 +213,40 @@ class CartPoleModel:
     def stage_cost_scalar(self, x: tuple[float, float, float, float], u: float) -> float:
         """:meth:`stage_cost` for one state in Python floats (the environment's fast path)."""
         return self._cost(x[0], x[1], x[2], x[3], u)
+
+    # --- constraints -------------------------------------------------------------------
+    def violations(self, p: Any, q: Any) -> tuple[Any, Any]:
+        """``(|q| > pi, |p| > track_limit)`` for cart positions ``p`` [m] and pole angles ``q``
+        [rad], Python floats or arrays: the angle constraint and the track (always False
+        without a track limit). What the env counts in ``info`` after every step."""
+        return constraint_flags(p, q, self.track_bound)
+
+    @property
+    def track_bound(self) -> float:
+        """``track_limit`` [m], or ``inf`` for the paper's unbounded track."""
+        return math.inf if self.track_limit is None else self.track_limit
+
+
+def constraint_flags(p: Any, q: Any, track_bound: float) -> tuple[Any, Any]:
+    """``(|q| > pi, |p| > track_bound)``: the angle constraint and the track's
+    (``track_bound = inf``: none), for any arithmetic type (floats, arrays, numba); the
+    one source of :meth:`CartPoleModel.violations`."""
+    return abs(q) > math.pi, abs(p) > track_bound
+
+
+def stage_cost_terms(p: Any, p_dot: Any, q: Any, q_dot: Any, u: Any,
+                     weights: tuple[float, float, float, float],
+                     target: tuple[float, float, float, float], control_weight: float,
+                     two: Any = 2) -> Any:
+    """The paper's ``c(x, u) = (x - x*)^T Q (x - x*) + R u^2`` from the state components, the
+    diagonal of Q (``weights``), ``x*`` (``target``) and R; any arithmetic type (Python
+    floats, NumPy arrays, numba). The one source of :meth:`CartPoleModel.stage_cost`.
+
+    ``two`` is the squares' exponent. Python's ``float ** 2`` is libm's ``pow(d, 2.0)``,
+    which rounds differently from ``d * d`` in about one case in a thousand; a compiled
+    kernel that must give the env's numbers bit for bit passes ``two = 2.0`` at run time,
+    so that the compiler cannot fold the power into ``d * d`` and calls libm's ``pow`` too.
+    """
+    w, t = weights, target
+    return (w[0] * (p - t[0]) ** two + w[1] * (p_dot - t[1]) ** two + w[2] * (q - t[2]) ** two
+            + w[3] * (q_dot - t[3]) ** two + control_weight * u * u)
