@@ -6,7 +6,9 @@ its seeds, its agent configs), after one untimed warm-up episode that compiles t
 kernels. Wall time is ``time.perf_counter``; CPU time is this thread's
 ``time.thread_time`` (what the step costs when the machine is shared: it leaves out the
 time the process waits for a core). The env figure compares our RK4 cart-pole with
-Gymnasium's Euler ``CartPole-v1`` in the same run.
+Gymnasium's Euler ``CartPole-v1`` in the same run; the vector-env figure compares our
+native vector env (``gym.make_vec``) with 8 single envs stepped in a loop, Gymnasium's
+``SyncVectorEnv`` of them and ``CartPole-v1``'s native vector env, alternated in one run.
 
     from riskmpc.evaluation.bench import bench_agents, env_throughput
     rows, skipped = bench_agents(["default", "paper"], ["nominal", "risk-averse"], episodes=3)
@@ -141,6 +143,86 @@ def env_throughput(steps: int = 20000, repeats: int = 7, seed: int = 0) -> dict[
         b = steps_per_second(wrap(gym.make("CartPole-v1")), theirs, repeats)
         rows[label] = {"riskmpc_steps_per_s": a, "cartpole_v1_steps_per_s": b, "ratio": a / b}
     return rows
+
+
+#: Labels of :func:`vector_throughput`'s rows, by kind.
+VECTOR, SINGLES, SYNC, CARTPOLE = ("riskmpc vector N={n}", "riskmpc {n} single envs, loop",
+                                   "riskmpc SyncVectorEnv N={n}", "CartPole-v1 vector N={n}")
+
+
+def vector_throughput(steps: int = 20000, repeats: int = 7, seed: int = 0,
+                      sizes: tuple[int, ...] = (8, 64), singles: int = 8) -> dict[str, Any]:
+    """Env steps/s (transitions of all envs together) of ``riskmpc/HiddenCartPole-v0``'s
+    native vector env at each of ``sizes``, of ``singles`` single envs (``gym.make``)
+    stepped in a Python loop, of ``SyncVectorEnv`` over as many, and of ``CartPole-v1``'s
+    native vector env with as many: ``{"steps_per_s": {label: median}, "ratios": {label:
+    median over the runs of the run's rate / the single envs' rate}, ...}``.
+
+    Each timed run makes ``steps`` env steps (random forces / pushes, the same for every
+    run); the variants are alternated within each of the ``repeats`` rounds, after one
+    untimed warm-up round (numba loads or compiles the kernel), so that a change of load
+    reaches them alike. Episodes end and autoreset as they do (100 steps; CartPole-v1 when
+    it falls)."""
+    rng = np.random.default_rng(seed)
+    runs: dict[str, Any] = {}
+    for n in sizes:
+        runs[VECTOR.format(n=n)] = _batched(
+            gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point"),
+            rng.uniform(-10, 10, (max(1, steps // n), n, 1)).astype(np.float32))
+    forces = rng.uniform(-10, 10, (max(1, steps // singles), singles, 1)).astype(np.float32)
+    runs[SINGLES.format(n=singles)] = _looped([gym.make(ENV_ID) for _ in range(singles)], forces)
+    runs[SYNC.format(n=singles)] = _batched(
+        gym.make_vec(ENV_ID, num_envs=singles, vectorization_mode="sync"), forces)
+    runs[CARTPOLE.format(n=singles)] = _batched(
+        gym.make_vec("CartPole-v1", num_envs=singles, vectorization_mode="vector_entry_point"),
+        rng.integers(0, 2, (max(1, steps // singles), singles)))
+    for run in runs.values():
+        run(0, 2)  # warm-up
+    rates: dict[str, list[float]] = {label: [] for label in runs}
+    for r in range(repeats):
+        for label, run in runs.items():
+            rates[label].append(run(r, None))
+    base = np.array(rates[SINGLES.format(n=singles)])
+    return {"env_steps_per_run": steps, "repeats": repeats, "singles": singles,
+            "steps_per_s": {k: float(np.median(v)) for k, v in rates.items()},
+            "ratios": {k: float(np.median(np.array(v) / base)) for k, v in rates.items()}}
+
+
+def _batched(env: Any, actions: np.ndarray):
+    """A timed run of a vector env over ``actions (steps, n, ...)``: env steps/s."""
+    def run(seed: int, limit: int | None) -> float:
+        env.reset(seed=seed)
+        batch = actions[:limit]
+        start = time.perf_counter()
+        for a in batch:
+            env.step(a)
+        return batch.shape[0] * batch.shape[1] / (time.perf_counter() - start)
+    return run
+
+
+def _looped(envs: list[gym.Env], actions: np.ndarray):
+    """A timed run of single envs stepped one after the other, each reset when its episode
+    ends: env steps/s."""
+    def run(seed: int, limit: int | None) -> float:
+        for i, env in enumerate(envs):
+            env.reset(seed=seed + i)
+        batch = actions[:limit]
+        start = time.perf_counter()
+        for a in batch:
+            for env, ai in zip(envs, a):
+                _, _, terminated, truncated, _ = env.step(ai)
+                if terminated or truncated:
+                    env.reset()
+        return batch.shape[0] * batch.shape[1] / (time.perf_counter() - start)
+    return run
+
+
+def vector_table(figures: dict[str, Any]) -> str:
+    """The figures of :func:`vector_throughput` as a text table."""
+    lines = [f"{'':34s} {'env steps/s':>14s} {'vs ' + str(figures['singles']) + ' singles':>18s}"]
+    for label, rate in figures["steps_per_s"].items():
+        lines.append(f"{label:34s} {rate:12,.0f}/s {figures['ratios'][label]:17.2f}x")
+    return "\n".join(lines)
 
 
 def agent_table(rows: dict[str, dict[str, dict]]) -> str:
