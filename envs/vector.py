@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numba
 import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -27,13 +26,14 @@ from numpy.typing import NDArray
 from riskmpc.envs import dynamics
 from riskmpc.envs.cartpole import (RESET_OPTIONS, TaskSettings, _as_params, _as_seed,
                                    _reset_options, episode_params, in_prior, initial_state)
+from riskmpc.jit import jit
 from riskmpc.envs.model import (CartPoleModel, CartPoleParams, constraint_flags,
                                 stage_cost_terms)
 
-# The project's kernel flags (riskmpc.agents.jit, which envs may not import): strict IEEE
-# arithmetic, so that the compiled step rounds as the Python one does, cold cache or warm.
-_jit = numba.njit(cache=True, error_model="numpy", fastmath=False)
-_inline = numba.njit(cache=True, error_model="numpy", fastmath=False, inline="always")
+# The project's kernel flags (riskmpc.jit): strict IEEE arithmetic, so that the compiled
+# step rounds as the Python one does, cold cache or warm.
+_jit = jit
+_inline = jit(inline=True)
 _accelerations = _inline(dynamics.accelerations)
 _rk4_components = _inline(dynamics.rk4_components)
 _stage_cost_terms = _inline(stage_cost_terms)

@@ -12,7 +12,7 @@ import pytest
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import ParticleFilter
 from riskmpc.agents.estimation import kernels
-from riskmpc.agents.jit import jit
+from riskmpc.jit import jit
 from riskmpc.envs.model import CartPoleModel
 
 MODEL = CartPoleModel()

@@ -3,7 +3,7 @@ numba's kernels are compiled afresh (an empty ``NUMBA_CACHE_DIR``) or loaded fro
 cache, and on the serial backend and the process backend (a fresh ``riskmpc evaluate``
 whose fork server preloads the run's agents).
 
-The kernels are compiled with strict IEEE arithmetic (:mod:`riskmpc.agents.jit`); with
+The kernels are compiled with strict IEEE arithmetic (:mod:`riskmpc.jit`); with
 fast-math the cold and warm runs of this test differed (tube episode 0: 8037 vs 3383).
 """
 

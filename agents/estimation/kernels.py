@@ -23,7 +23,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from riskmpc.agents.jit import jit
+from riskmpc.jit import jit
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
 

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import expit
 
-from riskmpc.agents.jit import jit
+from riskmpc.jit import jit
 
 _KINDS = {"mean": 0, "max": 1, "cvar": 2}
 

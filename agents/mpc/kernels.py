@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from riskmpc.agents.jit import jit
+from riskmpc.jit import jit
 from riskmpc.envs import dynamics
 
 W_Q = 0          # 4 entries: diagonal of Q
