@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from riskmpc.agents.jit import jit
+from riskmpc.jit import jit
 
 _KINDS = {"mean": 0, "max": 1, "cvar": 2}
 
