@@ -172,23 +172,26 @@ def failed_outcome(task: Task, error: str) -> Outcome:
 
 class _Recording:
     """The observer of :func:`run_episode` that records the trajectory: the new state,
-    the env's info and the agent's diagnostics after every step."""
+    the env's info, the agent's diagnostics and the true theta of the step (the env's
+    hidden one, which a ``param_schedule`` changes) after every step."""
 
-    def __init__(self, agent: Agent, x0: NDArray[np.float64], theta_true: NDArray[np.float64]) -> None:
+    def __init__(self, agent: Agent, env: gym.Env, x0: NDArray[np.float64],
+                 theta_true: NDArray[np.float64]) -> None:
         self.agent, self.recorder = agent, TrajectoryRecorder(x0, theta_true)
+        self.env = env.unwrapped
         self.diagnostics: Diagnostics = {}
 
     def __call__(self, step: Step) -> None:
         self.diagnostics = self.agent.diagnostics() or {}
         self.recorder.add(state=step.next_observation, info=step.info,
                           diagnostics=self.diagnostics, act_time=step.act_time,
-                          step_time=step.env_time)
+                          step_time=step.env_time, theta=self.env.hidden_params.as_array())
 
 
 def _rollout(agent: Agent, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
              agent_seed: int) -> tuple[Trajectory, bool]:
     """The episode's trajectory and whether the agent reports an ambiguity set."""
-    recording = _Recording(agent, obs, theta_true)
+    recording = _Recording(agent, env, obs, theta_true)
     run_episode(env, agent, obs, seed=agent_seed, observers=[recording])
     theta_final = env.unwrapped.hidden_params.as_array()  # differs with a param_schedule
     region = recording.diagnostics.get("credible_region")

@@ -145,8 +145,9 @@ def _held_to_end(ok: np.ndarray, window: int) -> bool:
 
 
 def estimation_errors(traj: Trajectory) -> np.ndarray:
-    """``||theta_hat_k - theta*||_2`` for k = 1..T, shape ``(T,)`` (NaN without estimates)."""
-    return np.linalg.norm(traj.estimate - traj.theta_true, axis=-1)
+    """``||theta_hat_k - theta*_k||_2`` for k = 1..T, shape ``(T,)``, against the true theta
+    of each step (it changes with a ``param_schedule``); NaN without estimates."""
+    return np.linalg.norm(traj.estimate - traj.theta_path, axis=-1)
 
 
 def identifiability(traj: Trajectory, model: CartPoleModel) -> tuple[float, float]:

@@ -217,7 +217,8 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
                 ax.fill_between(t, traj.estimate_low[:, col], traj.estimate_high[:, col],
                                 color=color(agent), alpha=0.25, label="credible box")
             ax.plot(t, traj.estimate[:, col], color=color(agent), label="estimate")
-            ax.axhline(traj.theta_true[col], color="k", ls="--", lw=1.0, label="true")
+            ax.plot(t, traj.theta_path[:, col], color="k", ls="--", lw=1.0, label="true",
+                    drawstyle="steps-pre")  # theta_path[k] holds during step k
             ax.set_ylabel(f"{agent}\n{name} [{unit}]")
             ax.grid(alpha=0.3)
     for ax in axes[-1]:

@@ -50,7 +50,8 @@ def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence
         recorder = TrajectoryRecorder(obs, env.unwrapped.hidden_params.as_array())
         run_episode(env, agent, obs, seed=int(seed), observers=[
             lambda step: recorder.add(state=step.next_observation, info=step.info,
-                                      diagnostics={}, act_time=step.act_time, step_time=0.0)])
+                                      diagnostics={}, act_time=step.act_time, step_time=0.0,
+                                      theta=env.unwrapped.hidden_params.as_array())])
         metrics = episode_metrics(recorder.finish(covered=None), env.unwrapped.model.dt)
         rows.append([metrics[k] for k in EPISODE_KEYS])
     env.close()

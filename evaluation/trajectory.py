@@ -37,6 +37,8 @@ class Trajectory:
         act_time, step_time: ``(T,)`` wall time of ``agent.act`` and ``env.step`` [s].
         theta_true: ``(2,)`` the episode's true (m [kg], l [m]) at its start.
         theta_final: ``(2,)`` the true theta at its end (differs with a ``param_schedule``).
+        theta_path: ``(T, 2)`` the true theta in force during step k (constant unless the
+            task has a ``param_schedule``).
         covered: ``()`` 1.0 / 0.0 whether the final credible region contains theta_true,
             NaN if the agent has none.
     """
@@ -62,6 +64,7 @@ class Trajectory:
     step_time: NDArray[np.float64]
     theta_true: NDArray[np.float64]
     theta_final: NDArray[np.float64]
+    theta_path: NDArray[np.float64]
     covered: NDArray[np.float64]
 
     #: Arrays that hold wall-clock times: they differ between runs, nothing else may.
@@ -74,10 +77,12 @@ class Trajectory:
     @classmethod
     def from_arrays(cls, arrays: Any) -> "Trajectory":
         """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``). Fields missing from
-        a file written before they existed are NaN (``theta_final``: ``theta_true``)."""
+        a file written before they existed are NaN (``theta_final``: ``theta_true``;
+        ``theta_path``: ``theta_true`` at every step)."""
         names = set(arrays.files if hasattr(arrays, "files") else arrays)
         steps = len(np.asarray(arrays["actions"]))
         missing = {"theta_final": lambda: np.asarray(arrays["theta_true"]),
+                   "theta_path": lambda: np.tile(np.asarray(arrays["theta_true"]), (steps, 1)),
                    **{k: lambda: np.full(steps, np.nan)
                       for k in ("track_violations", *SCALAR_DIAGNOSTICS)}}
         return cls(**{f.name: np.asarray(arrays[f.name]) if f.name in names
@@ -93,11 +98,14 @@ class TrajectoryRecorder:
         self._theta = np.asarray(theta_true, dtype=float)
         self._rows: dict[str, list[Any]] = {k: [] for k in (
             "actions", "stage_costs", "violations", "track_violations", "act_time", "step_time",
-            *VECTOR_DIAGNOSTICS, *SCALAR_DIAGNOSTICS)}
+            "theta_path", *VECTOR_DIAGNOSTICS, *SCALAR_DIAGNOSTICS)}
 
     def add(self, *, state: NDArray[np.float64], info: dict[str, Any],
-            diagnostics: dict[str, Any], act_time: float, step_time: float) -> None:
-        """Record step k: the new state x_{k+1}, the env's info and the agent's diagnostics."""
+            diagnostics: dict[str, Any], act_time: float, step_time: float,
+            theta: NDArray[np.float64] | None = None) -> None:
+        """Record step k: the new state x_{k+1}, the env's info, the agent's diagnostics
+        and ``theta (2,)``, the true theta the step was simulated with (None: the one the
+        episode started with)."""
         self._states.append(np.array(state, dtype=float))  # a copy: agents may reuse arrays
         rows = self._rows
         rows["actions"].append(float(info["applied_force"]))
@@ -106,6 +114,7 @@ class TrajectoryRecorder:
         rows["track_violations"].append(float(bool(info.get("track_violation", False))))
         rows["act_time"].append(act_time)
         rows["step_time"].append(step_time)
+        rows["theta_path"].append(self._theta if theta is None else np.asarray(theta, dtype=float))
         for key in VECTOR_DIAGNOSTICS:
             rows[key].append(_vector(diagnostics.get(key)))
         for key in SCALAR_DIAGNOSTICS:
@@ -117,7 +126,7 @@ class TrajectoryRecorder:
         theta* (None: the agent has no region); ``theta_final``: the true theta at the
         end (None: the one it started with)."""
         arrays = {k: np.array(v, dtype=float) for k, v in self._rows.items()}
-        for key in VECTOR_DIAGNOSTICS:
+        for key in ("theta_path", *VECTOR_DIAGNOSTICS):
             arrays[key] = arrays[key].reshape(-1, 2)
         final = self._theta if theta_final is None else np.asarray(theta_final, dtype=float)
         return Trajectory(states=np.array(self._states), theta_true=self._theta, theta_final=final,

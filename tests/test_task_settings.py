@@ -146,6 +146,28 @@ def test_presets_take_the_task_settings_and_check_them():
             parse_run_config("t", {"agents": ["nominal"], "env": env})
 
 
+def test_a_recorded_episode_follows_the_schedule_and_so_do_its_errors(tmp_path):
+    from riskmpc.evaluation.episode import run_task, tasks_for
+    from riskmpc.evaluation.metrics import estimation_errors
+    from riskmpc.evaluation.trajectory import Trajectory
+
+    raw = {"agents": ["nominal"], "episodes": 1, "max_steps": 20,
+           "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.6]]]}}
+    config, _ = parse_run_config("t", raw)
+    outcome = run_task(tasks_for(config, [("nominal", 0)])[0])
+    np.savez(tmp_path / "t.npz", **outcome.trajectory.to_arrays())
+    with np.load(tmp_path / "t.npz") as npz:  # as stored and read back
+        traj = Trajectory.from_arrays(npz)
+    # steps 0-9 (t < 0.5 s) at the start's theta, steps 10-19 at the schedule's
+    np.testing.assert_array_equal(traj.theta_path[:10], np.tile([0.2, 0.5], (10, 1)))
+    np.testing.assert_array_equal(traj.theta_path[10:], np.tile([0.4, 0.6], (10, 1)))
+    np.testing.assert_array_equal(traj.theta_final, [0.4, 0.6])
+    np.testing.assert_allclose(estimation_errors(traj),
+                               np.linalg.norm(traj.estimate - traj.theta_path, axis=-1))
+    # the last error is the final metric's, against the theta at the end
+    assert estimation_errors(traj)[-1] == pytest.approx(outcome.record["metrics"]["estimation_error"])
+
+
 # --- the misspecification test -----------------------------------------------------------
 def random_forcing(theta, seed, steps=60):
     """Transitions of the env at ``theta`` under uniformly random forces."""
