@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -12,6 +12,9 @@ from numpy.typing import NDArray
 
 from riskmpc.envs.dynamics import rk4_step_scalar
 from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, _positive
+
+if TYPE_CHECKING:
+    from riskmpc.envs.rendering import CartPoleRenderer
 
 
 class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
@@ -141,6 +144,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
                  model: CartPoleModel | None = None) -> None:
         if force_limit is not None:
             force_limit = _positive("force_limit", force_limit)
+        overrides: dict[str, Any]  # the model's keyword arguments that were given
         overrides = {k: v for k, v in (("mass_bounds", mass_bounds),
                                        ("length_bounds", length_bounds),
                                        ("noise_std", noise_std),
@@ -170,7 +174,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self._params: CartPoleParams | None = None
         self._initial_params: CartPoleParams | None = None
         self._steps = 0
-        self._renderer = None
+        self._renderer: CartPoleRenderer | None = None
 
     # --- ground truth, for harnesses and oracles only --------------------------------
     @property
@@ -225,7 +229,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             arr = np.asarray(x0, dtype=float)
             if arr.shape != (4,) or not np.all(np.isfinite(arr)):
                 raise ValueError(f"options['initial_state'] must be 4 finite numbers, got {x0!r}")
-            state = tuple(float(v) for v in arr)
+            state = (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
         self._params = self._initial_params = params
         self._state, self._steps = state, 0
         if self.render_mode == "human":
@@ -234,20 +238,20 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     def step(self, action: Any) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
         """Apply force ``action`` [N] for dt; returns ``(obs, reward, terminated, truncated, info)``."""
-        if self._state is None:
+        if self._state is None or self._params is None:
             raise RuntimeError("step() called before reset(): call env.reset() first")
         u_raw = _as_force(action)
         bound = self.model.force_bound
         u = min(max(u_raw, -bound), bound)
         if self.param_schedule is not None:
-            self._params = self.param_schedule.at(self._steps * self.model.dt) or self._initial_params
+            self._params = self.param_schedule.at(self._steps * self.model.dt) or self.initial_params
         m, l = self._params.mass, self._params.length
         model = self.model
         cost = model.stage_cost_scalar(self._state, u)
         nxt = rk4_step_scalar(self._state, u, m, l, model.dt, model.cart_mass, model.gravity)
-        if model.noise_std > 0.0:
-            nxt = np.add(nxt, model.noise_std * self.np_random.standard_normal(4))
         obs = np.array(nxt, dtype=np.float64)
+        if model.noise_std > 0.0:
+            obs = obs + model.noise_std * self.np_random.standard_normal(4)
         if not np.all(np.isfinite(obs)):  # cannot happen for bounded forces; never hide it
             raise FloatingPointError(f"the state became non-finite: {obs}")
         self._state = tuple(obs.tolist())
@@ -269,7 +273,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             gym.logger.warn("render() called without a render_mode; "
                             'pass render_mode="rgb_array" or "human" to gym.make')
             return None
-        if self._state is None:
+        if self._state is None or self._params is None:
             raise RuntimeError("render() called before reset(): call env.reset() first")
         if self._renderer is None:
             from riskmpc.envs.rendering import CartPoleRenderer

@@ -76,7 +76,7 @@ class ParamSchedule:
             raise ValueError("param_schedule must be a list of (time [s], (m, l)) pairs, "
                              f"got {value!r}")
         changes: list[tuple[float, CartPoleParams]] = []
-        for i, entry in enumerate(value):  # type: ignore[attr-defined]
+        for i, entry in enumerate(value):
             try:
                 t, (m, l) = entry
                 time_s = float(t)

@@ -49,7 +49,7 @@ class CartPoleRenderer:
         return {"render_mode": self.render_mode, "fps": self.fps, "view_centre": self.view_centre}
 
     def __setstate__(self, state: dict[str, object]) -> None:
-        self.__init__(state["render_mode"], state["fps"])  # type: ignore[misc, arg-type]
+        self.__init__(state["render_mode"], state["fps"])  # type: ignore[misc]
         self.view_centre = float(state["view_centre"])  # type: ignore[arg-type]
 
     def follow(self, p: float) -> float:

@@ -21,13 +21,15 @@ import multiprocessing
 import os
 import re
 import signal
-from collections.abc import Iterable, Iterator
-from multiprocessing.context import BaseContext
-from typing import Any
+from collections.abc import Generator, Iterable, Iterator
+from typing import TYPE_CHECKING, Any
 
 from riskmpc.evaluation import lifeline
 from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
 from riskmpc.evaluation.workers import DEPTH, run_pool
+
+if TYPE_CHECKING:
+    from multiprocessing.context import ForkServerContext, SpawnContext
 
 BACKENDS = ("serial", "process", "dask")
 #: One thread per worker: the workers are the parallelism.
@@ -55,7 +57,7 @@ def check_backend(backend: str, workers: int | None, scheduler: str | None) -> N
 
 def run_tasks(tasks: Iterable[Task], backend: str = "process", *, workers: int | None = None,
               scheduler: str | None = None, dask: DaskConnection | None = None
-              ) -> Iterator[Outcome]:
+              ) -> Generator[Outcome, None, None]:
     """Run ``tasks`` on ``backend``; yields each :class:`Outcome` as it finishes.
 
     The returned iterator is a generator: a caller that stops before the end (an
@@ -77,9 +79,9 @@ def run_tasks(tasks: Iterable[Task], backend: str = "process", *, workers: int |
 
 
 def _run_dask_connected(tasks: Iterable[Task], dask: DaskConnection | None,
-                        scheduler: str | None, workers: int | None) -> Iterator[Outcome]:
+                        scheduler: str | None, workers: int | None) -> Generator[Outcome, None, None]:
     own = dask is None
-    connection = connect_dask(scheduler, workers) if own else dask
+    connection = connect_dask(scheduler, workers) if dask is None else dask
     try:
         yield from _run_dask(tasks, connection, workers or default_workers())
     finally:
@@ -113,7 +115,7 @@ def start_fork_server(agents: list[str]) -> None:
         os.environ.pop(warmup.VARIABLE, None)
 
 
-def fork_context(preload: list[str] | None = None) -> BaseContext:
+def fork_context(preload: list[str] | None = None) -> ForkServerContext | SpawnContext:
     """The multiprocessing context of the process backend, its fork server running.
 
     Workers fork from a server that has imported the harness (and ``preload``) once, for

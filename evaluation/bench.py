@@ -18,7 +18,7 @@ import dataclasses
 import os
 import platform
 import time
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -26,7 +26,7 @@ import numpy as np
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, UnknownAgentError,
                                      load_agent_class)
-from riskmpc.envs import ENV_ID
+from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
 from riskmpc.evaluation.episode import Task, build_task_agent, start_episode, tasks_for
 from riskmpc.evaluation.presets import RunConfig, load_run_config
 from riskmpc.evaluation.rollout import run_episode
@@ -47,7 +47,7 @@ def timed_episode(task: Task) -> np.ndarray:
     the oracle's ``params``) is the harness's
     (:func:`~riskmpc.evaluation.episode.run_task`), run by the same loop."""
     env, obs, theta_true, seeds = start_episode(task)
-    agent = build_task_agent(task, env.unwrapped.model, theta_true)
+    agent = build_task_agent(task, cast(HiddenCartPoleEnv, env.unwrapped).model, theta_true)
     times: list[tuple[float, float]] = []
     run_episode(env, agent, obs, seed=seeds.agent, cpu_time=True,
                 observers=[lambda step: times.append((step.act_time, step.act_cpu_time))])

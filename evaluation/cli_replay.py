@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from riskmpc.evaluation.logs import LOGGER
+
+if TYPE_CHECKING:
+    from riskmpc.evaluation.store import ResultsStore
 
 EXIT_BAD_INPUT = 2
 
@@ -40,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
 
-def _replay(args: argparse.Namespace, store_cls: type) -> int:
+def _replay(args: argparse.Namespace, store_cls: type[ResultsStore]) -> int:
     from riskmpc.envs.model import CartPoleModel
     from riskmpc.evaluation import replay
 
@@ -59,7 +63,8 @@ def _replay(args: argparse.Namespace, store_cls: type) -> int:
         raise ValueError(f"episode {args.episode} of {args.agent!r} failed ({record['error']}): "
                          "there is no trajectory to draw")
     env = store.config.get("env", {})
-    model = CartPoleModel(**{k: tuple(env[k]) for k in ("mass_bounds", "length_bounds") if k in env})
+    bounds: dict[str, Any] = {k: tuple(env[k]) for k in ("mass_bounds", "length_bounds") if k in env}
+    model = CartPoleModel(**bounds)
     fps = args.fps or 1.0 / model.dt
     title = f"{args.agent}, episode {args.episode}"
     n = replay.write(replay.frames(store.trajectory(record), model, title), args.out, fps)

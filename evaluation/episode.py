@@ -23,7 +23,7 @@ import time
 import traceback
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -33,7 +33,7 @@ import riskmpc.envs  # noqa: F401  (registers the environment in this process)
 from riskmpc.agents.base import Agent
 from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.registry import agent_traits, is_interrupt
-from riskmpc.envs import ENV_ID
+from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
 from riskmpc.evaluation.agent_builder import agent_class, build_agent
 from riskmpc.evaluation.metrics import episode_metrics
 from riskmpc.evaluation.presets import EnvSpec, RunConfig
@@ -103,10 +103,11 @@ def start_episode(task: Task) -> tuple[gym.Env, NDArray[np.float64], NDArray[np.
     [kg, m] and the episode's seeds: what every run of the episode starts from."""
     seeds = episode_seeds(task.seed, task.episode)
     env = _make_env(task.env, task.max_steps)
-    theta = task.env.params if task.env.params is not None else draw_theta(seeds, env.unwrapped.model)
+    cartpole = cast(HiddenCartPoleEnv, env.unwrapped)
+    theta = task.env.params if task.env.params is not None else draw_theta(seeds, cartpole.model)
     obs, _ = env.reset(seed=seeds.env, options={"params": theta,
                                                 "initial_state": task.env.initial_state})
-    return env, obs, env.unwrapped.hidden_params.as_array(), seeds
+    return env, obs, cartpole.hidden_params.as_array(), seeds
 
 
 def build_task_agent(task: Task, model: Any, theta_true: NDArray[np.float64]) -> Agent:
@@ -124,7 +125,7 @@ def _start(task: Task) -> tuple[dict[str, Any], gym.Env, np.ndarray, np.ndarray]
                               "seeds": {"env": seeds.env, "theta": seeds.theta,
                                         "agent": seeds.agent}, "oracle": False,
                               "theta_true": theta_true.tolist(),
-                              "theta_in_prior": env.unwrapped.params_in_prior}
+                              "theta_in_prior": cast(HiddenCartPoleEnv, env.unwrapped).params_in_prior}
     if task.cell is not None:
         record["cell"] = task.cell
     return record, env, obs, theta_true
@@ -140,7 +141,7 @@ def run_task(task: Task) -> Outcome:
     """Run one episode; an exception of the agent becomes an error record."""
     start = time.perf_counter()
     record, env, obs, theta_true = _start(task)
-    model = env.unwrapped.model
+    model = cast(HiddenCartPoleEnv, env.unwrapped).model
     try:
         record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
         agent = build_task_agent(task, model, theta_true)
@@ -190,7 +191,8 @@ def _rollout(agent: Agent, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray
     """The episode's trajectory and whether the agent reports an ambiguity set."""
     recording = _Recording(agent, obs, theta_true)
     run_episode(env, agent, obs, seed=agent_seed, observers=[recording])
-    theta_final = env.unwrapped.hidden_params.as_array()  # differs with a param_schedule
+    cartpole = cast(HiddenCartPoleEnv, env.unwrapped)
+    theta_final = cartpole.hidden_params.as_array()  # differs with a param_schedule
     region = recording.diagnostics.get("credible_region")
     covered = None if region is None else bool(region.contains(theta_final))
     return (recording.recorder.finish(covered, theta_final),

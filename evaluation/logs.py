@@ -30,11 +30,11 @@ def configure(verbosity: int) -> None:
         LOGGER.propagate = False
 
 
-class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+class _StderrHandler(logging.StreamHandler):
     """A handler that writes to ``sys.stderr`` as it is when a message is written (not
     when the handler was made: a redirected or captured stderr gets the messages)."""
 
-    @property  # type: ignore[override]
+    @property
     def stream(self) -> Any:
         return sys.stderr
 

@@ -8,7 +8,7 @@ an ``act(state) -> force`` callable rather than a registered agent and a preset.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -43,15 +43,16 @@ def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence
         [rad^2], ``violations`` [steps] and ``success`` (see the metrics module).
     """
     env = gym.make(riskmpc.envs.ENV_ID)
+    cartpole = cast(riskmpc.envs.HiddenCartPoleEnv, env.unwrapped)
     agent = PolicyAgent(act, reset)
     rows = []
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
-        recorder = TrajectoryRecorder(obs, env.unwrapped.hidden_params.as_array())
+        recorder = TrajectoryRecorder(obs, cartpole.hidden_params.as_array())
         run_episode(env, agent, obs, seed=int(seed), observers=[
             lambda step: recorder.add(state=step.next_observation, info=step.info,
                                       diagnostics={}, act_time=step.act_time, step_time=0.0)])
-        metrics = episode_metrics(recorder.finish(covered=None), env.unwrapped.model.dt)
+        metrics = episode_metrics(recorder.finish(covered=None), cartpole.model.dt)
         rows.append([metrics[k] for k in EPISODE_KEYS])
     env.close()
     return dict(zip(EPISODE_KEYS, np.array(rows).T))

@@ -44,7 +44,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 from riskmpc.agents.registry import list_agents
 from riskmpc.envs.model import CartPoleModel, ParamSchedule
@@ -259,6 +259,14 @@ def _integer(table: dict[str, Any], key: str, default: int, minimum: int,
     if maximum is not None and value > maximum:
         raise PresetError(f"{key!r} must be at most {maximum}, got {value!r}")
     return value
+
+
+@overload
+def _numbers(value: Any, key: str, n: Literal[2]) -> tuple[float, float]: ...
+
+
+@overload
+def _numbers(value: Any, key: str, n: Literal[4]) -> tuple[float, float, float, float]: ...
 
 
 def _numbers(value: Any, key: str, n: int) -> tuple[float, ...]:

@@ -98,7 +98,7 @@ def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> d
 
     try:
         cls = load_agent_class(name)
-        config_cls = getattr(cls, "Config", None)
+        config_cls: type | None = getattr(cls, "Config", None)
         if config_cls is None or not dataclasses.is_dataclass(config_cls):
             return {**overrides, "note": "no Config dataclass: only the run's overrides"}
         oracle = agent_traits(cls).requires_true_params
@@ -121,7 +121,7 @@ def session(config: dict[str, Any]) -> dict[str, Any]:
 
         model = EnvSpec(**config["env"]).model()
         variants = config.get("variants", {})
-        agent_configs = {}
+        agent_configs: dict[str, Any] = {}
         for a in config["agents"]:
             resolved = resolved_agent_config(variants.get(a, a),
                                              config.get("agent_configs", {}).get(a, {}), model)

@@ -42,7 +42,7 @@ def frames(traj: Trajectory, model: CartPoleModel, title: str) -> Iterator[NDArr
     renderer = CartPoleRenderer("rgb_array", fps=round(1 / model.dt))
     low, high = model.prior_low, model.prior_high
     for k, state in enumerate(traj.states):
-        cart = renderer.draw(tuple(float(v) for v in state), float(traj.theta_true[1]))
+        cart = renderer.draw(tuple(state.tolist()), float(traj.theta_true[1]))
         image = Image.new("RGB", (renderer.width + PANEL_WIDTH, renderer.height), "white")
         image.paste(Image.fromarray(cart), (0, 0))
         draw = ImageDraw.Draw(image)

@@ -89,8 +89,9 @@ def write_report(out: Path, *, figures: bool = True,
     parts += ["## The paper's claims (Section 7)", "", _CLAIMS_INTRO, "",
               tables.claims_markdown(claims), ""]
     parts += _problems(records, store.notes)
-    for note in store.notes if warn else ():
-        warn(note)
+    if warn:
+        for note in store.notes:
+            warn(note)
     parts += _figures_md(figure_note)
     parts += ["## Provenance", "", tables.provenance_markdown(provenance.read(out)), "",
               "## Metric definitions", "", metrics_module.__doc__.strip(), ""]

@@ -24,13 +24,14 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from riskmpc.agents.base import Agent
+from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 
 
 class Step(NamedTuple):
@@ -50,7 +51,7 @@ class Step(NamedTuple):
         env_time: wall time of ``env.step`` [s].
     """
 
-    index: int
+    index: int  # type: ignore[assignment]  # the field shadows the tuple method
     observation: NDArray[np.float64]
     action: Any
     next_observation: NDArray[np.float64]
@@ -84,7 +85,7 @@ def run_episode(env: gym.Env, agent: Agent, observation: ArrayLike, *, seed: int
     observers = tuple(observers)
     wall = time.perf_counter
     cpu = time.thread_time if cpu_time else _no_clock
-    obs = observation
+    obs: Any = observation  # then what env.step returns
     agent.reset(obs, seed=seed)
     k = 0
     while True:
@@ -112,6 +113,8 @@ class PolicyAgent:
         reset: optional ``reset(first_state, seed)`` called at the start of each episode.
     """
 
+    traits: ClassVar[AgentTraits] = AgentTraits()
+
     def __init__(self, act: Callable[[NDArray[np.float64]], Any],
                  reset: Callable[[NDArray[np.float64], int | None], None] | None = None) -> None:
         self._act, self._reset = act, reset
@@ -123,7 +126,7 @@ class PolicyAgent:
     def act(self, observation: ArrayLike) -> Any:
         return self._act(np.asarray(observation))
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
         return {}
 
 

@@ -51,19 +51,19 @@ def mean_interval(x: ArrayLike, kind: str, low: float = 0.0, high: float = math.
     or anything else (BCa bootstrap of the mean, seeded; t-interval below
     :data:`MIN_BOOTSTRAP` values; ``[c, c]`` when every value is ``c``).
     """
-    x = np.asarray(x, dtype=float)
-    x = x[np.isfinite(x)]
-    if x.size == 0 or (x.size == 1 and kind != "fraction"):
+    values = np.asarray(x, dtype=float)
+    values = values[np.isfinite(values)]
+    if values.size == 0 or (values.size == 1 and kind != "fraction"):
         return NO_INTERVAL
     if kind == "fraction":
-        lo, hi, method = *_wilson(int(np.count_nonzero(x)), x.size), "Wilson"
-    elif np.all(x == x[0]):
-        lo = hi = float(x[0])
+        lo, hi, method = *_wilson(int(np.count_nonzero(values)), values.size), "Wilson"
+    elif np.all(values == values[0]):
+        lo = hi = float(values[0])
         method = "constant"
-    elif x.size < MIN_BOOTSTRAP:
-        lo, hi, method = *_t_interval(x), "t"
+    elif values.size < MIN_BOOTSTRAP:
+        lo, hi, method = *_t_interval(values), "t"
     else:
-        lo, hi, method = *_bootstrap_mean(x), "BCa bootstrap"
+        lo, hi, method = *_bootstrap_mean(values), "BCa bootstrap"
     return Interval(min(max(lo, low), high), min(max(hi, low), high), method)
 
 

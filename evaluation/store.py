@@ -198,7 +198,7 @@ class ResultsStore:
         ``provenance.json`` reads as "stopped before it closed the folder"."""
         try:
             if self._session is not None:
-                self._session, session = None, self._session
+                session, self._session = self._session, None
                 session.finish()
         except OSError:
             pass
@@ -451,7 +451,7 @@ def _save_npz(path: Path, trajectory: Trajectory) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         _fsync_folder(path.parent.parent)
     buffer = io.BytesIO()  # in memory first: one write instead of many small seeks
-    np.savez(buffer, **trajectory.to_arrays())
+    np.savez(buffer, **trajectory.to_arrays())  # type: ignore[arg-type]  # stub: allow_pickle=?
     with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz",
                                      delete=False) as tmp:
         tmp.write(buffer.getbuffer())

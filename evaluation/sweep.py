@@ -154,7 +154,9 @@ def plan_sweep(name: str, raw: dict[str, Any], axes: list[Axis], reference: str 
     for axis in axes:
         if len(set(map(repr, axis.values))) != len(axis.values):
             raise PresetError(f"{axis.key}: a value is listed twice: {list(axis.values)}")
-    cells, warnings, seen = [], [], {}
+    cells: list[Cell] = []
+    warnings: list[str] = []
+    seen: dict[str, str] = {}
     for number, combo in enumerate(itertools.product(*(a.values for a in axes))):
         values = dict(zip(keys, combo))
         label = ", ".join(f"{k}={v}" for k, v in values.items())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -96,7 +97,7 @@ class TrajectoryRecorder:
             *VECTOR_DIAGNOSTICS, *SCALAR_DIAGNOSTICS)}
 
     def add(self, *, state: NDArray[np.float64], info: dict[str, Any],
-            diagnostics: dict[str, Any], act_time: float, step_time: float) -> None:
+            diagnostics: Mapping[str, Any], act_time: float, step_time: float) -> None:
         """Record step k: the new state x_{k+1}, the env's info and the agent's diagnostics."""
         self._states.append(np.array(state, dtype=float))  # a copy: agents may reuse arrays
         rows = self._rows

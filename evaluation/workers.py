@@ -29,14 +29,17 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
-from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
+from typing import TYPE_CHECKING, Any
 
 from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
 from riskmpc.evaluation.lifeline import die_with_parent
+
+if TYPE_CHECKING:
+    from multiprocessing.context import ForkServerContext, SpawnContext
 
 #: Tasks sent to a worker before it answers: one running, one waiting in its pipe (the
 #: parent stores an outcome while the worker already runs the next task).
@@ -71,7 +74,7 @@ class WorkerPool:
     """Up to ``size`` worker processes of ``context`` running tasks (see the module
     docstring)."""
 
-    def __init__(self, context: BaseContext, size: int) -> None:
+    def __init__(self, context: ForkServerContext | SpawnContext, size: int) -> None:
         self._context = context
         self._size = size
         self._alive_r, self._alive_w = context.Pipe(duplex=False)
@@ -187,7 +190,8 @@ def _stop(process: BaseProcess, grace: float = GRACE) -> None:
         process.join(GRACE)
 
 
-def run_pool(tasks: Iterable[Task], context: BaseContext, size: int) -> Iterator[Outcome]:
+def run_pool(tasks: Iterable[Task], context: ForkServerContext | SpawnContext,
+             size: int) -> Generator[Outcome, None, None]:
     """Run ``tasks`` on a :class:`WorkerPool`; the pool is closed when the iterator is
     exhausted or closed (a caller that stops early should close it)."""
     pool = WorkerPool(context, size)
@@ -217,7 +221,7 @@ def _tie_to_parent(alive: Connection) -> None:
     """Make this worker die with the run (see the module docstring)."""
     from multiprocessing import forkserver
 
-    server = forkserver._forkserver  # private: its alive fd, inherited by every child
+    server: Any = forkserver._forkserver  # private: its alive fd, inherited by every child
     if server._forkserver_alive_fd is not None:
         os.close(server._forkserver_alive_fd)
         server._forkserver_alive_fd = None

@@ -79,9 +79,10 @@ class AmbiguitySet:
         """
         candidate = credible_region(particles, weights, self.level, self.kind,
                                     support=self.support)
-        previous, new = self._region, candidate
+        previous = self._region
+        new: CredibleRegion | None = candidate
         self.accepted = previous is None or candidate.is_subset_of(previous)
-        if not self.accepted and self.rule == "intersect":
+        if previous is not None and not self.accepted and self.rule == "intersect":
             new = candidate.restricted_to(previous)
             self.accepted = new is not None
         if self.accepted:
@@ -89,7 +90,7 @@ class AmbiguitySet:
             self.n_accepted += 1
         self.candidate = candidate
         self.n_updates += 1
-        return self._region
+        return self.region
 
     @property
     def region(self) -> CredibleRegion:
@@ -107,8 +108,9 @@ class AmbiguitySet:
         """At most ``n_scenarios`` points ``(S, 2)`` of ``A_k`` for the MPC's inner sup
         (read-only; computed once per set, which often stays the same for many steps)."""
         region = self.region
-        if self._scenarios[0] is not region:
+        cached, points = self._scenarios
+        if cached is not region or points is None:
             points = np.array(region.scenarios(self.n_scenarios), dtype=float)
             points.flags.writeable = False
             self._scenarios = (region, points)
-        return self._scenarios[1]
+        return points

@@ -77,7 +77,7 @@ class FisherInformation:
     @property
     def eigenvalues(self) -> NDArray[np.float64]:
         """Eigenvalues of the information matrix ``(2,)``, ascending."""
-        return np.linalg.eigvalsh(self.matrix)
+        return np.asarray(np.linalg.eigvalsh(self.matrix), dtype=np.float64)
 
     @property
     def least_informed_direction(self) -> NDArray[np.float64]:

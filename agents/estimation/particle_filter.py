@@ -285,6 +285,7 @@ class ParticleFilter:
     def _tempering_step(self, log_w, d2, remaining, out_log_w, out_w) -> float:
         """The largest exponent step ``<= remaining`` whose weights keep
         ``ESS >= tempering_ess * N`` (bisection, 12 halvings; at least ``remaining / 4096``)."""
+        assert self.tempering_ess is not None, "called only when tempering is on"
         target = self.tempering_ess * self.n_particles
         if kernels.normalise(log_w, d2, remaining, out_log_w, out_w)[0] >= target:
             return remaining

@@ -131,9 +131,9 @@ class BoxRegion(CredibleRegion):
                              f"{np.shape(high)}")
         (l0, l1), (h0, h1) = corners.tolist()
         if not math.isfinite(l0 + l1 + h0 + h1):
-            raise ValueError(f"box corners must be finite, got low={low}, high={high}")
+            raise ValueError(f"box corners must be finite, got low={low!s}, high={high!s}")
         if l0 > h0 or l1 > h1:
-            raise ValueError(f"box is inverted: need low <= high per axis, got {low}, {high}")
+            raise ValueError(f"box is inverted: need low <= high per axis, got {low!s}, {high!s}")
         corners.flags.writeable = False
         self.low, self.high, self.level = corners[0], corners[1], level
 
@@ -197,6 +197,8 @@ class HPDRegion(CredibleRegion):
         density: ``(G0, G1)`` the estimated posterior density per cell [1/(kg m)].
         threshold: the density level ``t`` of the region; level: its credible level.
     """
+
+    level: float  # always set (a box may have none)
 
     def __init__(self, origin: NDArray[np.float64], cell: NDArray[np.float64],
                  members: NDArray[np.bool_], density: NDArray[np.float64], threshold: float,
@@ -290,9 +292,9 @@ class HPDRegion(CredibleRegion):
             angles = 2.0 * np.pi * np.arange(n - 1) / (n - 1)
             dirs = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
             points += list(corners[np.argmax(scaled @ dirs.T, axis=0)])
-        points = np.array(points)
-        _, first = np.unique(points, axis=0, return_index=True)
-        return points[np.sort(first)]
+        distinct = np.array(points)
+        _, first = np.unique(distinct, axis=0, return_index=True)
+        return distinct[np.sort(first)]
 
 
 def _positive_int(n: int) -> int:
@@ -371,7 +373,8 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
             raise ValueError(_BAD_CLOUD)
         if int(bins) != bins or bins < 2:
             raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
-        sup = None if support is None else tuple(np.asarray(s, dtype=float) for s in support)
+        sup = None if support is None else (np.asarray(support[0], dtype=float),
+                                            np.asarray(support[1], dtype=float))
         return _hpd_region(pts, w if abs(total - 1.0) <= 1e-9 else w / total, level, sup,
                            int(bins))
     raise ValueError(f"unknown credible-region kind {kind!r}; choose one of {REGION_KINDS}")

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, ClassVar, cast
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,9 +30,12 @@ from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
-from riskmpc.agents.mpc.lqr import LazyLqrTable, lqr_table
-from riskmpc.agents.mpc.solver import POLICIES, PlanningCost, PlanSolver
+from riskmpc.agents.mpc.lqr import LazyLqrTable, LqrTable, lqr_table
+from riskmpc.agents.mpc.solver import POLICIES, Planner, PlanningCost, PlanSolver
 from riskmpc.envs.model import CartPoleModel
+
+if TYPE_CHECKING:
+    from riskmpc.agents.estimation import MisspecificationTest
 
 TERMINAL_COSTS = ("stage", "energy", "lqr", "hybrid")
 MISSPECIFICATION = ("recover", "detect", "off")
@@ -48,7 +51,7 @@ MAXIMA = {"horizon": 1000, "n_particles": 1_000_000, "n_scenarios": 10_000,
           "max_iterations": 10_000, "catch_iterations": 10_000}
 
 
-def _check(ok: bool, message: str) -> None:
+def _check(ok: bool | np.bool_, message: str) -> None:
     if not ok:
         raise ValueError(message)
 
@@ -188,11 +191,11 @@ class MPCAgent(BaseAgent):
         far, near = modes.get(c.terminal_cost, (PlanningCost(c.terminal_cost, **limits),) * 2)
         solver = dict(horizon=c.horizon, policy=c.policy, max_iterations=c.max_iterations,
                       time_budget=c.time_budget)
-        self._far = PlanSolver(self.model, cost=far, **solver)
-        self._near = self._far if near is far else PlanSolver(
+        self._far: Planner = PlanSolver(self.model, cost=far, **solver)
+        self._near: Planner = self._far if near is far else PlanSolver(
             self.model, cost=near, **{**solver, "max_iterations": c.catch_iterations})
         self._prior_lqr = lqr_table(self.model) if "lqr" in (far.terminal, near.terminal) else None
-        self._lqr = self._prior_lqr
+        self._lqr: LqrTable | LazyLqrTable | None = self._prior_lqr
 
     # --- strategy -------------------------------------------------------------------------
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
@@ -205,9 +208,10 @@ class MPCAgent(BaseAgent):
 
     def _lqr_terms(self, thetas: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(P (S, 4, 4), K (S, 4))`` for the scenarios (table lookup)."""
+        assert self._lqr is not None, "planning with the LQR terminal cost builds the table"
         return self._lqr.lookup(thetas)
 
-    def _region_diagnostics(self) -> dict[str, Any]:
+    def _region_diagnostics(self) -> Diagnostics:
         region = self.filter.credible_region(self.config.level, self.config.region)
         return {"credible_region": region, "radius": float(region.radius)}
 
@@ -223,7 +227,7 @@ class MPCAgent(BaseAgent):
         self._diag: dict[str, Any] = {}
         self._lqr = self._prior_lqr
         self.support = self.model  # the estimators' model: the prior box, or a widened one
-        self._test = None
+        self._test: MisspecificationTest | None = None
         self._detected_at: int | None = None
         self._n_seen = self._recoveries = 0
         if self.learns and self.config.misspecification != "off":
@@ -243,6 +247,7 @@ class MPCAgent(BaseAgent):
                                 x: NDArray[np.float64]) -> None:
         """Add the transition to the test; on a rejection note the step and recover."""
         test = self._test
+        assert test is not None, "called only with the test on"
         test.add(x_prev, u_prev, x)
         self._n_seen += 1
         support = self.support
@@ -262,6 +267,7 @@ class MPCAgent(BaseAgent):
         estimators restart on the new support from the kept transitions
         (:meth:`_restart_estimators`)."""
         c, test = self.config, self._test
+        assert test is not None, "called only with the test on"
         low = self.support.prior_low / c.search_factor
         high = self.support.prior_high * c.search_factor
         box = test.consistent_box(low, high)
@@ -302,7 +308,7 @@ class MPCAgent(BaseAgent):
         else:
             p, k = np.zeros((len(thetas), 4, 4)), None
         bound = self.model.force_bound
-        guesses = ()
+        guesses: tuple[NDArray[np.float64], ...] = ()
         if self.config.restarts and not near:
             guesses = (np.full(self.config.horizon, bound), np.full(self.config.horizon, -bound))
         result = solver.solve(observation, thetas, aggregator, self._plan, p, guesses)
@@ -321,7 +327,7 @@ class MPCAgent(BaseAgent):
         return float(plan[0])
 
     def _warm_start(self, x: NDArray[np.float64], plan: NDArray[np.float64],
-                    thetas: NDArray[np.float64], solver: PlanSolver,
+                    thetas: NDArray[np.float64], solver: Planner,
                     gains: NDArray[np.float64] | None) -> NDArray[np.float64]:
         """Paper eq. 19: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
         predicted terminal state (mean scenario) when planning with the LQR terminal cost,
@@ -357,7 +363,7 @@ class MPCAgent(BaseAgent):
                 out["ess"] = float(self._filter_step.ess)
                 out["degenerate"] = bool(self._filter_step.degenerate)
         if self._test is not None and self._started:
-            out.update(misspecified=self._detected_at is not None,
-                       misspecification_step=self._detected_at, recoveries=self._recoveries,
-                       support_low=self.support.prior_low, support_high=self.support.prior_high)
+            out.update({"misspecified": self._detected_at is not None,
+                        "misspecification_step": self._detected_at, "recoveries": self._recoveries,
+                        "support_low": self.support.prior_low, "support_high": self.support.prior_high})
         return out

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from riskmpc.agents.diagnostics import AgentTraits
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
-from riskmpc.agents.mpc.solver import PlanningCost, PlanResult, PlanSolver
+from riskmpc.agents.mpc.solver import Planner, PlanningCost, PlanResult
 from riskmpc.agents.mpc.variants import RiskAverseMPC
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
@@ -64,7 +64,7 @@ def scenario_cost(ca: Any, x0: Any, u: Any, theta: Any, w: Any, p: Any) -> Any:
         theta: (2,) [kg, m]. w: (kernels.N_WEIGHTS,) weights. p: (4, 4) terminal quadratic.
     """
     M, g, dt = w[kernels.W_CART], w[kernels.W_GRAV], w[kernels.W_DT]
-    x = [x0[n] for n in range(4)]
+    x = (x0[0], x0[1], x0[2], x0[3])
     total = 0
     for i in range(u.shape[0]):
         total += _state_cost(ca, x, w, kernels.W_Q) + w[kernels.W_R] * u[i] ** 2
@@ -240,7 +240,7 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
         self._near = far if self._near is self._far else self._peer(self._near)
         self._far = far
 
-    def _peer(self, solver: PlanSolver) -> IpoptPlanSolver:
+    def _peer(self, solver: Planner) -> IpoptPlanSolver:
         c = self.config
         return IpoptPlanSolver(solver.model, solver.horizon, solver.cost, c.ipopt_max_iter,
                                c.ipopt_tol, c.ipopt_hessian)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -103,6 +104,21 @@ class PlanResult:
     solve_time: float
 
 
+class Planner(Protocol):
+    """What an MPC agent plans with: a :class:`PlanSolver` or a drop-in for it (the IPOPT peer)."""
+
+    model: CartPoleModel
+    horizon: int
+    cost: PlanningCost
+    weights: NDArray[np.float64]
+
+    def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
+              warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
+              guesses: tuple[NDArray[np.float64], ...] = ()) -> PlanResult:
+        """As :meth:`PlanSolver.solve`."""
+        ...
+
+
 class _Budget(Exception):
     """The anytime budget ran out inside the objective."""
 
@@ -184,7 +200,7 @@ class PlanSolver:
 
         # the starts are always evaluated (cost only), whatever the budget
         candidates = [np.clip(warm, -bound, bound)] + [np.clip(g, -bound, bound) for g in guesses]
-        starts = []
+        starts: list[tuple[float, NDArray[np.float64]]] = []
         for plan in candidates:
             costs = self.scenario_costs(x0, plan, thetas, terminal_p)
             if not starts:
@@ -205,7 +221,8 @@ class PlanSolver:
             low, high = self._bounds(aggregator.n_extra)
             tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
             minimize_lbfgsb(objective, z0, low, high, maxiter=self.max_iterations,
-                            maxfun=4 * self.max_iterations + 10, callback=count, **tolerance)
+                            maxfun=4 * self.max_iterations + 10, callback=count,
+                            ftol=tolerance["ftol"], gtol=tolerance["gtol"])
         except _Budget:
             pass
         except (ValueError, FloatingPointError, ArithmeticError):

@@ -16,7 +16,7 @@ Smooth max and CVaR: see :mod:`riskmpc.agents.mpc.aggregation` (log-sum-exp with
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,9 +65,10 @@ class TubeMPC(MPCAgent):
                                   smoothing=self.config.smoothing)
 
     def _lqr_terms(self, thetas: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        assert self._tube_lqr is not None, "planning with the LQR terminal cost builds the table"
         return self._tube_lqr
 
-    def _region_diagnostics(self) -> dict[str, Any]:
+    def _region_diagnostics(self) -> Diagnostics:
         out = super()._region_diagnostics()
         out["radius"] = float(self.tube.radius)
         return out
@@ -96,7 +97,7 @@ class CVaRMPC(_PosteriorDraws):
     of the paper's framework, Section 3)."""
 
     name = "cvar"
-    ignored_keys: frozenset[str] = frozenset()
+    ignored_keys: ClassVar[frozenset[str]] = frozenset()
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         draws = self._draws()
@@ -152,7 +153,8 @@ class RiskAverseMPC(MPCAgent):
         from riskmpc.agents.estimation import AmbiguitySet, GridPosterior
 
         c, support = self.config, self.support
-        self.grid = self.ambiguity = None
+        self.grid: GridPosterior | None = None
+        self.ambiguity: AmbiguitySet | None = None
         if c.rule == "confidence-sequence":
             self.grid = GridPosterior(support, level=c.level, n_nodes=c.grid_nodes)
         else:
@@ -183,19 +185,24 @@ class RiskAverseMPC(MPCAgent):
     def ambiguity_region(self) -> Any:
         """A_k as the planner uses it (a :class:`~riskmpc.agents.estimation.BoxRegion`
         for the confidence sequence)."""
-        return self.grid.ambiguity_box() if self.grid is not None else self.ambiguity.region
+        if self.grid is not None:
+            return self.grid.ambiguity_box()
+        assert self.ambiguity is not None, "one of the two is built"
+        return self.ambiguity.region
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
         if self.ambiguity is not None:
             self.ambiguity.update(self.filter.particles, self.filter.weights)
         region = self.ambiguity_region
-        if self._points[0] is not region:  # A_k often stays the same for many steps
-            self._points = (region, np.array(region.scenarios(self.config.n_scenarios), dtype=float))
-        points = self._points[1].copy()  # the kernels take writeable arrays
+        cached, points = self._points
+        if cached is not region or points is None:  # A_k often stays the same for many steps
+            points = np.array(region.scenarios(self.config.n_scenarios), dtype=float)
+            self._points = (region, points)
+        points = points.copy()  # the kernels take writeable arrays
         return points, Aggregator("max", np.full(len(points), 1.0 / len(points)),
                                   smoothing=self.config.smoothing)
 
-    def _region_diagnostics(self) -> dict[str, Any]:
+    def _region_diagnostics(self) -> Diagnostics:
         region = self.ambiguity_region
         if self.ambiguity is not None:
             candidate = self.ambiguity.candidate or region

@@ -6,12 +6,15 @@ The environment is left as it is; these wrappers sit between it and stable-basel
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:
+    from riskmpc.envs import HiddenCartPoleEnv
 
 FEATURE_NAMES: tuple[str, ...] = ("p", "p_dot", "sin_q", "cos_q", "q_minus_pi", "q_dot")
 FEATURE_DIM = len(FEATURE_NAMES)
@@ -80,7 +83,7 @@ class TrainingCost(gym.Wrapper):
         if not (math.isfinite(violation_cost) and violation_cost >= 0.0):
             raise ValueError(f"violation_cost must be finite and >= 0, got {violation_cost!r}")
         self.back_swing, self.violation_cost = float(back_swing), float(violation_cost)
-        self.angle_weight = float(env.unwrapped.model.state_weights[2])
+        self.angle_weight = float(cast("HiddenCartPoleEnv", env.unwrapped).model.state_weights[2])
         self._q = 0.0
 
     def angle_cost(self, q: float) -> float:

@@ -22,7 +22,7 @@ import pickle
 import re
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from gymnasium import spaces
@@ -77,7 +77,7 @@ class _WeightsUnpickler(pickle.Unpickler):
     def __init__(self, archive: zipfile.ZipFile, prefix: str, byteorder: str) -> None:
         super().__init__(io.BytesIO(_read_entry(archive, f"{prefix}data.pkl")))
         self._archive, self._prefix = archive, prefix
-        self._order = "<" if byteorder == "little" else ">"
+        self._order: Literal["<", ">"] = "<" if byteorder == "little" else ">"
         self._storages: dict[str, np.ndarray] = {}
         self._budget = MAX_WEIGHTS_BYTES  # bytes of tensors still allowed
 
