@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +13,9 @@ from numpy.typing import NDArray
 
 from riskmpc.envs.dynamics import rk4_step_scalar
 from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, _positive
+
+if TYPE_CHECKING:
+    from riskmpc.envs.rendering import CartPoleRenderer
 
 
 class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
@@ -154,12 +157,12 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self.terminate_on_track_limit = settings.terminate_on_track_limit
         self._fixed_params = settings.params
         self.param_schedule = settings.param_schedule
-        self.action_space, self.observation_space = settings.spaces()
+        self.action_space, self.observation_space = settings.spaces()  # type: ignore[assignment]
         self._state: tuple[float, float, float, float] | None = None
         self._params: CartPoleParams | None = None
         self._initial_params: CartPoleParams | None = None
         self._steps = 0
-        self._renderer = None
+        self._renderer: CartPoleRenderer | None = None
 
     # --- ground truth, for harnesses and oracles only --------------------------------
     @property
@@ -200,20 +203,20 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     def step(self, action: Any) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
         """Apply force ``action`` [N] for dt; returns ``(obs, reward, terminated, truncated, info)``."""
-        if self._state is None:
+        if self._state is None or self._params is None:
             raise RuntimeError("step() called before reset(): call env.reset() first")
         u_raw = _as_force(action)
         bound = self.model.force_bound
         u = min(max(u_raw, -bound), bound)
         if self.param_schedule is not None:
-            self._params = self.param_schedule.at(self._steps * self.model.dt) or self._initial_params
+            self._params = self.param_schedule.at(self._steps * self.model.dt) or self.initial_params
         m, l = self._params.mass, self._params.length
         model = self.model
         cost = model.stage_cost_scalar(self._state, u)  # reward -c(x_k, u_k): state before the step
         nxt = rk4_step_scalar(self._state, u, m, l, model.dt, model.cart_mass, model.gravity)
-        if model.noise_std > 0.0:
-            nxt = np.add(nxt, model.noise_std * self.np_random.standard_normal(4))
         obs = np.array(nxt, dtype=np.float64)
+        if model.noise_std > 0.0:
+            obs = obs + model.noise_std * self.np_random.standard_normal(4)
         if not np.all(np.isfinite(obs)):  # cannot happen for bounded forces; never hide it
             raise FloatingPointError(f"the state became non-finite: {obs}")
         self._state = tuple(obs.tolist())
@@ -234,7 +237,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             gym.logger.warn("render() called without a render_mode; "
                             'pass render_mode="rgb_array" or "human" to gym.make')
             return None
-        if self._state is None:
+        if self._state is None or self._params is None:
             raise RuntimeError("render() called before reset(): call env.reset() first")
         if self._renderer is None:
             from riskmpc.envs.rendering import CartPoleRenderer
@@ -276,6 +279,7 @@ class TaskSettings:
         """The constructor's arguments checked (``ValueError`` naming the bad one)."""
         if force_limit is not None:
             force_limit = _positive("force_limit", force_limit)
+        overrides: dict[str, Any]  # the model's keyword arguments that were given
         overrides = {k: v for k, v in (("mass_bounds", mass_bounds),
                                        ("length_bounds", length_bounds),
                                        ("noise_std", noise_std),

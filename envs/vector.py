@@ -15,6 +15,7 @@ flags (:meth:`~riskmpc.envs.CartPoleModel.violations`).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -159,7 +160,7 @@ class NoiseStreams:
         self.rows = rows
         self.blocks = np.zeros((num_envs, rows, 4))
         self.pos = np.full(num_envs, rows, dtype=np.int64)  # rows used; == rows: none left
-        self._saved: list[dict[str, Any] | None] = [None] * num_envs
+        self._saved: list[Mapping[str, Any] | None] = [None] * num_envs
 
     def sync(self, i: int, rng: np.random.Generator) -> None:
         """Bring env ``i``'s generator to the single env's position; its block is dropped."""
@@ -177,7 +178,7 @@ class NoiseStreams:
 
     def refill(self, rngs: list[np.random.Generator]) -> None:
         """A new block for every env whose block is used up (its generator is in step)."""
-        for i in np.flatnonzero(self.pos >= self.rows):
+        for i in map(int, np.flatnonzero(self.pos >= self.rows)):
             rng = rngs[i]
             self._saved[i] = rng.bit_generator.state
             rng.standard_normal(out=self.blocks[i])
@@ -286,7 +287,7 @@ class HiddenCartPoleVectorEnv(VectorEnv):
         return values  # type: ignore[return-value]
 
     # --- random numbers -------------------------------------------------------------------
-    @property
+    @property  # type: ignore[misc]
     def np_random(self) -> tuple[np.random.Generator, ...]:  # type: ignore[override]
         """Each env's generator (theta draws and noise), as ``SyncVectorEnv.np_random``;
         each in the state its single env's would be in."""
@@ -327,7 +328,7 @@ class HiddenCartPoleVectorEnv(VectorEnv):
         x0 = self._per_env(options.get("initial_state"), 4, "initial_state")
         if self._state is None and not mask.all():
             raise ValueError("options['reset_mask'] needs a full reset() first")
-        rows = np.flatnonzero(mask)
+        rows = [int(i) for i in np.flatnonzero(mask)]
         checked = {i: (None if params[i] is None else _as_params(params[i], "options['params']"),
                        initial_state(x0[i])) for i in rows}  # every env checked before any changes
         state = np.zeros((n, 4)) if self._state is None else self._state.copy()
@@ -365,8 +366,8 @@ class HiddenCartPoleVectorEnv(VectorEnv):
         self._refill = bool(status & S_EXHAUSTED)
         if status & S_NONFINITE:  # cannot happen for bounded forces; never hide it
             raise FloatingPointError(f"the state became non-finite: {state[active]}")
-        if any_reset:  # next-step autoreset, as SyncVectorEnv calls env.reset()
-            for i in np.flatnonzero(resetting):
+        if resetting is not None:  # next-step autoreset, as SyncVectorEnv calls env.reset()
+            for i in map(int, np.flatnonzero(resetting)):
                 self._start(i, state, None, None, None)
         self._state = state
         self._any_reset = bool(status & S_DONE)
@@ -487,4 +488,4 @@ def _check_finite(u: NDArray[np.float64]) -> None:
 
 
 def _is_count(value: Any) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 1
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= 1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -101,7 +102,7 @@ class TrajectoryRecorder:
             "theta_path", *VECTOR_DIAGNOSTICS, *SCALAR_DIAGNOSTICS)}
 
     def add(self, *, state: NDArray[np.float64], info: dict[str, Any],
-            diagnostics: dict[str, Any], act_time: float, step_time: float,
+            diagnostics: Mapping[str, Any], act_time: float, step_time: float,
             theta: NDArray[np.float64] | None = None) -> None:
         """Record step k: the new state x_{k+1}, the env's info, the agent's diagnostics
         and ``theta (2,)``, the true theta the step was simulated with (None: the one the
