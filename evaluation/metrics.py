@@ -18,18 +18,20 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
   k_up and stays in it to the end); null if |q_T - pi| >= 0.5.
 - ``estimation_error`` [-] = ||theta_hat_T - theta*_T||_2 (final, theta in (kg, m) units,
   against the theta in force at the end: with a ``param_schedule``, the last one);
-  ``estimation_error_mean`` = ||theta_hat_k - theta*||_2 averaged over steps 1..T against
-  the episode's initial theta*; ``rel_error_mass`` / ``rel_error_length`` =
+  ``estimation_error_mean`` = ||theta_hat_k - theta*_k||_2 averaged over steps 1..T, each
+  against the theta in force at step k; ``rel_error_mass`` / ``rel_error_length`` =
   |theta_hat_T - theta*_T| / theta*_T per component.
-- ``coverage`` = 1 if the final credible region contains theta*, 0 if not.
+- ``coverage`` = 1 if the final credible region contains theta*_T, 0 if not.
 - ``final_radius`` = eps_T, the last ambiguity radius.
-- ``ambiguity_coverage`` = 1 if theta* lies in the (bounding box of the) ambiguity set A_k
-  the planner used at *every* step k = 1..T, 0 if it left it once; null for agents
-  without an ambiguity set. The time-uniform set of ``risk-averse`` promises this with
+- ``ambiguity_coverage`` = 1 if theta*_k (the theta in force at step k) lies in the
+  (bounding box of the) ambiguity set A_k the planner used at *every* step k = 1..T, 0 if
+  it left it once (a ``param_schedule``'s jump counts against the set until it follows);
+  null for agents without an ambiguity set. The time-uniform set of ``risk-averse`` promises this with
   probability >= its level; the paper's eq. 14 does not.
 - ``crlb_least`` [-] = the Cramer-Rao bound on the std of any unbiased estimate of theta
   along the *least-informed direction* v of the episode's data: ``1 / sqrt(lambda_min)``
-  of the Fisher information ``sum_k J_k^T J_k / sigma_w^2`` of its T transitions at theta*
+  of the Fisher information ``sum_k J_k^T J_k / sigma_w^2`` of its T transitions, each at
+  the theta*_k it was simulated with
   (:class:`~riskmpc.agents.estimation.FisherInformation`; inf when the data carry no
   information, as for a pole hanging at rest: a blind region, the paper's Section 4.2);
   ``least_informed_mass`` = |v_m|, the mass component of that unit vector (1: the data
@@ -151,14 +153,18 @@ def estimation_errors(traj: Trajectory) -> np.ndarray:
 
 
 def identifiability(traj: Trajectory, model: CartPoleModel) -> tuple[float, float]:
-    """``(crlb_least, least_informed_mass)`` of the episode's transitions at theta* (see
-    the module docstring); NaN for a model without process noise."""
+    """``(crlb_least, least_informed_mass)`` of the episode's transitions, each at the true
+    theta it was simulated with (see the module docstring); NaN for a model without process
+    noise."""
     from riskmpc.agents.estimation.fisher import FisherInformation
 
     if model.noise_std == 0.0 or len(traj.actions) == 0:
         return math.nan, math.nan
     info = FisherInformation(model, traj.theta_true)
-    info.update(traj.states[:-1], traj.actions)
+    path = traj.theta_path
+    for theta in np.unique(path, axis=0):  # one theta, or one per segment of a param_schedule
+        at = np.all(path == theta, axis=1)
+        info.update(traj.states[:-1][at], traj.actions[at], theta)
     return float(info.crlb_std[0]), float(abs(info.least_informed_direction[0]))
 
 
@@ -232,9 +238,10 @@ def _last_finite(values: np.ndarray) -> float:
 
 
 def _held_throughout(traj: Trajectory) -> float:
-    """1.0 / 0.0: theta* in ``[ambiguity_low, ambiguity_high]`` at every step; NaN without a set."""
+    """1.0 / 0.0: the step's true theta in ``[ambiguity_low, ambiguity_high]`` at every step
+    (under a ``param_schedule`` the new theta from its step on); NaN without a set."""
     low, high = traj.ambiguity_low, traj.ambiguity_high
     if low.size == 0 or np.all(np.isnan(low)):
         return math.nan
-    theta = traj.theta_true
+    theta = traj.theta_path
     return float(np.all((low <= theta) & (theta <= high)))

@@ -42,12 +42,18 @@ def frames(traj: Trajectory, model: CartPoleModel, title: str) -> Iterator[NDArr
     renderer = CartPoleRenderer("rgb_array", fps=round(1 / model.dt))
     low, high = model.prior_low, model.prior_high
     for k, state in enumerate(traj.states):
-        cart = renderer.draw(tuple(state.tolist()), float(traj.theta_true[1]))
+        cart = renderer.draw(tuple(state.tolist()), float(_theta_at(traj, k)[1]))
         image = Image.new("RGB", (renderer.width + PANEL_WIDTH, renderer.height), "white")
         image.paste(Image.fromarray(cart), (0, 0))
         draw = ImageDraw.Draw(image)
         _panel(draw, renderer.width, renderer.height, low, high, traj, k, model.dt, title)
         yield np.asarray(image)
+
+
+def _theta_at(traj: Trajectory, k: int) -> NDArray[np.float64]:
+    """The true theta ``(2,)`` in force at state x_k (a ``param_schedule`` changes it)."""
+    path = traj.theta_path
+    return path[min(k, len(path) - 1)] if len(path) else traj.theta_true
 
 
 def _panel(draw: Any, x0: int, height: int, low: NDArray[np.float64], high: NDArray[np.float64],
@@ -68,8 +74,8 @@ def _panel(draw: Any, x0: int, height: int, low: NDArray[np.float64], high: NDAr
     force = f"u = {traj.actions[k]:+.1f} N" if k < len(traj.actions) else ""
     draw.text((x0 + 10, 8), title, fill="black")
     draw.text((x0 + 10, 26), f"k = {k}, t = {k * dt:.2f} s  {force}", fill="black")
-    draw.text((x0 + 10, 44), f"theta* = ({traj.theta_true[0]:.3f} kg, {traj.theta_true[1]:.3f} m)",
-              fill="black")
+    theta = _theta_at(traj, k)
+    draw.text((x0 + 10, 44), f"theta* = ({theta[0]:.3f} kg, {theta[1]:.3f} m)", fill="black")
     box(low, high, outline=(150, 150, 150))
     if k > 0:
         j = k - 1
@@ -82,7 +88,7 @@ def _panel(draw: Any, x0: int, height: int, low: NDArray[np.float64], high: NDAr
             draw.text((x0 + 10, 62), f"estimate = ({est[0]:.3f}, {est[1]:.3f})", fill=(30, 60, 180))
         if math.isfinite(float(traj.radius[j])):
             draw.text((x0 + 10, 80), f"radius = {float(traj.radius[j]):.4f}", fill=(230, 130, 20))
-    tx, ty = px(np.asarray(traj.theta_true, dtype=float))
+    tx, ty = px(theta)
     draw.line([(tx - 6, ty - 6), (tx + 6, ty + 6)], fill="black", width=2)
     draw.line([(tx - 6, ty + 6), (tx + 6, ty - 6)], fill="black", width=2)
     draw.text((left, top + size + 6), f"m [kg] {low[0]:g} .. {high[0]:g}", fill="black")

@@ -168,6 +168,32 @@ def test_a_recorded_episode_follows_the_schedule_and_so_do_its_errors(tmp_path):
     assert estimation_errors(traj)[-1] == pytest.approx(outcome.record["metrics"]["estimation_error"])
 
 
+def test_coverage_and_the_crlb_of_a_scheduled_episode_use_each_step_s_theta():
+    """ambiguity_coverage asks for the theta in force at each step; the Fisher information
+    takes each transition at the theta it was simulated with."""
+    from riskmpc.agents.estimation import FisherInformation
+    from riskmpc.evaluation.episode import run_task, tasks_for
+    from riskmpc.evaluation.metrics import episode_metrics
+
+    raw = {"agents": ["nominal"], "episodes": 1, "max_steps": 20,
+           "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.6]]]}}
+    config, _ = parse_run_config("t", raw)
+    traj = run_task(tasks_for(config, [("nominal", 0)])[0]).trajectory
+    model = CartPoleModel()
+    # a box around the start's theta for the first 10 steps, then around the new one
+    following = dataclasses.replace(traj, ambiguity_low=traj.theta_path - 0.01,
+                                    ambiguity_high=traj.theta_path + 0.01)
+    assert episode_metrics(following, model.dt, model)["ambiguity_coverage"] == 1.0
+    start_only = np.tile([0.2, 0.5], (20, 1))
+    stuck = dataclasses.replace(traj, ambiguity_low=start_only - 0.01,
+                                ambiguity_high=start_only + 0.01)
+    assert episode_metrics(stuck, model.dt, model)["ambiguity_coverage"] == 0.0
+    info = FisherInformation(model)
+    info.update(traj.states[:10], traj.actions[:10], [0.2, 0.5])
+    info.update(traj.states[10:-1], traj.actions[10:], [0.4, 0.6])
+    assert episode_metrics(traj, model.dt, model)["crlb_least"] == pytest.approx(info.crlb_std[0])
+
+
 # --- the misspecification test -----------------------------------------------------------
 def random_forcing(theta, seed, steps=60):
     """Transitions of the env at ``theta`` under uniformly random forces."""
