@@ -129,8 +129,10 @@ def fork_context(preload: list[str] | None = None) -> BaseContext:
     from multiprocessing import forkserver, resource_tracker
 
     context = multiprocessing.get_context("forkserver")
+    # every episode's metrics use the Fisher information (riskmpc.evaluation.metrics):
+    # imported once here, not ~2.5 s in every worker
     context.set_forkserver_preload([lifeline.__name__, "riskmpc.evaluation.episode",
-                                    *(preload or [])])
+                                    "riskmpc.agents.estimation.fisher", *(preload or [])])
     # first the tracker: it blocks SIGINT for its own start, then *unblocks* it
     resource_tracker.ensure_running()
     blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})

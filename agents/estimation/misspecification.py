@@ -33,7 +33,6 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import optimize, stats
 
 from riskmpc.agents.estimation import kernels
 from riskmpc.envs.model import CartPoleModel
@@ -43,6 +42,8 @@ from riskmpc.envs.model import CartPoleModel
 def threshold(n: int, alpha: float) -> float:
     """The test's threshold on ``SSR_n``: the ``1 - alpha / (n (n + 1))`` quantile of
     ``chi^2(4 n)``."""
+    from scipy import stats  # here: importing riskmpc.agents.estimation need not (~1 s)
+
     return float(stats.chi2.isf(alpha / (n * (n + 1.0)), 4 * n))
 
 
@@ -145,6 +146,8 @@ class MisspecificationTest:
         """``(theta (2,), SSR)``: the best fit in the box ``[low, high]`` to the stored
         transitions (the ``last`` ones only, if given): the best node of a geometric grid
         over the box, polished by L-BFGS-B within the box."""
+        from scipy import optimize  # here, as scipy.stats in threshold()
+
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
         axes = [np.geomspace(lo, hi, self.grid) for lo, hi in zip(low, high)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
