@@ -19,6 +19,7 @@ polynomial sin / cos and contiguous particle columns took the residual loop from
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +31,18 @@ from riskmpc.envs.model import CartPoleModel
 _accelerations = jit(inline=True)(dynamics.accelerations)
 _rk4_components = jit(inline=True)(dynamics.rk4_components)
 D2_CAP = 1e300  # a non-finite or larger residual counts as this (finite) value
+_Scalar = TypeVar("_Scalar", bound=np.generic)
+
+
+def readonly(a: NDArray[_Scalar]) -> NDArray[_Scalar]:
+    """A read-only view of ``a``, for a kernel argument the kernel only reads.
+
+    numba types the writeable flag, so a kernel called with read-only and writeable
+    arrays is compiled once for each combination (the filter's own arrays are read-only,
+    those an update makes writeable): seconds of compile per extra signature."""
+    view = a.view()
+    view.flags.writeable = False
+    return view
 
 
 # sin / cos of the residual loop: libm's are opaque calls that keep the loop scalar; these
@@ -155,7 +168,7 @@ def jitter_and_residuals(params: NDArray[np.float64], particles: NDArray[np.floa
     """
     n = particles.shape[0]
     moved, d2 = np.empty((n, 2)), np.empty(n)
-    d2_min = _move_and_residuals(params, particles, weights, copies, z,
+    d2_min = _move_and_residuals(params, particles, readonly(weights), readonly(copies), z,
                                  np.array([*x_prev, u, *x]), moved, d2)
     return moved, d2, d2_min
 

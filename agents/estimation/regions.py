@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskmpc.agents.estimation.kernels import cloud_mass, eti_box
+from riskmpc.agents.estimation.kernels import cloud_mass, eti_box, readonly
 
 REGION_KINDS = ("eti", "hpd")
 _BAD_CLOUD = "particles must be finite and weights finite, >= 0, with a positive sum"
@@ -349,8 +349,8 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
             (default: to the particles' bounding box).
         bins: HPD grid cells per axis.
     """
-    pts = np.asarray(particles, dtype=float)
-    w = np.asarray(weights, dtype=float)
+    pts = readonly(np.asarray(particles, dtype=float))  # one compiled kernel signature
+    w = readonly(np.asarray(weights, dtype=float))
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] == 0:
         raise ValueError(f"particles must have shape (N, 2) with N >= 1, got {pts.shape}")
     if w.shape != pts.shape[:1]:
@@ -361,7 +361,7 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
         box = np.empty((2, 2))
         total = eti_box(pts, w, float(level), box)  # validates the cloud as it goes
         if total > 0 and abs(total - 1.0) > 1e-9:
-            total = eti_box(pts, w / total, float(level), box)
+            total = eti_box(pts, readonly(w / total), float(level), box)
         if not total > 0:
             raise ValueError(_BAD_CLOUD)
         return BoxRegion._from_box(box, level)

@@ -215,11 +215,14 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
 @jit
 def rollout(x0, u, theta, weights):
     """Predicted states ``(N + 1, 4)`` of plan ``u (N,)`` for one ``theta (2,)`` (w = 0)."""
+    if x0.shape[0] != 4:  # checked here: numba's own shape error for xs[0] = x0 costs ~4 s of compile
+        raise ValueError("rollout: x0 must have 4 entries")
     n_steps = u.shape[0]
     xs = np.empty((n_steps + 1, 4))
     stages = np.empty((4, 6))
     k = np.empty((4, 4))
-    xs[0] = x0
+    for n in range(4):
+        xs[0, n] = x0[n]
     for i in range(n_steps):
         _rk4_forward(xs[i], u[i], theta[0], theta[1], weights[W_CART], weights[W_GRAV],
                      weights[W_DT], stages, k, xs[i + 1])
