@@ -1,10 +1,17 @@
 """Session set-up: one numba cache for the whole test session, compiled cold once.
 
 ``NUMBA_CACHE_DIR`` is set, before any test imports numba, to a fresh folder of this
-session (its subprocesses inherit it), and the cold-versus-warm reproducibility test runs
-first: its first ``riskmpc evaluate`` compiles every kernel into that empty folder, the
-compilation every later test (and its subprocesses) then loads. So the suite compiles the
-kernels once, not once for the session and again for that test.
+session (its subprocesses inherit it); under pytest-xdist (``-n 2`` in pyproject's
+addopts) every worker of the run uses the same folder. The cold-versus-warm
+reproducibility test runs first: its first ``riskmpc evaluate`` compiles every kernel
+into an empty folder of its own, and the test then copies that compilation into the
+session's folder, which every later test (and its subprocesses) loads. So the suite
+compiles the kernels once, not once per worker and again for that test.
+
+While that compile runs (about a minute on one core) the other worker runs the tests
+that need no compiled kernel: the test order is the reproducibility test, then every
+module not in :data:`KERNEL_MODULES`, then those. The list only orders the tests (a
+module missing from it is correct, at worst it compiles kernels for itself).
 """
 
 from __future__ import annotations
@@ -15,11 +22,33 @@ from pathlib import Path
 
 import pytest
 
-SESSION_CACHE = Path(tempfile.mkdtemp(prefix="riskmpc-numba-cache-"))
+#: Test modules that run numba kernels in the test process (found by refusing every
+#: kernel compile in a run without the reproducibility test).
+KERNEL_MODULES = frozenset({
+    "test_agents_base", "test_estimation_filter", "test_estimation_grid",
+    "test_estimation_posterior", "test_estimation_regions", "test_estimation_resampling",
+    "test_mpc_agents", "test_mpc_kernels", "test_mpc_lbfgsb", "test_mpc_solver",
+    "test_peer_casadi", "test_task_settings"})
+
+
+def _session_cache() -> Path:
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")  # the same in every worker of a run
+    if run is None:
+        return Path(tempfile.mkdtemp(prefix="riskmpc-numba-cache-"))
+    path = Path(tempfile.gettempdir()) / f"riskmpc-numba-cache-{run}"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+SESSION_CACHE = _session_cache()
 os.environ["NUMBA_CACHE_DIR"] = str(SESSION_CACHE)
 
 
+def _module(item: pytest.Item) -> str:
+    return item.module.__name__.rpartition(".")[2]
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Run the reproducibility test before any test that compiles a kernel."""
-    first = [i for i in items if i.module.__name__.endswith("test_reproducibility")]
-    items[:] = first + [i for i in items if i not in first]
+    """The reproducibility test first, the modules of :data:`KERNEL_MODULES` last."""
+    rank = {"test_reproducibility": 0}
+    items.sort(key=lambda i: rank.get(_module(i), 2 if _module(i) in KERNEL_MODULES else 1))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -55,15 +56,30 @@ def _assert_identical(a: dict, b: dict) -> None:
             assert np.array_equal(arr, b[key][1][name], equal_nan=True), (key, name)
 
 
+def _publish(cache: Path, into: Path) -> None:
+    """Copy the compilation in ``cache`` into the (still empty) folder ``into``: data files
+    first, each index last, each file renamed into place, so that a process loading from
+    ``into`` meanwhile finds either nothing or a complete entry."""
+    if any(into.rglob("*.nb[ic]")):  # another process compiled there meanwhile: keep it
+        return
+    files = sorted(cache.rglob("*.nb[ic]"), key=lambda p: p.suffix == ".nbi")
+    for src in files:
+        dst = into / src.relative_to(cache)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(f"{dst.name}.{os.getpid()}.tmp")
+        shutil.copy2(src, tmp)
+        os.replace(tmp, dst)
+
+
 def test_cold_cache_warm_cache_serial_and_process_are_bit_identical(tmp_path):
-    # the session's cache (tests/conftest.py) while it is still empty, so that the suite
-    # compiles once; else a fresh folder of this test
-    cache = Path(os.environ.get("NUMBA_CACHE_DIR", tmp_path / "numba-cache"))
-    if not cache.is_dir() or any(cache.rglob("*.nb[ic]")):  # (numba makes empty folders at import)
-        cache = tmp_path / "numba-cache"
-        cache.mkdir()
+    cache = tmp_path / "numba-cache"  # empty: the first run compiles every kernel
+    cache.mkdir()
     _evaluate(tmp_path / "cold", cache, "--backend", "serial")   # compiles every kernel
     assert any(cache.rglob("*.nbi")), "the run left no numba cache: the warm run would not be warm"
+    # the session's cache (tests/conftest.py): the later tests load this compilation
+    session = os.environ.get("NUMBA_CACHE_DIR")
+    if session and Path(session).is_dir():
+        _publish(cache, Path(session))
     _evaluate(tmp_path / "warm", cache, "--backend", "serial")   # loads them from the cache
     _evaluate(tmp_path / "process", cache, "--backend", "process", "--workers", "2")
     cold = _untimed(tmp_path / "cold")
