@@ -1,9 +1,9 @@
-"""The ``riskmpc`` command line end to end, in subprocesses, on tiny runs."""
+"""The ``riskmpc`` command line end to end on tiny runs: as a subprocess (the console
+script, ``python -m riskmpc``) and through :func:`~riskmpc.evaluation.cli.main` here."""
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,11 +13,6 @@ import pytest
 from riskmpc.evaluation.cli import main
 
 TINY = 'episodes = 2\nmax_steps = 20\nagents = ["random"]\n'
-
-
-def riskmpc(*args, cwd=None, env=None):
-    return subprocess.run([sys.executable, "-m", "riskmpc.evaluation.cli", *args], cwd=cwd,
-                          env=env, capture_output=True, text=True, timeout=120)
 
 
 @pytest.mark.parametrize("command", [[], ["evaluate"], ["report"], ["agents"]])
@@ -35,28 +30,30 @@ def test_the_console_script_runs():
     assert res.returncode == 0 and "evaluate" in res.stdout and "report" in res.stdout
 
 
-def test_evaluate_then_report_end_to_end(tmp_path):
+def test_evaluate_then_report_end_to_end(tmp_path, monkeypatch, capsys):
+    # in this process; the command as a subprocess: the console script and python -m
+    # riskmpc tests here, test_crash, test_plugins, test_studies, test_reproducibility
+    monkeypatch.chdir(tmp_path)
     (tmp_path / "tiny.toml").write_text(TINY)
-    res = riskmpc("evaluate", "tiny.toml", "--backend", "serial", "--no-figures", cwd=tmp_path)
-    assert res.returncode == 0, res.stderr
+    assert main(["evaluate", "tiny.toml", "--backend", "serial", "--no-figures"]) == 0
+    out, err = capsys.readouterr()
     runs = list((tmp_path / "runs").iterdir())
     assert len(runs) == 1 and runs[0].name.startswith("tiny-")  # default --out
-    assert f"results and report in {Path('runs') / runs[0].name}/" in res.stdout
-    assert "total cost" in res.stdout and "episodes: 2/2 ep (100%)" in res.stderr  # table, progress
+    assert f"results and report in {Path('runs') / runs[0].name}/" in out
+    assert "total cost" in out and "episodes: 2/2 ep (100%)" in err  # table, progress
     records = [json.loads(line) for line in (runs[0] / "results.jsonl").read_text().splitlines()]
     assert [(r["agent"], r["episode"], r["steps"]) for r in records] == [("random", 0, 20),
                                                                         ("random", 1, 20)]
     (runs[0] / "summary.md").unlink()
-    res = riskmpc("report", str(runs[0]), "--no-figures")
-    assert res.returncode == 0 and "total cost" in res.stdout
+    assert main(["report", str(runs[0]), "--no-figures"]) == 0
+    assert "total cost" in capsys.readouterr().out
     assert (runs[0] / "summary.md").is_file()
     # resume of a finished run runs nothing; a larger --episodes extends it
-    res = riskmpc("evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--no-figures",
-                  cwd=tmp_path)
-    assert res.returncode == 0 and "0 episode(s) run, 2 already done" in res.stdout
-    res = riskmpc("evaluate", "--out", str(runs[0]), "--resume", "--episodes", "3",
-                  "--no-figures", cwd=tmp_path)
-    assert res.returncode == 0 and "1 episode(s) run, 2 already done" in res.stdout
+    assert main(["evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--no-figures"]) == 0
+    assert "0 episode(s) run, 2 already done" in capsys.readouterr().out
+    assert main(["evaluate", "--out", str(runs[0]), "--resume", "--episodes", "3",
+                 "--no-figures"]) == 0
+    assert "1 episode(s) run, 2 already done" in capsys.readouterr().out
     assert json.loads((runs[0] / "config.json").read_text())["episodes"] == 3
 
 
@@ -83,23 +80,23 @@ def test_unknown_option_is_a_usage_error(tmp_path, monkeypatch, capsys):
     assert exit_.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err
 
 
-def test_failed_episodes_exit_1(tmp_path):
+def test_failed_episodes_exit_1(tmp_path, monkeypatch, capsys):
+    """In this process, on 2 worker processes, with the failing agent as a plug-in."""
     tests = Path(__file__).parent
-    sys.path.insert(0, str(tests))
-    try:
-        import test_harness_agents as helper
-    finally:
-        sys.path.remove(str(tests))
+    monkeypatch.syspath_prepend(str(tests))
+    import test_harness_agents as helper
+
     helper.install_distribution(tmp_path, "cli-test-agents",
                                 {"failing": helper.TEST_AGENTS["failing"]})
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(tests)]))
+    monkeypatch.syspath_prepend(str(tmp_path))  # the plug-in, here and in the workers
+    monkeypatch.chdir(tmp_path)
     (tmp_path / "tiny.toml").write_text(TINY.replace('["random"]', '["random", "failing"]'))
-    res = riskmpc("evaluate", "tiny.toml", "--out", "run", "--workers", "2", "--no-figures",
-                  cwd=tmp_path, env=env)
-    assert res.returncode == 1
-    assert "failing episode 0 failed: RuntimeError: boom at step 5" in res.stderr or \
-        "failing episode 1 failed: RuntimeError: boom at step 5" in res.stderr
-    assert "2 episode(s) failed" in res.stderr and "random" in res.stdout
+    assert main(["evaluate", "tiny.toml", "--out", "run", "--workers", "2",
+                 "--no-figures"]) == 1
+    out, err = capsys.readouterr()
+    assert "failing episode 0 failed: RuntimeError: boom at step 5" in err or \
+        "failing episode 1 failed: RuntimeError: boom at step 5" in err
+    assert "2 episode(s) failed" in err and "random" in out
 
 
 def test_progress_in_a_log_is_a_line_per_tenth_and_quiet_hides_it(tmp_path, capsys):

@@ -49,16 +49,18 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
-def test_cli_help_version_and_agents():
+def test_cli_help_version_and_agents(capsys):
     from importlib import metadata
+
+    from riskmpc.evaluation.cli import main
 
     out = _cli("--help")
     assert out.returncode == 0 and "agents" in out.stdout
     out = _cli("--version")
     assert out.returncode == 0 and out.stdout.strip() == f"riskmpc {metadata.version('riskmpc')}"
-    out = _cli("agents")
-    assert out.returncode == 0, out.stdout + out.stderr
-    line = next(l for l in out.stdout.splitlines() if l.startswith("random "))
+    # in this process (it imports every agent; `riskmpc agents` as a subprocess: test_plugins)
+    assert main(["agents"]) == 0, capsys.readouterr()
+    line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("random "))
     assert "riskmpc" in line and "ok" in line
 
 
