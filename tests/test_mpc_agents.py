@@ -189,7 +189,6 @@ def test_oracle_swings_up_and_holds():
     assert diags[-1]["solver_failures"] == 0
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["risk-averse", "nominal", "stochastic"])
 @pytest.mark.parametrize("theta", [(0.2, 0.5), (0.45, 0.9), (0.08, 0.3)])
 def test_learning_agents_swing_up_at_default_settings(name, theta):
