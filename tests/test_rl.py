@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import functools
 import importlib
 import io
 import json
@@ -42,7 +43,14 @@ def _importable(name: str) -> bool:
     return True
 
 
-needs_sb3 = pytest.mark.skipif(not (_importable("stable_baselines3") and _importable("torch")),
+@functools.cache
+def _sb3_importable() -> bool:
+    return _importable("stable_baselines3") and _importable("torch")
+
+
+# a string condition: evaluated when a marked test runs, so that collecting this module
+# (in every pytest-xdist worker) does not import torch (~3 s)
+needs_sb3 = pytest.mark.skipif("not _sb3_importable()",
                                reason='needs the rl extra: pip install "riskmpc[rl]"')
 
 
