@@ -165,23 +165,34 @@ def vector_throughput(steps: int = 20000, repeats: int = 7, seed: int = 0,
     it falls)."""
     rng = np.random.default_rng(seed)
     runs: dict[str, Any] = {}
+    envs: list[Any] = []  # closed at the end
+
+    def made(env: Any) -> Any:
+        envs.append(env)
+        return env
+
     for n in sizes:
         runs[VECTOR.format(n=n)] = _batched(
-            gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point"),
+            made(gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point")),
             rng.uniform(-10, 10, (max(1, steps // n), n, 1)).astype(np.float32))
     forces = rng.uniform(-10, 10, (max(1, steps // singles), singles, 1)).astype(np.float32)
-    runs[SINGLES.format(n=singles)] = _looped([gym.make(ENV_ID) for _ in range(singles)], forces)
+    runs[SINGLES.format(n=singles)] = _looped([made(gym.make(ENV_ID)) for _ in range(singles)],
+                                              forces)
     runs[SYNC.format(n=singles)] = _batched(
-        gym.make_vec(ENV_ID, num_envs=singles, vectorization_mode="sync"), forces)
+        made(gym.make_vec(ENV_ID, num_envs=singles, vectorization_mode="sync")), forces)
     runs[CARTPOLE.format(n=singles)] = _batched(
-        gym.make_vec("CartPole-v1", num_envs=singles, vectorization_mode="vector_entry_point"),
+        made(gym.make_vec("CartPole-v1", num_envs=singles, vectorization_mode="vector_entry_point")),
         rng.integers(0, 2, (max(1, steps // singles), singles)))
-    for run in runs.values():
-        run(0, 2)  # warm-up
-    rates: dict[str, list[float]] = {label: [] for label in runs}
-    for r in range(repeats):
-        for label, run in runs.items():
-            rates[label].append(run(r, None))
+    try:
+        for run in runs.values():
+            run(0, 2)  # warm-up
+        rates: dict[str, list[float]] = {label: [] for label in runs}
+        for r in range(repeats):
+            for label, run in runs.items():
+                rates[label].append(run(r, None))
+    finally:
+        for env in envs:
+            env.close()
     base = np.array(rates[SINGLES.format(n=singles)])
     return {"env_steps_per_run": steps, "repeats": repeats, "singles": singles,
             "steps_per_s": {k: float(np.median(v)) for k, v in rates.items()},
