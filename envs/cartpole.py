@@ -12,6 +12,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from riskmpc.envs.dynamics import rk4_step_scalar
+from riskmpc.envs.inputs import as_params, as_seed, reset_options
 from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, _positive
 
 if TYPE_CHECKING:
@@ -190,8 +191,8 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Start an episode; ``options`` may hold ``params`` (m, l) and ``initial_state`` (4,)."""
-        super().reset(seed=_as_seed(seed))
-        options = _reset_options(options, RESET_OPTIONS)
+        super().reset(seed=as_seed(seed))
+        options = reset_options(options, RESET_OPTIONS)
         params = episode_params(options.get("params"), self._fixed_params, self.model,
                                 self.np_random)
         state = initial_state(options.get("initial_state"))
@@ -297,7 +298,7 @@ class TaskSettings:
         if terminate_on_track_limit and model.track_limit is None:
             raise ValueError("terminate_on_track_limit needs a track_limit [m]")
         return cls(model, bool(terminate_on_track_limit),
-                   None if params is None else _as_params(params, "params"),
+                   None if params is None else as_params(params, "params"),
                    None if param_schedule is None else ParamSchedule.parse(param_schedule))
 
     def spaces(self) -> tuple[spaces.Box, spaces.Box]:
@@ -314,7 +315,7 @@ def episode_params(option: Any, fixed: CartPoleParams | None, model: CartPoleMod
     """The true theta of a new episode: the reset option ``params`` if given, else the
     constructor's fixed ``params``, else a draw from the model's prior with ``rng``."""
     if option is not None:
-        return _as_params(option, "options['params']")
+        return as_params(option, "options['params']")
     if fixed is not None:
         return fixed
     m, l = model.sample_prior(rng)
@@ -338,36 +339,6 @@ def in_prior(model: CartPoleModel, initial: CartPoleParams, schedule: ParamSched
     if schedule is not None:
         thetas += [p.as_array() for _, p in schedule.changes]
     return bool(np.all(model.in_support(np.array(thetas))))
-
-
-def _as_seed(seed: Any) -> int | None:
-    if seed is not None:
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-            raise ValueError(f"seed must be an integer or None, got {seed!r}")
-        seed = int(seed)
-    return seed
-
-
-def _reset_options(options: dict[str, Any] | None, allowed: tuple[str, ...]) -> dict[str, Any]:
-    options = dict(options or {})
-    unknown = set(options) - set(allowed)
-    if unknown:
-        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; "
-                         f"allowed: {', '.join(repr(a) for a in allowed)}")
-    return options
-
-
-def _as_params(value: Any, name: str) -> CartPoleParams:
-    if isinstance(value, CartPoleParams):
-        return value
-    try:
-        m, l = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (mass [kg], length [m]), got {value!r}") from None
-    try:
-        return CartPoleParams(m, l)
-    except ValueError as exc:
-        raise ValueError(f"{name}: {exc}") from None
 
 
 def _as_force(action: Any) -> float:

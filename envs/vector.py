@@ -25,8 +25,9 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from riskmpc.envs import dynamics
-from riskmpc.envs.cartpole import (RESET_OPTIONS, TaskSettings, _as_params, _as_seed,
-                                   _reset_options, episode_params, in_prior, initial_state)
+from riskmpc.envs.cartpole import (RESET_OPTIONS, TaskSettings, episode_params, in_prior,
+                                   initial_state)
+from riskmpc.envs.inputs import as_params, as_seed, reset_options
 from riskmpc.jit import jit
 from riskmpc.envs.model import (CartPoleModel, CartPoleParams, constraint_flags,
                                 stage_cost_terms)
@@ -322,14 +323,14 @@ class HiddenCartPoleVectorEnv(VectorEnv):
         """Start an episode in every env (or in those of ``options["reset_mask"]``)."""
         n = self.num_envs
         seeds = self._per_env_seeds(seed)
-        options = _reset_options(options, (*RESET_OPTIONS, "reset_mask"))
+        options = reset_options(options, (*RESET_OPTIONS, "reset_mask"))
         mask = self._reset_mask(options.pop("reset_mask", None))
         params = self._per_env(options.get("params"), 2, "params")
         x0 = self._per_env(options.get("initial_state"), 4, "initial_state")
         if self._state is None and not mask.all():
             raise ValueError("options['reset_mask'] needs a full reset() first")
         rows = [int(i) for i in np.flatnonzero(mask)]
-        checked = {i: (None if params[i] is None else _as_params(params[i], "options['params']"),
+        checked = {i: (None if params[i] is None else as_params(params[i], "options['params']"),
                        initial_state(x0[i])) for i in rows}  # every env checked before any changes
         state = np.zeros((n, 4)) if self._state is None else self._state.copy()
         for i in rows:
@@ -432,8 +433,8 @@ class HiddenCartPoleVectorEnv(VectorEnv):
         if isinstance(seed, (list, tuple)):
             if len(seed) != n:
                 raise ValueError(f"seed as a list must have num_envs = {n} entries, got {len(seed)}")
-            return [None if s is None else _as_seed(s) for s in seed]
-        first = _as_seed(seed)
+            return [None if s is None else as_seed(s) for s in seed]
+        first = as_seed(seed)
         return [first + i for i in range(n)]  # type: ignore[operator]
 
     def _reset_mask(self, mask: Any) -> NDArray[np.bool_]:
