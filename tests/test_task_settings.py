@@ -265,6 +265,43 @@ def test_a_parameter_change_is_detected_and_forgetting_explains_the_rest():
                             model.prior_high)
 
 
+@pytest.mark.parametrize("new, seed", [((0.45, 0.3), 0), ((0.4, 0.5), 1), ((0.4, 0.5), 2)])
+def test_the_change_point_is_found_where_the_schedule_put_it(new, seed):
+    """At detection, the most likely split of the stored transitions is the schedule's:
+    the learner keeps only the new theta's transitions (none from before the change)."""
+    env = make(params=(0.2, 0.5), param_schedule=[(1.0, new)])
+    obs, _ = env.reset(seed=seed)
+    model, rng = env.unwrapped.model, np.random.default_rng(seed)
+    test = MisspecificationTest(model)
+    low, high = model.prior_low / 3, model.prior_high * 3
+    for k in range(60):
+        u = float(np.float32(rng.uniform(-10, 10)))
+        nxt = env.step([u])[0]
+        test.add(obs, u, nxt)
+        obs = nxt
+        if test.rejects(test.fit(low, high)[0], low, high):
+            break
+    assert 20 <= k < 40, k  # detected after the change at step 20
+    assert test.change_point(low, high, window=20) == test.n - 20  # the transitions since
+    assert test.change_point(low, high, window=3) <= 3
+
+
+@pytest.mark.parametrize("episode", [0, 1])
+def test_after_a_pickup_the_risk_averse_set_holds_the_new_theta_to_the_end(episode):
+    """The payload preset's pickup (0.2 -> 0.4 kg at 0.5 s, mid swing-up): A_k holds the
+    theta in force at every step but the first one or two after the change (before the
+    test can tell), then to the end of the episode."""
+    from riskmpc.evaluation.episode import run_task, tasks_for
+
+    raw = {"agents": ["risk-averse"], "episodes": 2, "max_steps": 60,
+           "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.5]]]}}
+    config, _ = parse_run_config("t", raw)
+    traj = run_task(tasks_for(config, [("risk-averse", episode)])[0]).trajectory
+    inside = np.all((traj.ambiguity_low <= traj.theta_path)
+                    & (traj.theta_path <= traj.ambiguity_high), axis=1)
+    assert inside[:10].all() and inside[12:].all(), np.flatnonzero(~inside)
+
+
 @pytest.mark.parametrize("name", ["nominal", "risk-averse", "stochastic", "cvar"])
 def test_a_learner_recovers_outside_the_prior_and_balances(name):
     from riskmpc.evaluation.seeding import episode_seeds

@@ -89,18 +89,18 @@ class MisspecificationTest:
         self._rows[self.n, 5:] = x
         self.n += 1
 
-    def ssr(self, thetas: ArrayLike, last: int | None = None) -> NDArray[np.float64]:
-        """``SSR`` of each ``thetas (..., 2)`` [kg, m] over the stored transitions (the
-        ``last`` ones only, if given); shape ``(...)``. Compiled: the grid posterior's
-        likelihood kernel (:func:`~riskmpc.agents.estimation.kernels.accumulate_loglik`),
-        ``SSR = -2 log L``."""
-        rows = self._rows[max(self.n - last, 0) if last else 0:self.n]
+    def ssr(self, thetas: ArrayLike, rows: slice = slice(None)) -> NDArray[np.float64]:
+        """``SSR`` of each ``thetas (..., 2)`` [kg, m] over the stored transitions (those
+        of ``rows`` only, a slice of them, if given); shape ``(...)``. Compiled: the grid
+        posterior's likelihood kernel
+        (:func:`~riskmpc.agents.estimation.kernels.accumulate_loglik`), ``SSR = -2 log L``."""
+        data = self._rows[:self.n][rows]
         thetas = np.asarray(thetas, dtype=float)
         flat = thetas.reshape(-1, 2)
         log_lik, slack = np.zeros(len(flat)), np.full(len(flat), np.inf)
         kernels.accumulate_loglik(self._params, np.ascontiguousarray(flat[:, 0]),
-                                  np.ascontiguousarray(flat[:, 1]), rows,
-                                  np.full(len(rows), -np.inf), log_lik, slack)
+                                  np.ascontiguousarray(flat[:, 1]), data,
+                                  np.full(len(data), -np.inf), log_lik, slack)
         return (-2.0 * log_lik).reshape(thetas.shape[:-1])
 
     def rejects(self, theta_hat: ArrayLike, low: ArrayLike, high: ArrayLike) -> bool:
@@ -141,25 +141,40 @@ class MisspecificationTest:
         step = (hi / lo) ** (1.0 / (self.grid - 1))
         return np.maximum(ok.min(axis=0) / step, low), np.minimum(ok.max(axis=0) * step, high)
 
-    def fit(self, low: ArrayLike, high: ArrayLike, last: int | None = None
+    def change_point(self, low: ArrayLike, high: ArrayLike, window: int) -> int:
+        """How many of the last stored transitions came after a change of theta: the
+        ``w`` in ``1 .. min(window, n - 1)`` that minimises ``SSR(first n - w) + SSR(last
+        w)``, each the best fit in ``[low, high]`` (:meth:`fit`): the maximum-likelihood
+        split into two segments of one theta each, under the Gaussian noise. 1 for
+        ``n <= 1``."""
+        n = self.n
+        best_w, best_value = 1, math.inf
+        for w in range(1, min(int(window), n - 1) + 1):
+            value = (self.fit(low, high, slice(None, n - w))[1]
+                     + self.fit(low, high, slice(n - w, None))[1])
+            if value < best_value:
+                best_w, best_value = w, value
+        return best_w
+
+    def fit(self, low: ArrayLike, high: ArrayLike, rows: slice = slice(None)
             ) -> tuple[NDArray[np.float64], float]:
         """``(theta (2,), SSR)``: the best fit in the box ``[low, high]`` to the stored
-        transitions (the ``last`` ones only, if given): the best node of a geometric grid
+        transitions (those of ``rows`` only, if given): the best node of a geometric grid
         over the box, polished by L-BFGS-B within the box."""
         from scipy import optimize  # here, as scipy.stats in threshold()
 
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
         axes = [np.geomspace(lo, hi, self.grid) for lo, hi in zip(low, high)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
-        values = self.ssr(nodes, last)
+        values = self.ssr(nodes, rows)
         best = int(np.argmin(values))
         start, start_value = nodes[best], float(values[best])
         scale = high - low  # optimise in box-relative coordinates: m and l differ in scale
-        result = optimize.minimize(lambda z: float(self.ssr(low + z * scale, last)),
+        result = optimize.minimize(lambda z: float(self.ssr(low + z * scale, rows)),
                                    (start - low) / scale, method="L-BFGS-B",
                                    bounds=[(0.0, 1.0)] * 2, options={"maxiter": 50})
         polished = low + np.clip(result.x, 0.0, 1.0) * scale
-        value = float(self.ssr(polished, last))
+        value = float(self.ssr(polished, rows))
         if not math.isfinite(value) or value > start_value:
             return start, start_value
         return polished, value

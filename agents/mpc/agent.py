@@ -109,7 +109,10 @@ class MPCAgent(BaseAgent):
                 the test is :class:`~riskmpc.agents.estimation.MisspecificationTest`.
             misspecification_alpha: the test's false-alarm probability per episode
                 (per segment after a recovery).
-            forget_window: transitions kept when forgetting (after a parameter change).
+            forget_window: how far back a parameter change is looked for when forgetting:
+                the transitions after the most likely change among the last
+                ``forget_window`` are kept
+                (:meth:`~riskmpc.agents.estimation.MisspecificationTest.change_point`).
             search_factor: recovery looks for a theta in the support box scaled by this
                 factor outwards (``[low / f, high * f]``).
         """
@@ -262,8 +265,9 @@ class MPCAgent(BaseAgent):
         """The test rejected every theta of the support. If some theta of the support
         scaled by ``search_factor`` explains all stored transitions (a truth outside the
         prior), widen the support to cover every theta there that the test does not
-        reject; if none does, the parameters changed: forget all but the last
-        ``forget_window`` transitions (and widen to what explains those, if needed). The
+        reject; if none does, the parameters changed: forget the transitions before the
+        most likely change among the last ``forget_window`` (and widen to what explains
+        the rest, if needed), so that the estimators learn from the new theta's data only. The
         estimators restart on the new support from the kept transitions
         (:meth:`_restart_estimators`)."""
         c, test = self.config, self._test
@@ -272,7 +276,7 @@ class MPCAgent(BaseAgent):
         high = self.support.prior_high * c.search_factor
         box = test.consistent_box(low, high)
         if box is None:
-            test.reset(test.transitions[-c.forget_window:])
+            test.reset(test.transitions[-test.change_point(low, high, c.forget_window):])
             box = test.consistent_box(low, high)
         if box is not None:
             lo = np.minimum(self.support.prior_low, box[0] / SUPPORT_PAD)
