@@ -95,3 +95,27 @@ def test_replay_without_pygame_is_one_line(tmp_path, capsys, monkeypatch):
                  "--out", str(tmp_path / "e.gif")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "riskmpc[render]" in err and "Traceback" not in err
+
+
+def test_replay_draws_the_pole_of_each_step_under_a_schedule(tmp_path, monkeypatch):
+    """With a param_schedule the replay draws each frame's pole with the length in force."""
+    pytest.importorskip("PIL.Image")
+    from riskmpc.envs.rendering import CartPoleRenderer
+    from riskmpc.evaluation.cli import main
+
+    preset = tmp_path / "tiny.toml"
+    preset.write_text("max_steps = 6\n[env]\nparams = [0.2, 0.5]\n"
+                      "param_schedule = [[0.15, [0.2, 1.0]]]\n")
+    run = tmp_path / "run"
+    assert main(["evaluate", str(preset), "--agents", "random", "--episodes", "1",
+                 "--backend", "serial", "--no-figures", "--out", str(run), "-q"]) == 0
+    lengths: list[float] = []
+    draw = CartPoleRenderer.draw
+
+    def recorded(self, state, length):
+        lengths.append(length)
+        return draw(self, state, length)
+
+    monkeypatch.setattr(CartPoleRenderer, "draw", recorded)
+    assert main(["replay", str(run), "--agent", "random", "--out", str(tmp_path / "e.gif")]) == 0
+    assert lengths == [0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 1.0]  # x_0 .. x_6; the change at step 3
