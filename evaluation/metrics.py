@@ -26,8 +26,8 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
 - ``ambiguity_coverage`` = 1 if theta*_k (the theta in force at step k) lies in the
   (bounding box of the) ambiguity set A_k the planner used at *every* step k = 1..T, 0 if
   it left it once (a ``param_schedule``'s jump counts against the set until it follows);
-  null for agents without an ambiguity set. The time-uniform set of ``risk-averse`` promises this with
-  probability >= its level; the paper's eq. 14 does not.
+  null for agents without an ambiguity set. The time-uniform set of ``risk-averse``
+  promises this with probability >= its level; the paper's eq. 14 does not.
 - ``crlb_least`` [-] = the Cramer-Rao bound on the std of any unbiased estimate of theta
   along the *least-informed direction* v of the episode's data: ``1 / sqrt(lambda_min)``
   of the Fisher information ``sum_k J_k^T J_k / sigma_w^2`` of its T transitions, each at

@@ -267,8 +267,8 @@ class MPCAgent(BaseAgent):
         prior), widen the support to cover every theta there that the test does not
         reject; if none does, the parameters changed: forget the transitions before the
         most likely change among the last ``forget_window`` (and widen to what explains
-        the rest, if needed), so that the estimators learn from the new theta's data only. The
-        estimators restart on the new support from the kept transitions
+        the rest, if needed), so that the estimators learn from the new theta's data only.
+        The estimators restart on the new support from the kept transitions
         (:meth:`_restart_estimators`)."""
         c, test = self.config, self._test
         assert test is not None, "called only with the test on"
