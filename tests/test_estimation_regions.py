@@ -263,3 +263,17 @@ def test_eti_box_equals_its_definition(seed):
         low, high = reference_eti_box(pts, w, level)
         region = credible_region(pts, w, level, "eti")
         assert np.array_equal(region.low, low) and np.array_equal(region.high, high)
+
+
+def test_the_sort_behind_the_equal_tail_box_is_numpy_s_stable_argsort():
+    """Ties (and -0.0 against 0.0) keep their index order; both of its paths."""
+    from riskmpc.agents.estimation import kernels
+
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n = int(rng.integers(0, 300))
+        keys = rng.random(n) if trial % 3 == 0 else rng.integers(0, 1 + trial % 40, n) * 0.5
+        if trial % 7 == 0 and n:
+            keys[rng.integers(0, n, n // 3)] = -0.0
+        for sort in (kernels._merge_argsort, kernels._ascending):
+            assert np.array_equal(sort(keys), np.argsort(keys, kind="stable"))

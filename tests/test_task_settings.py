@@ -214,9 +214,15 @@ def test_the_statistic_at_the_truth_is_chi_square_and_the_threshold_its_tail():
     ssr = float(test.ssr([0.2, 0.5]))
     assert abs(ssr - 400) < 5 * math.sqrt(800)  # chi^2(400): mean 400, sd 28
     assert threshold(100, 0.01) > 400 + 4 * math.sqrt(800)
+    from scipy import stats
+
+    for n in (1, 7, 100, 2000):  # the union bound's quantile, to the last bit
+        assert threshold(n, 0.01) == stats.chi2.isf(0.01 / (n * (n + 1)), 4 * n)
 
 
-@pytest.mark.parametrize("seed", range(6))
+# two in the default suite (a draw from the prior and a corner), the rest with -m slow
+@pytest.mark.parametrize("seed", [0, 4, *(pytest.param(s, marks=pytest.mark.slow)
+                                      for s in (1, 2, 3, 5))])
 def test_detection_stays_quiet_in_the_prior_at_every_step(seed):
     rng = np.random.default_rng(100 + seed)
     model = CartPoleModel()
@@ -265,7 +271,9 @@ def test_a_parameter_change_is_detected_and_forgetting_explains_the_rest():
                             model.prior_high)
 
 
-@pytest.mark.parametrize("new, seed", [((0.45, 0.3), 0), ((0.4, 0.5), 1), ((0.4, 0.5), 2)])
+@pytest.mark.parametrize("new, seed", [pytest.param((0.45, 0.3), 0, marks=pytest.mark.slow),
+                                       pytest.param((0.4, 0.5), 1, marks=pytest.mark.slow),
+                                       ((0.4, 0.5), 2)])
 def test_the_change_point_is_found_where_the_schedule_put_it(new, seed):
     """At detection, the most likely split of the stored transitions is the schedule's:
     the learner keeps only the new theta's transitions (none from before the change)."""
@@ -302,7 +310,8 @@ def test_after_a_pickup_the_risk_averse_set_holds_the_new_theta_to_the_end(episo
     assert inside[:10].all() and inside[12:].all(), np.flatnonzero(~inside)
 
 
-@pytest.mark.parametrize("name", ["nominal", "risk-averse", "stochastic", "cvar"])
+@pytest.mark.parametrize("name", ["nominal", "risk-averse",
+                                  *(pytest.param(n, marks=pytest.mark.slow) for n in ("stochastic", "cvar"))])
 def test_a_learner_recovers_outside_the_prior_and_balances(name):
     from riskmpc.evaluation.seeding import episode_seeds
 

@@ -270,11 +270,38 @@ def normalise(log_w, d2, beta, out_log_w, out_w):
 
 
 @jit
+def _merge_argsort(keys):
+    """The stable permutation ``(k,)`` that sorts finite ``keys (k,)`` ascending (a
+    bottom-up merge sort): the same as ``np.argsort(keys, kind="stable")``, whose compiled
+    form numba re-optimises inside every kernel that calls it (about 10 s of a cold
+    compile; this loop takes a fraction of that)."""
+    k = keys.shape[0]
+    idx = np.arange(k)
+    tmp = np.empty(k, dtype=np.intp)
+    width = 1
+    while width < k:
+        for lo in range(0, k, 2 * width):
+            mid, hi = min(lo + width, k), min(lo + 2 * width, k)
+            i, j, o = lo, mid, lo
+            while o < hi:  # on equal keys the left run's index first: stable
+                if j >= hi or (i < mid and not keys[idx[j]] < keys[idx[i]]):
+                    tmp[o] = idx[i]
+                    i += 1
+                else:
+                    tmp[o] = idx[j]
+                    j += 1
+                o += 1
+        idx, tmp = tmp, idx
+        width *= 2
+    return idx
+
+
+@jit
 def _ascending(keys):
-    """The permutation ``(k,)`` that sorts ``keys (k,)`` ascending: a counting sort into
-    ``k`` equal-width buckets, then an insertion sort that only reorders within buckets
-    (O(k) for spread-out keys, with few mispredicted branches; a bucket of more than 32
-    keys falls back to a merge sort)."""
+    """The stable permutation ``(k,)`` that sorts finite ``keys (k,)`` ascending: a counting
+    sort into ``k`` equal-width buckets, then an insertion sort that only reorders within
+    buckets (O(k) for spread-out keys, with few mispredicted branches; a bucket of more
+    than 32 keys falls back to :func:`_merge_argsort`)."""
     k = keys.shape[0]
     if k < 2:
         return np.zeros(k, dtype=np.intp)
@@ -290,7 +317,7 @@ def _ascending(keys):
         start[bucket[i] + 1] += 1
     for b in range(k):
         if start[b + 1] > 32:
-            return np.argsort(keys, kind="mergesort")
+            return _merge_argsort(keys)
         start[b + 1] += start[b]
     out = np.empty(k, dtype=np.intp)
     for i in range(k):
