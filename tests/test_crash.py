@@ -99,7 +99,7 @@ def test_a_worker_killed_once_is_rerun_and_the_run_completes(site):
             recs["zero", e]["metrics"]["total_cost"]
 
 
-@pytest.mark.parametrize("backend", ["serial", "process"])
+@pytest.mark.parametrize("backend", [pytest.param("serial", marks=pytest.mark.slow), "process"])
 def test_system_exit_in_act_fails_the_episode(site, backend):
     res = riskmpc(site, "evaluate", "tiny.toml", "--agents", "zero,system-exits", "--out", "run",
                   "--backend", backend, "--no-figures", "--no-progress")

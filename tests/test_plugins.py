@@ -66,6 +66,7 @@ def test_agents_lists_plugins_and_reports_problems(site):
     assert lines["random"].endswith("ok")
 
 
+@pytest.mark.slow  # the default suite runs a plug-in beside broken ones (below)
 def test_evaluate_runs_a_plugin(site):
     res = riskmpc(site, "evaluate", "tiny.toml", "--agents", "zero", "--out", "run",
                   "--no-figures")

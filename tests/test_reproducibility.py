@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 TIMING = ("act_time", "solve_time", "step_time", "wall_time")
 AGENTS = "risk-averse,tube,nominal,stochastic,cvar,oracle,sac,random"  # all shipped but the IPOPT peer
@@ -71,18 +72,29 @@ def _publish(cache: Path, into: Path) -> None:
         os.replace(tmp, dst)
 
 
-def test_cold_cache_warm_cache_serial_and_process_are_bit_identical(tmp_path):
+def _cold(tmp_path: Path) -> tuple[Path, dict]:
+    """A serial run that compiles every kernel into an empty cache: ``(cache, its episodes)``."""
     cache = tmp_path / "numba-cache"  # empty: the first run compiles every kernel
     cache.mkdir()
-    _evaluate(tmp_path / "cold", cache, "--backend", "serial")   # compiles every kernel
+    _evaluate(tmp_path / "cold", cache, "--backend", "serial")
     assert any(cache.rglob("*.nbi")), "the run left no numba cache: the warm run would not be warm"
+    cold = _untimed(tmp_path / "cold")
+    assert len(cold) == 16 and all(rec["status"] == "ok" for rec, _ in cold.values())
+    return cache, cold
+
+
+def test_cold_cache_and_warm_cache_are_bit_identical(tmp_path):
+    cache, cold = _cold(tmp_path)
     # the session's cache (tests/conftest.py): the later tests load this compilation
     session = os.environ.get("NUMBA_CACHE_DIR")
     if session and Path(session).is_dir():
         _publish(cache, Path(session))
     _evaluate(tmp_path / "warm", cache, "--backend", "serial")   # loads them from the cache
-    _evaluate(tmp_path / "process", cache, "--backend", "process", "--workers", "2")
-    cold = _untimed(tmp_path / "cold")
-    assert len(cold) == 16 and all(rec["status"] == "ok" for rec, _ in cold.values())
     _assert_identical(cold, _untimed(tmp_path / "warm"))
+
+
+@pytest.mark.slow  # the default suite compares the backends on the test agents (test_harness)
+def test_a_cold_serial_run_and_a_warm_process_run_are_bit_identical(tmp_path):
+    cache, cold = _cold(tmp_path)
+    _evaluate(tmp_path / "process", cache, "--backend", "process", "--workers", "2")
     _assert_identical(cold, _untimed(tmp_path / "process"))
