@@ -34,7 +34,6 @@ from riskmpc.envs.model import (CartPoleModel, CartPoleParams, constraint_flags,
 
 # The project's kernel flags (riskmpc.jit): strict IEEE arithmetic, so that the compiled
 # step rounds as the Python one does, cold cache or warm.
-_jit = jit
 _inline = jit(inline=True)
 _accelerations = _inline(dynamics.accelerations)
 _rk4_components = _inline(dynamics.rk4_components)
@@ -75,7 +74,7 @@ def step_constants(model: CartPoleModel, terminate_on_track_limit: bool,
                      math.inf if max_episode_steps is None else float(max_episode_steps)])
 
 
-@_jit
+@jit
 def _step_rows(state, u_raw, theta, blocks, pos, autoreset, steps, c, out, floats,
                bools):  # pragma: no cover (compiled)
     """One step of every env ``i`` that is not ``autoreset[i]`` (those are left to the

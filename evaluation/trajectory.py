@@ -40,7 +40,7 @@ class Trajectory:
         theta_final: ``(2,)`` the true theta at its end (differs with a ``param_schedule``).
         theta_path: ``(T, 2)`` the true theta in force during step k (constant unless the
             task has a ``param_schedule``).
-        covered: ``()`` 1.0 / 0.0 whether the final credible region contains theta_true,
+        covered: ``()`` 1.0 / 0.0 whether the final credible region contains theta_final,
             NaN if the agent has none.
     """
 

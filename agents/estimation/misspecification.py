@@ -163,7 +163,7 @@ class MisspecificationTest:
         """``(theta (2,), SSR)``: the best fit in the box ``[low, high]`` to the stored
         transitions (those of ``rows`` only, if given): the best node of a geometric grid
         over the box, polished by L-BFGS-B within the box."""
-        from scipy import optimize  # here, as scipy.stats in threshold()
+        from scipy import optimize  # here: importing riskmpc.agents.estimation need not
 
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
         axes = [np.geomspace(lo, hi, self.grid) for lo, hi in zip(low, high)]

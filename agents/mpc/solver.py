@@ -146,6 +146,7 @@ class PlanSolver:
         self.time_budget = time_budget
         self._no_grad = np.zeros((0, 0))
         self._high = np.full(self.horizon, model.force_bound)  # the plan's bounds [N]
+        self._low = -self._high
 
     def scenario_costs(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
                        thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -207,7 +208,7 @@ class PlanSolver:
 
         try:
             tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
-            minimize_lbfgsb(objective, z0, -self._high, self._high, maxiter=self.max_iterations,
+            minimize_lbfgsb(objective, z0, self._low, self._high, maxiter=self.max_iterations,
                             maxfun=4 * self.max_iterations + 10, callback=count,
                             ftol=tolerance["ftol"], gtol=tolerance["gtol"])
         except _Budget:
