@@ -17,6 +17,7 @@ working directory or ``PYTHONPATH``.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 import sys
@@ -60,6 +61,25 @@ def is_interrupt(exc: BaseException) -> bool:
 
 
 def _specs() -> list[AgentSpec]:
+    """Every registered spec, sorted. Reading the entry points of every installed
+    distribution costs ~50 ms, and one ``riskmpc evaluate`` asks dozens of times, so the
+    answer is kept for as long as no folder on ``sys.path`` changes (a ``pip install`` or
+    a new path entry is seen at the next call)."""
+    key = tuple((entry, _mtime_ns(entry)) for entry in sys.path)
+    return list(_specs_on(key))
+
+
+def _mtime_ns(path: str) -> int | None:
+    try:
+        return os.stat(path or ".").st_mtime_ns
+    except OSError:
+        return None
+
+
+@functools.lru_cache(maxsize=4)
+def _specs_on(path_state: tuple[tuple[str, int | None], ...]) -> tuple[AgentSpec, ...]:
+    """The specs of the distributions found on ``sys.path`` in the state ``path_state``
+    (its entries and their modification times: the cache key of :func:`_specs`)."""
     seen: dict[tuple[str, str, str], AgentSpec] = {}
     for dist in metadata.distributions():
         # entry_points.txt first: parsing every METADATA file costs ~1.5 ms per distribution
@@ -70,7 +90,7 @@ def _specs() -> list[AgentSpec]:
         for ep in eps:
             spec = AgentSpec(ep.name, ep.value, dist_name, version)
             seen.setdefault((spec.name, spec.target, spec.distribution), spec)
-    return sorted(seen.values(), key=lambda s: (s.name, s.distribution))
+    return tuple(sorted(seen.values(), key=lambda s: (s.name, s.distribution)))
 
 
 def list_agents() -> dict[str, list[AgentSpec]]:

@@ -72,15 +72,16 @@ def rk4_components(p: T, p_dot: T, q: T, q_dot: T, u: T, m: T, l: T, dt: float,
             q_dot + s * (d1 + 2.0 * d2 + 2.0 * d3 + d4))
 
 
-def _split(x: ArrayLike, u: ArrayLike, theta: ArrayLike):
-    x = np.asarray(x, dtype=float)
-    theta = np.asarray(theta, dtype=float)
-    if x.shape[-1:] != (STATE_DIM,):
-        raise ValueError(f"x must have shape (..., 4), got {x.shape}")
-    if theta.shape[-1:] != (PARAM_DIM,):
-        raise ValueError(f"theta must have shape (..., 2), got {theta.shape}")
-    u = np.asarray(u, dtype=float)
-    return x[..., 0], x[..., 1], x[..., 2], x[..., 3], u, theta[..., 0], theta[..., 1]
+def _split(x: ArrayLike, u: ArrayLike, theta: ArrayLike) -> tuple[np.ndarray, ...]:
+    """``(p, p_dot, q, q_dot, u, m, l)`` as float arrays, each of its own batch shape."""
+    xs = np.asarray(x, dtype=float)
+    ths = np.asarray(theta, dtype=float)
+    if xs.shape[-1:] != (STATE_DIM,):
+        raise ValueError(f"x must have shape (..., 4), got {xs.shape}")
+    if ths.shape[-1:] != (PARAM_DIM,):
+        raise ValueError(f"theta must have shape (..., 2), got {ths.shape}")
+    us = np.asarray(u, dtype=float)
+    return xs[..., 0], xs[..., 1], xs[..., 2], xs[..., 3], us, ths[..., 0], ths[..., 1]
 
 
 def derivatives(x: ArrayLike, u: ArrayLike, theta: ArrayLike, *, cart_mass: float = 1.0,

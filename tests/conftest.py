@@ -2,7 +2,8 @@
 
 ``NUMBA_CACHE_DIR`` is set, before any test imports numba, to a fresh folder of this
 session (its subprocesses inherit it); under pytest-xdist (``-n 2`` in pyproject's
-addopts) every worker of the run uses the same folder. The cold-versus-warm
+addopts) every worker of the run uses the same folder, which the pytest process that
+started them removes at the end. The cold-versus-warm
 reproducibility test runs first: its first ``riskmpc evaluate`` compiles every kernel
 into an empty folder of its own, and the test then copies that compilation into the
 session's folder, which every later test (and its subprocesses) loads. So the suite
@@ -17,6 +18,7 @@ module missing from it is correct, at worst it compiles kernels for itself).
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -31,17 +33,28 @@ KERNEL_MODULES = frozenset({
     "test_peer_casadi", "test_task_settings"})
 
 
+#: The environment variable that hands the session's folder from the pytest process
+#: that made it to the pytest-xdist workers it starts (they inherit its environment).
+_HANDOVER = "RISKMPC_TEST_SESSION_NUMBA_CACHE"
+
+
 def _session_cache() -> Path:
-    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")  # the same in every worker of a run
-    if run is None:
-        return Path(tempfile.mkdtemp(prefix="riskmpc-numba-cache-"))
-    path = Path(tempfile.gettempdir()) / f"riskmpc-numba-cache-{run}"
-    path.mkdir(exist_ok=True)
+    inherited = os.environ.get(_HANDOVER)
+    if inherited is not None:  # an xdist worker: its controller made the folder
+        return Path(inherited)
+    path = Path(tempfile.mkdtemp(prefix="riskmpc-numba-cache-"))
+    os.environ[_HANDOVER] = str(path)
     return path
 
 
 SESSION_CACHE = _session_cache()
 os.environ["NUMBA_CACHE_DIR"] = str(SESSION_CACHE)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The process that made the session's folder removes it (its workers end first)."""
+    if not hasattr(config, "workerinput"):
+        shutil.rmtree(SESSION_CACHE, ignore_errors=True)
 
 
 def _module(item: pytest.Item) -> str:

@@ -45,14 +45,14 @@ def test_record_video_works_with_the_render_extra(tmp_path):
     from gymnasium.wrappers import RecordVideo
 
     env = RecordVideo(gym.make(riskmpc.envs.ENV_ID, render_mode="rgb_array", max_episode_steps=8),
-                      str(tmp_path), episode_trigger=lambda e: True)
+                      str(tmp_path / "videos"), episode_trigger=lambda e: True)
     env.reset(seed=0)
     done = False
     while not done:
         *_, terminated, truncated, _ = env.step(env.action_space.sample())
         done = terminated or truncated
     env.close()
-    (video,) = tmp_path.glob("*.mp4")
+    (video,) = (tmp_path / "videos").glob("*.mp4")
     assert video.stat().st_size > 0
 
 
