@@ -62,9 +62,10 @@ def is_interrupt(exc: BaseException) -> bool:
 
 def _specs() -> list[AgentSpec]:
     """Every registered spec, sorted. Reading the entry points of every installed
-    distribution costs ~50 ms, and one ``riskmpc evaluate`` asks dozens of times, so the
-    answer is kept for as long as no folder on ``sys.path`` changes (a ``pip install`` or
-    a new path entry is seen at the next call)."""
+    distribution cost 2.8 ms on one machine and 47 ms on a slower shared one, and one
+    ``riskmpc evaluate`` asks 22-33 times, so the answer is kept for as long as no folder
+    on ``sys.path`` changes (a ``pip install`` or a new path entry is seen at the next
+    call; an ``entry_points.txt`` edited in place is not)."""
     key = tuple((entry, _mtime_ns(entry)) for entry in sys.path)
     return list(_specs_on(key))
 

@@ -21,7 +21,6 @@ Nothing here raises: what cannot be found is recorded as null or as an error str
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -45,21 +44,14 @@ def now() -> str:
 
 
 def versions() -> dict[str, str | None]:
-    """Python's and the :data:`LIBRARIES`' installed versions (None: not installed), as
-    this process found them first: what it runs (each lookup scans the installed
-    distributions, ~8 ms a library, so they are read once per process)."""
-    return dict(_versions())
-
-
-@functools.lru_cache(maxsize=1)
-def _versions() -> tuple[tuple[str, str | None], ...]:
-    out: list[tuple[str, str | None]] = [("python", platform.python_version())]
+    """Python's and the :data:`LIBRARIES`' installed versions (None: not installed)."""
+    out: dict[str, str | None] = {"python": platform.python_version()}
     for name in LIBRARIES:
         try:
-            out.append((name, metadata.version(name)))
+            out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
-            out.append((name, None))
-    return tuple(out)
+            out[name] = None
+    return out
 
 
 def git_state() -> dict[str, Any] | None:

@@ -38,22 +38,23 @@ KERNEL_MODULES = frozenset({
 _HANDOVER = "RISKMPC_TEST_SESSION_NUMBA_CACHE"
 
 
-def _session_cache() -> Path:
+def _session_cache() -> tuple[Path, bool]:
+    """``(the session's folder, whether this process made it)``."""
     inherited = os.environ.get(_HANDOVER)
     if inherited is not None:  # an xdist worker: its controller made the folder
-        return Path(inherited)
+        return Path(inherited), False
     path = Path(tempfile.mkdtemp(prefix="riskmpc-numba-cache-"))
     os.environ[_HANDOVER] = str(path)
-    return path
+    return path, True
 
 
-SESSION_CACHE = _session_cache()
+SESSION_CACHE, _MADE_HERE = _session_cache()
 os.environ["NUMBA_CACHE_DIR"] = str(SESSION_CACHE)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The process that made the session's folder removes it (its workers end first)."""
-    if not hasattr(config, "workerinput"):
+    if _MADE_HERE:
         shutil.rmtree(SESSION_CACHE, ignore_errors=True)
 
 
