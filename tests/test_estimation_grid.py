@@ -20,10 +20,12 @@ MODEL = CartPoleModel()
 CORNERS = [(0.05, 0.25), (0.05, 1.0), (0.5, 0.25), (0.5, 1.0)]
 
 
-def record(params, steps: int, seed: int, amplitude: float = 5.0):
-    """Transitions ``[(x, u, x_next)]`` of the env under uniform random forces."""
-    env = gym.make("riskmpc/HiddenCartPole-v0")
-    x, _ = env.reset(seed=seed, options={"params": params})
+def record(params, steps: int, seed: int, amplitude: float = 5.0, x0=None, model=MODEL):
+    """Transitions ``[(x, u, x_next)]`` of the env (prior box of ``model``) under uniform
+    random forces, from ``x0`` (None: hanging at rest)."""
+    env = gym.make("riskmpc/HiddenCartPole-v0", mass_bounds=model.mass_bounds,
+                   length_bounds=model.length_bounds)
+    x, _ = env.reset(seed=seed, options={"params": params, "initial_state": x0})
     out = []
     for u in np.random.default_rng([seed, 1]).uniform(-amplitude, amplitude, steps):
         y, *_ = env.step(np.array([u]))
@@ -186,3 +188,34 @@ def test_filter_with_ess_resampling_is_calibrated_against_the_grid_posterior():
     masses = np.array(masses)
     assert 0.88 <= masses.mean() <= 0.92
     assert np.mean(masses >= 0.85) >= 0.9
+
+
+WIDE = CartPoleModel(mass_bounds=(0.05, 2.0), length_bounds=(0.1, 2.0))
+
+
+@pytest.mark.parametrize("params,x0,amplitude", [
+    ((0.103, 0.126), (0.0, 0.0, 0.0, 0.0), 10.0),    # short light pole, wide prior
+    ((0.05, 0.1), (0.0, 0.0, 0.0, 0.0), 2.0),        # the prior's lightest, shortest corner
+    ((1.9, 1.9), (0.0, 0.0, 0.0, 0.0), 10.0),
+    ((0.3, 0.2), (0.0, 0.0, math.pi - 0.05, 0.0), 1.0),  # near upright, weakly exciting
+    ((0.8, 0.15), (0.0, 0.0, 0.0, 0.0), 0.5),
+])
+def test_the_planning_box_covers_every_point_of_the_exact_set(params, x0, amplitude):
+    """Over a widened prior (m in [0.05, 2] kg, l in [0.1, 2] m), the planner's box holds
+    every point that the exact set (``contains``, by replay) holds, at every step: on a
+    dense sample of the prior, around the box and along each axis through theta*."""
+    grid = GridPosterior(WIDE, level=0.9)
+    rng = np.random.default_rng(11)
+    low, high = WIDE.prior_low, WIDE.prior_high
+    for k, step in enumerate(record(params, 12, 5, amplitude, x0, WIDE)):
+        grid.update(*step)
+        box = grid.ambiguity_box()
+        span = np.maximum(box.high - box.low, 1e-3 * (high - low))
+        near = rng.uniform(box.low - 3 * span, box.high + 3 * span, (3000, 2))
+        lines = [np.column_stack([np.full(400, params[0]), np.linspace(low[1], high[1], 400)]),
+                 np.column_stack([np.linspace(low[0], high[0], 400), np.full(400, params[1])])]
+        points = np.vstack([rng.uniform(low, high, (3000, 2)), near, *lines, [params]])
+        points = np.clip(points, low, high)
+        held = points[grid.contains(points)]
+        assert np.all(box.contains(held)), (
+            f"step {k + 1}: {int(np.sum(~box.contains(held)))} points of the set outside {box}")

@@ -56,6 +56,12 @@ from riskmpc.agents.estimation.regions import BoxRegion
 from riskmpc.envs.model import CartPoleModel
 
 _NO_Z = np.array([-np.inf])  # accumulate_loglik without a slack update
+#: the peak search's finite-difference step (in coordinates scaled to the prior box) and
+#: its stencil: centre, +-m, +-l, then (+,+), (+,-), (-,+), (-,-)
+_PEAK_STEP = 1e-6
+_STENCIL = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]],
+                    dtype=float)
+_PEAK_ITERATIONS = 30
 
 
 class GridPosterior:
@@ -101,6 +107,8 @@ class GridPosterior:
         self.n_updates = 0
         self.n_regrids = 0
         self.quadrature_gap = 0.0
+        self._peak: NDArray[np.float64] | None = None
+        self._peak_value = -np.inf
         self._set_grid(self._low.copy(), self._high.copy())
         self._box = BoxRegion(self._low, self._high, self.level)
 
@@ -143,6 +151,7 @@ class GridPosterior:
         self.n_updates = k + 1  # a regrid below replays this transition too
         kernels.accumulate_loglik(self._params, self._m, self._l, row[None, :], _NO_Z,
                                   self._log_lik, self._slack)
+        self._find_peak()
         summary = self._summary()
         for _ in range(self.max_regrids):
             box = self._next_box(summary[2])
@@ -151,15 +160,77 @@ class GridPosterior:
             self._set_grid(*box)
             self.n_regrids += 1
             summary = self._summary()
-        log_z, self.quadrature_gap, _, _, set_box, n_set = summary
+        log_z, self.quadrature_gap, _, _, set_box, n_set, _ = summary
         self._log_z[k] = log_z
         np.minimum(self._slack, self._log_lik - log_z, out=self._slack)
         if n_set:  # else no node is left (an under-resolved set): keep A_{k-1}
             self._update_box(set_box)
 
+    def _find_peak(self) -> None:
+        """The maximiser of ``log L_k`` over ``Theta``, between the nodes: damped Newton
+        steps on a 9-point finite-difference stencil (in coordinates scaled to ``Theta``),
+        from the best node and from the previous peak. With a wide prior and a few sharp
+        transitions the likelihood is a ridge far narrower than the node spacing; without
+        the peak the grid would zoom onto the nodes nearest the ridge, wherever that is."""
+        width = self._high - self._low
+        best = int(np.argmax(self._log_lik))
+        starts = [np.array([self._m[best], self._l[best]])]
+        if self._peak is not None:
+            starts.append(self._peak)
+        found = [self._climb((x - self._low) / width, width) for x in starts]
+        z, value = max(found, key=lambda item: item[1])
+        self._peak, self._peak_value = self._low + z * width, value
+
+    def _climb(self, z: NDArray[np.float64], width: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        """``(z, log L)`` after damped Newton ascent from ``z (2,)`` (scaled coordinates in
+        [0, 1]^2), within ``Theta``."""
+        h = _PEAK_STEP
+        value = float(self._loglik_at(self._low + z * width)[0])
+        damping = 0.0
+        for _ in range(_PEAK_ITERATIONS):
+            probe = z + h * _STENCIL
+            f = self._loglik_at(self._low + probe * width)
+            grad = np.array([f[1] - f[2], f[3] - f[4]]) / (2.0 * h)
+            hess = np.array([[f[1] + f[2] - 2.0 * f[0], 0.0], [0.0, f[3] + f[4] - 2.0 * f[0]]]) / h ** 2
+            hess[0, 1] = hess[1, 0] = (f[5] - f[6] - f[7] + f[8]) / (4.0 * h * h)
+            if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(hess))):
+                break
+            scale = max(float(np.max(np.abs(np.diag(hess)))), 1e-12)
+            moved = False
+            for _ in range(8):  # raise the damping until the step goes uphill
+                step = np.linalg.solve(-hess + (damping + 1e-9) * scale * np.eye(2), grad)
+                trial = np.clip(z + step, 0.0, 1.0)
+                new = float(self._loglik_at(self._low + trial * width)[0])
+                if new > value:
+                    moved = np.max(np.abs(trial - z)) > 1e-12
+                    z, value, damping = trial, new, damping / 4.0
+                    break
+                damping = max(4.0 * damping, 1e-3)
+            if not moved:
+                break
+        return z, value
+
+    def _loglik_at(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``log L_k`` at ``points (P, 2)``, replayed."""
+        points = np.atleast_2d(points)
+        log_lik, slack = np.zeros(len(points)), np.full(len(points), np.inf)
+        kernels.accumulate_loglik(self._params, np.ascontiguousarray(points[:, 0]),
+                                  np.ascontiguousarray(points[:, 1]),
+                                  self._transitions[:self.n_updates],
+                                  np.full(self.n_updates, -np.inf), log_lik, slack)
+        return log_lik
+
     def _summary(self) -> tuple:
-        return kernels.grid_summary(self._m, self._l, self._log_lik, self._slack, self._log_w,
-                                    self._log_w2, self.bulk, self._threshold, self._log_volume)
+        peak = self._peak_value if self._peak is not None else -np.inf
+        summary = kernels.grid_summary(self._m, self._l, self._log_lik, self._slack, self._log_w,
+                                       self._log_w2, self.bulk, self._threshold, self._log_volume,
+                                       peak)
+        if self._peak is not None and summary[6] < peak - self.bulk:
+            # no node near the peak: the grid must go to it (the nodes that matter, with it)
+            seen = summary[2]
+            seen[:2] = np.minimum(seen[:2], self._peak)
+            seen[2:] = np.maximum(seen[2:], self._peak)
+        return summary
 
     def _next_box(self, seen: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """The box the grid should move to, or None when it fits; ``seen = [m_lo, l_lo,
@@ -184,10 +255,18 @@ class GridPosterior:
     def _update_box(self, set_box: NDArray[np.float64]) -> None:
         """``A_k``'s planning box from the bounding box ``set_box`` of its nodes.
 
-        ``A_k`` is a subset of ``A_{k-1}``, so the new box is intersected with the previous
-        one, unless a node of ``A_k`` lies outside it: then the previous box missed part
-        of ``A_{k-1}`` (its set was narrower than the node spacing of that grid, e.g. after
-        one transition) and the new box replaces it."""
+        While those nodes reach an edge of the grid that is not an edge of ``Theta``, the
+        set may go on beyond the grid, on any axis (a curved likelihood ridge leaves the
+        grid through one edge and drifts along the other axis): the box then stays the
+        previous one, which holds ``A_{k-1}``, a superset of ``A_k``. Otherwise each side
+        is the outermost node of ``A_k`` padded by one node spacing, intersected with the
+        previous box (``A_k`` is a subset of ``A_{k-1}``), unless a node of ``A_k`` lies
+        outside it: then the previous box missed part of ``A_{k-1}`` (its set was
+        narrower than the node spacing of that grid) and the new box replaces it."""
+        half = 0.5 * self._spacing
+        if (np.any((set_box[:2] <= self.box_low + half) & (self.box_low > self._low))
+                or np.any((set_box[2:] >= self.box_high - half) & (self.box_high < self._high))):
+            return
         low = np.maximum(set_box[:2] - self._spacing, self._low)
         high = np.minimum(set_box[2:] + self._spacing, self._high)
         if np.all(set_box[:2] >= self._box.low) and np.all(set_box[2:] <= self._box.high):

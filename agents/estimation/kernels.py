@@ -203,23 +203,31 @@ def accumulate_loglik(params, m, l, transitions, log_z, log_lik, slack):
 
 
 @jit
-def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volume):
+def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volume, peak):
     """What the grid posterior needs after an update, in one pass over its nodes.
 
     With ``log Z = min(lse(log_lik + log_w), lse(log_lik + log_w2)) - log_volume`` (the
     trapezoidal rule on all nodes and on every second one, ``log_w2 = -inf`` elsewhere)
     and the provisional slack ``s_i = min(slack_i, log_lik_i - log Z)``:
 
+    Args:
+        peak: the log-likelihood of the likelihood's maximiser found between the nodes
+            (``-inf``: none); the "largest log-likelihood" is the larger of it and the nodes'.
+
     Returns:
         ``(log Z, |difference of the two rules' logs|, box (4,), n_box, set_box (4,),
-        n_set)``: ``box = [m_lo, l_lo, m_hi, l_hi]`` bounds the nodes with
-        ``log_lik >= max - bulk`` or ``s_i >= threshold``; ``set_box`` those with
-        ``s_i >= threshold``; ``n_*`` count them.
+        n_set, node_top)``: ``box = [m_lo, l_lo, m_hi, l_hi]`` bounds the nodes with
+        ``log_lik >= max - bulk`` (and, while one of them is, those with
+        ``s_i >= threshold``); ``set_box`` those with ``s_i >= threshold``; ``n_*`` count
+        them; ``node_top`` is the nodes' largest log-likelihood. While no node is within
+        ``bulk`` of ``peak`` the grid does not resolve the peak (and ``log Z`` is an
+        under-estimate): the set's nodes then do not say where the grid should go.
     """
     n = log_lik.shape[0]
-    top = -np.inf
+    node_top = -np.inf
     for i in range(n):
-        top = max(top, log_lik[i])
+        node_top = max(node_top, log_lik[i])
+    top = node_top
     fine = coarse = 0.0
     for i in range(n):
         d = log_lik[i] - top
@@ -232,12 +240,14 @@ def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volum
     # set is then the few nodes at the peak, and the box zooms onto them)
     log_coarse = top + math.log(coarse) if coarse > 0.0 else log_fine
     log_z = min(log_fine, log_coarse) - log_volume
+    resolved = node_top >= max(top, peak) - bulk
+    top = max(top, peak)
     box = np.array([np.inf, np.inf, -np.inf, -np.inf])
     set_box = box.copy()
     n_box = n_set = 0
     for i in range(n):
         in_set = min(slack[i], log_lik[i] - log_z) >= threshold
-        if in_set or log_lik[i] >= top - bulk:
+        if (in_set and resolved) or log_lik[i] >= top - bulk:
             n_box += 1
             box[0], box[1] = min(box[0], m[i]), min(box[1], l[i])
             box[2], box[3] = max(box[2], m[i]), max(box[3], l[i])
@@ -245,7 +255,7 @@ def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volum
             n_set += 1
             set_box[0], set_box[1] = min(set_box[0], m[i]), min(set_box[1], l[i])
             set_box[2], set_box[3] = max(set_box[2], m[i]), max(set_box[3], l[i])
-    return log_z, abs(log_fine - log_coarse), box, n_box, set_box, n_set
+    return log_z, abs(log_fine - log_coarse), box, n_box, set_box, n_set, node_top
 
 
 @jit
