@@ -80,7 +80,7 @@ def mpc_growth(horizons: list[int], counts: list[int], repeats: int, peer: bool)
             weights = STATES[1][2].weights(MODEL)
             zeros = np.zeros((s_real, 4, 4))
             evaluation = median_time(lambda: kernels.plan_costs(np.array(STATES[1][1]), plan, thetas,
-                                                                weights, zeros, grad), 20 * repeats)
+                                                                weights, zeros, grad, np.ones((s_real, 2))), 20 * repeats)
             solvers = [("ours", lambda cost: PlanSolver(
                 MODEL, n, cost, DEFAULT.policy, DEFAULT.max_iterations if cost is SWING
                 else DEFAULT.catch_iterations, None))]

@@ -153,7 +153,7 @@ def run_task(task: Task) -> Outcome:
         return _failed(record, f"{type(exc).__name__}: {exc}",
                        traceback.format_exc(limit=-8), start)
     record.update(status="ok", error=None, steps=len(traj.actions),
-                  metrics=episode_metrics(traj, model.dt, model),
+                  metrics=episode_metrics(traj, model.dt, model, task.max_steps),
                   wall_time=time.perf_counter() - start)
     return Outcome(record, traj)
 

@@ -4,12 +4,22 @@ Conventions for an episode of T steps (T = 100 in the paper), states x_0 .. x_T,
 forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
 
 - ``total_cost`` = sum_{k<T} c(x_k, u_k), the env's ``info["stage_cost"]`` (paper's c).
+  An episode that the env *terminated* (the cart left a track with
+  ``terminate_on_track_limit``) after T' < T_max steps also counts the steps it did not
+  run, each at the stage cost of its last state at rest force, ``(T_max - T') c(x_T', 0)``,
+  so that leaving the track early never looks cheap.
+- ``terminated`` = 1 if the env ended the episode before its time limit, else 0.
+- ``safe`` = 1 if the cart never left its track and the episode was not terminated
+  (always 1 on an unbounded track), else 0.
+- ``early_violations`` = #{k = 1..round(1 s / dt) : |q_k| > pi or |p_k| > track_limit}:
+  constraint violations in the first second, while the posterior is widest.
 - ``tracking_error`` = mean_{k=1..T} (q_k - pi)^2 [rad^2], over the post-step states.
 - ``violations`` = #{k = 1..T : |q_k| > pi} (the env's ``info["constraint_violation"]``).
 - ``track_violations`` = #{k = 1..T : |p_k| > track_limit} (``info["track_violation"]``;
   0 on an unbounded track); ``max_cart_position`` [m] = max_{k=1..T} |p_k|.
 - ``success`` = 1 if the pole is *settled*: |q_k - pi| < 0.2 rad for the last 20
-  post-step states (1 s at dt = 0.05 s), else 0.
+  post-step states (1 s at dt = 0.05 s), else 0 (0 for a terminated episode; so is
+  ``upright``).
 - ``upright`` = 1 if the pole is *held up*: |q_k - pi| < 0.5 rad for the post-step states
   of the last second (round(1 s / dt) states, 20 at dt = 0.05 s), else 0. A controller
   that swings the pole up and holds it loosely is upright but not a success.
@@ -68,6 +78,7 @@ SUCCESS_TOLERANCE = 0.2   # rad: settled
 SUCCESS_WINDOW = 20       # last post-step states that must be settled
 UPRIGHT_TOLERANCE = 0.5   # rad: held up
 UPRIGHT_SECONDS = 1.0     # s: the last second must be held up
+EARLY_SECONDS = 1.0       # s: the window of early_violations
 
 
 @dataclass(frozen=True)
@@ -96,6 +107,9 @@ def _fraction(label: str) -> MetricInfo:
 
 METRICS: dict[str, MetricInfo] = {
     "total_cost": MetricInfo("total cost", ""),
+    "safe": _fraction("safe (never off the track)"),
+    "terminated": _fraction("terminated (left the track)"),
+    "early_violations": MetricInfo("violations in the first second", "steps", kind="count"),
     "tracking_error": MetricInfo("tracking error", "rad^2"),
     "estimation_error": MetricInfo("estimation error (final)", ""),
     "violations": MetricInfo("angle violations", "steps", kind="count"),
@@ -168,11 +182,25 @@ def identifiability(traj: Trajectory, model: CartPoleModel) -> tuple[float, floa
     return float(info.crlb_std[0]), float(abs(info.least_informed_direction[0]))
 
 
-def episode_metrics(traj: Trajectory, dt: float,
-                    model: CartPoleModel | None = None) -> dict[str, float]:
+def unrun_cost(traj: Trajectory, model: CartPoleModel, max_steps: int) -> float:
+    """The cost of the steps a terminated episode did not run: ``(max_steps - T)`` times
+    the stage cost of its last state at zero force (0 for an episode that ran them all)."""
+    missing = max_steps - len(traj.actions)
+    if missing <= 0:
+        return 0.0
+    return missing * float(model.stage_cost(traj.states[-1], 0.0))
+
+
+def episode_metrics(traj: Trajectory, dt: float, model: CartPoleModel | None = None,
+                    max_steps: int | None = None) -> dict[str, float]:
     """All per-episode metrics of :data:`METRICS` (NaN where undefined); ``dt`` [s]; the
-    identifiability metrics need the episode's ``model`` (NaN without it)."""
+    identifiability metrics need the episode's ``model`` (NaN without it). An episode
+    shorter than ``max_steps`` (its time limit; None: as long as it ran) was terminated:
+    its cost counts the steps it did not run (:func:`unrun_cost`, needs ``model``)."""
+    terminated = max_steps is not None and len(traj.actions) < max_steps
+    unrun = unrun_cost(traj, model, max_steps) if terminated and model is not None else 0.0
     q = traj.states[1:, 2]
+    early = max(1, round(EARLY_SECONDS / dt))
     settled = within(q, SUCCESS_TOLERANCE)
     up = within(q, UPRIGHT_TOLERANCE)
     # k_up: one past the last step outside the upright band (1-based step index)
@@ -187,15 +215,19 @@ def episode_metrics(traj: Trajectory, dt: float,
     act = traj.act_time
     crlb, mass_share = identifiability(traj, model) if model is not None else (math.nan, math.nan)
     return {
-        "total_cost": float(np.sum(traj.stage_costs)),
+        "total_cost": float(np.sum(traj.stage_costs)) + unrun,
+        "safe": float(not terminated and not np.any(traj.track_violations > 0.5)),
+        "terminated": float(terminated),
+        "early_violations": float(np.sum((traj.violations[:early] > 0.5)
+                                         | (traj.track_violations[:early] > 0.5))),
         "tracking_error": float(np.mean((q - math.pi) ** 2)),
         "estimation_error": (float(np.linalg.norm(traj.estimate - traj.theta_final, axis=-1)[-1])
                              if errors.size else math.nan),
         "violations": float(np.sum(traj.violations)),
         "track_violations": float(np.sum(traj.track_violations)),
         "max_cart_position": float(np.max(np.abs(traj.states[1:, 0]))),
-        "success": float(_held_to_end(settled, SUCCESS_WINDOW)),
-        "upright": float(_held_to_end(up, max(1, round(UPRIGHT_SECONDS / dt)))),
+        "success": float(not terminated and _held_to_end(settled, SUCCESS_WINDOW)),
+        "upright": float(not terminated and _held_to_end(up, max(1, round(UPRIGHT_SECONDS / dt)))),
         "time_to_upright": dt * k_up if k_up <= len(q) else math.nan,
         "estimation_error_mean": _nanmean(errors),
         "rel_error_mass": float(rel[0]),

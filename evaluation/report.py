@@ -28,7 +28,7 @@ from riskmpc.evaluation.summary import (REFERENCE_AGENT, Stat, Values, beats_ora
 
 #: Shown in the printed table and report.md; summary.csv/md hold every metric.
 MAIN_METRICS = ("total_cost", "tracking_error", "estimation_error", "violations", "success",
-                "upright", "regret", "act_time_median")
+                "upright", "safe", "early_violations", "regret", "act_time_median")
 FIGURES = {"metrics.png": "The paper's four metrics per episode: box (quartiles) and every "
                           "episode as a dot, on the common episodes; `random` is drawn but "
                           "does not set the scale.",

@@ -32,11 +32,12 @@ from riskmpc.evaluation.summary import (common_episodes, describe, metric_values
 from riskmpc.evaluation.sweep import CELLS, INDEX
 
 #: Mapped per agent (regret only when an oracle ran).
-MAP_METRICS = ("success", "total_cost", "regret")
+MAP_METRICS = ("success", "safe", "total_cost", "regret")
 #: In sweep.csv as well.
-CSV_METRICS = MAP_METRICS + ("tracking_error", "violations", "estimation_error", "upright")
+CSV_METRICS = MAP_METRICS + ("tracking_error", "violations", "early_violations", "terminated",
+                             "estimation_error", "upright", "ambiguity_coverage")
 #: Learner minus reference, with the paired test.
-DIFFERENCE_METRICS = ("total_cost",)
+DIFFERENCE_METRICS = ("total_cost", "safe", "success")
 COLUMNS = ("row", "agent", "metric", "n", "mean", "ci_low", "ci_high", "p", "p_holm",
            "significant")
 

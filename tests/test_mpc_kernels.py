@@ -70,8 +70,8 @@ def test_the_track_penalty_is_active_in_these_problems_and_off_without_a_track()
     assert free[kernels.W_TRACK] == 0.0  # an unbounded track: no penalty
     off = w.copy()
     off[kernels.W_TRACK] = 0.0
-    assert np.all(kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD)
-                  > kernels.plan_costs(x0, u, thetas, off, p, NO_GRAD))
+    assert np.all(kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD, np.ones((len(thetas), 2)))
+                  > kernels.plan_costs(x0, u, thetas, off, p, NO_GRAD, np.ones((len(thetas), 2))))
 
 
 @pytest.mark.parametrize("terminal", ["stage", "energy", "lqr"])
@@ -79,7 +79,7 @@ def test_costs_equal_numpy_reference(terminal):
     x0, u, thetas, p = problem(1)
     p = p if terminal == "lqr" else np.zeros_like(p)
     w = weights(terminal)
-    got = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD)
+    got = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD, np.ones((len(thetas), 2)))
     want = [reference_cost(x0, u, t, w, ps) for t, ps in zip(thetas, p)]
     np.testing.assert_allclose(got, want, rtol=1e-11)
 
@@ -89,15 +89,15 @@ def test_adjoint_gradient_matches_finite_differences(seed):
     x0, u, thetas, p = problem(seed)
     w = weights("energy")
     grad = np.empty((len(thetas), len(u)))
-    kernels.plan_costs(x0, u, thetas, w, p, grad)
+    kernels.plan_costs(x0, u, thetas, w, p, grad, np.ones((len(thetas), 2)))
     h = 1e-6
     fd = np.empty_like(grad)
     for i in range(len(u)):
         up, um = u.copy(), u.copy()
         up[i] += h
         um[i] -= h
-        fd[:, i] = (kernels.plan_costs(x0, up, thetas, w, p, NO_GRAD)
-                    - kernels.plan_costs(x0, um, thetas, w, p, NO_GRAD)) / (2 * h)
+        fd[:, i] = (kernels.plan_costs(x0, up, thetas, w, p, NO_GRAD, np.ones((len(thetas), 2)))
+                    - kernels.plan_costs(x0, um, thetas, w, p, NO_GRAD, np.ones((len(thetas), 2)))) / (2 * h)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
 
 
@@ -116,7 +116,7 @@ def test_aggregated_gradient_matches_finite_differences(kind):
 
     def objective(z):
         grads = np.empty((len(thetas), len(u)))
-        costs = kernels.plan_costs(x0, z, thetas, w, p, grads)
+        costs = kernels.plan_costs(x0, z, thetas, w, p, grads, np.ones((len(thetas), 2)))
         return agg(costs, grads)
 
     _, grad = objective(u)
@@ -168,3 +168,29 @@ def test_cvar_objective_is_the_minimum_over_its_threshold(alpha):
         assert value <= ref.fun + 1e-12 * scale
         # d value / d J_s is the tail weight of scenario s: non-negative, summing to one
         assert np.all(grad >= 0) and grad.sum() == pytest.approx(1.0, rel=1e-9)
+
+
+def test_scales_split_each_scenario_cost_into_its_cost_and_its_constraint_penalty():
+    """``scales = (a, b)``: ``a`` times the cost without the soft constraints plus ``b``
+    times the penalties, with the matching exact gradient."""
+    x0, u, thetas, p = problem(0)
+    w = weights("energy")
+    w[kernels.W_LIM], w[kernels.W_QLIM] = 30.0, 0.5  # the angle penalty active too
+    s = len(thetas)
+    free = w.copy()
+    free[kernels.W_TRACK] = free[kernels.W_LIM] = 0.0
+    cost_only = kernels.plan_costs(x0, u, thetas, free, p, NO_GRAD, np.ones((s, 2)))
+    total = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD, np.ones((s, 2)))
+    penalty = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD, np.column_stack([np.zeros(s), np.ones(s)]))
+    assert np.all(penalty > 0.0)
+    np.testing.assert_allclose(penalty, total - cost_only, rtol=1e-9)
+    scales = np.random.default_rng(3).uniform(0.0, 2.0, (s, 2))
+    got = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD, scales)
+    np.testing.assert_allclose(got, scales[:, 0] * cost_only + scales[:, 1] * penalty, rtol=1e-9)
+    grad = np.empty((s, len(u)))
+    kernels.plan_costs(x0, u, thetas, w, p, grad, scales)
+    h = 1e-6
+    fd = np.array([(kernels.plan_costs(x0, u + h * e, thetas, w, p, NO_GRAD, scales)
+                    - kernels.plan_costs(x0, u - h * e, thetas, w, p, NO_GRAD, scales)) / (2 * h)
+                   for e in np.eye(len(u))]).T
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())

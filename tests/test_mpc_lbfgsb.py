@@ -31,7 +31,7 @@ def planner_problem(seed, kind="max"):
 
     def fun(z):
         from riskmpc.agents.mpc import kernels
-        costs = kernels.plan_costs(x0, z, thetas, plan.weights, p, grads)
+        costs = kernels.plan_costs(x0, z, thetas, plan.weights, p, grads, np.ones((len(thetas), 2)))
         return agg(costs, grads)
 
     low = np.full(8, -10.0)

@@ -44,7 +44,7 @@ def test_scenario_costs_equal_the_kernel(horizon: int, n_scenarios: int, cost_na
         plan = rng.uniform(-MODEL.force_bound, MODEL.force_bound, horizon)
         thetas = MODEL.sample_prior(rng, n_scenarios)
         p = _terminal_p(cost, thetas)
-        expected = kernels.plan_costs(x0, plan, thetas, weights, p, np.zeros((0, 0)))
+        expected = kernels.plan_costs(x0, plan, thetas, weights, p, np.zeros((0, 0)), np.ones((len(thetas), 2)))
         got = np.asarray(nlp.costs(plan, pack_parameters(x0, thetas, weights, p))).ravel()
         np.testing.assert_allclose(got, expected, rtol=1e-9, atol=0)
 

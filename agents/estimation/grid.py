@@ -61,7 +61,8 @@ _NO_Z = np.array([-np.inf])  # accumulate_loglik without a slack update
 _PEAK_STEP = 1e-6
 _STENCIL = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]],
                     dtype=float)
-_PEAK_ITERATIONS = 30
+_PEAK_ITERATIONS = 20
+_RESOLVED_NODES = 9
 
 
 class GridPosterior:
@@ -171,9 +172,14 @@ class GridPosterior:
         steps on a 9-point finite-difference stencil (in coordinates scaled to ``Theta``),
         from the best node and from the previous peak. With a wide prior and a few sharp
         transitions the likelihood is a ridge far narrower than the node spacing; without
-        the peak the grid would zoom onto the nodes nearest the ridge, wherever that is."""
-        width = self._high - self._low
+        the peak the grid would zoom onto the nodes nearest the ridge, wherever that is.
+        Skipped (no peak) while at least ``_RESOLVED_NODES`` nodes lie within ``bulk`` of
+        the best one: the grid resolves the peak then."""
         best = int(np.argmax(self._log_lik))
+        if np.count_nonzero(self._log_lik >= self._log_lik[best] - self.bulk) >= _RESOLVED_NODES:
+            self._peak, self._peak_value = None, -np.inf  # the nodes resolve the peak
+            return
+        width = self._high - self._low
         starts = [np.array([self._m[best], self._l[best]])]
         if self._peak is not None:
             starts.append(self._peak)

@@ -205,6 +205,15 @@ class MPCAgent(BaseAgent):
         """Parameter scenarios ``(S, 2)`` and their aggregator for this step."""
         raise NotImplementedError
 
+    def _constraints(self, x: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
+                     solver: Planner) -> tuple[NDArray[np.float64], Aggregator,
+                                               NDArray[np.float64] | None, float | None, int]:
+        """How this step's constraints enter the plan: ``(thetas, aggregator, scales,
+        track_start, n_warm)`` for :meth:`PlanSolver.solve`; the warm start (eq. 19) is
+        built on the first ``n_warm`` scenarios. The default: the soft constraints are part
+        of each scenario's cost (``scales`` None) and start where the cost says."""
+        return thetas, aggregator, None, None, len(thetas)
+
     def _observe(self, x_prev: NDArray[np.float64], u_prev: float, x: NDArray[np.float64]) -> None:
         """Hook: each transition ``x_prev --u_prev--> x`` as it is seen (after the filter's
         update, before :meth:`_scenarios`); for estimators beside the particle filter."""
@@ -304,9 +313,11 @@ class MPCAgent(BaseAgent):
             self._observe(self._previous[0], self._previous[1], observation)
             if self._test is not None:
                 self._check_misspecification(self._previous[0], self._previous[1], observation)
-        thetas, aggregator = self._scenarios()
         near = abs(observation[2] - self.model.target[2]) < self.config.catch_angle
         solver = self._near if near else self._far
+        thetas, aggregator = self._scenarios()
+        thetas, aggregator, scales, track_start, n_warm = self._constraints(observation, thetas,
+                                                                            aggregator, solver)
         if solver.cost.terminal == "lqr":
             p, k = self._lqr_terms(thetas)
         else:
@@ -315,12 +326,14 @@ class MPCAgent(BaseAgent):
         guesses: tuple[NDArray[np.float64], ...] = ()
         if self.config.restarts and not near:
             guesses = (np.full(self.config.horizon, bound), np.full(self.config.horizon, -bound))
-        result = solver.solve(observation, thetas, aggregator, self._plan, p, guesses)
+        result = solver.solve(observation, thetas, aggregator, self._plan, p, guesses, scales,
+                              track_start)
         plan = result.plan
         if result.failed or not np.all(np.isfinite(plan)):
             self._failures += 1
             plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
-        self._plan = self._warm_start(observation, plan, thetas, solver, k)
+        self._plan = self._warm_start(observation, plan, thetas[:n_warm], solver,
+                                      None if k is None else k[:n_warm])
         self._previous = (observation, float(np.float32(plan[0])))  # the force as applied
         self._diag = {"solve_time": result.solve_time, "iterations": result.iterations,
                       "evaluations": result.evaluations, "solver_failures": self._failures,

@@ -129,27 +129,28 @@ def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
 
 
 @jit(inline=True)
-def _state_cost(x, w, xbar, diag):
-    """``(x - x_ref)^T diag(w[diag:diag+4]) (x - x_ref) + soft limit``; adds its gradient to ``xbar``."""
+def _state_cost(x, w, xbar, diag, a, b):
+    """``a (x - x_ref)^T diag(w[diag:diag+4]) (x - x_ref) + b soft limits``; adds its
+    gradient to ``xbar``."""
     cost = 0.0
     for n in range(4):
         d = x[n] - w[W_REF + n]
-        cost += w[diag + n] * d * d
-        xbar[n] += 2.0 * w[diag + n] * d
+        cost += a * w[diag + n] * d * d
+        xbar[n] += 2.0 * a * w[diag + n] * d
     over = abs(x[2]) - w[W_QLIM]
-    if over > 0.0:
-        cost += w[W_LIM] * over * over
-        xbar[2] += 2.0 * w[W_LIM] * over * (1.0 if x[2] > 0.0 else -1.0)
-    if w[W_TRACK] > 0.0:
+    if over > 0.0 and b != 0.0:
+        cost += b * w[W_LIM] * over * over
+        xbar[2] += 2.0 * b * w[W_LIM] * over * (1.0 if x[2] > 0.0 else -1.0)
+    if w[W_TRACK] > 0.0 and b != 0.0:
         off = abs(x[0]) - w[W_PLIM]
         if off > 0.0:
-            cost += w[W_TRACK] * off * off
-            xbar[0] += 2.0 * w[W_TRACK] * off * (1.0 if x[0] > 0.0 else -1.0)
+            cost += b * w[W_TRACK] * off * off
+            xbar[0] += 2.0 * b * w[W_TRACK] * off * (1.0 if x[0] > 0.0 else -1.0)
     return cost
 
 
 @jit
-def plan_costs(x0, u, thetas, weights, terminal_p, grad):
+def plan_costs(x0, u, thetas, weights, terminal_p, grad, scales):
     """Planning cost ``J_s`` of plan ``u (N,)`` from ``x0 (4,)`` for each ``thetas[s]``.
 
     Args:
@@ -157,6 +158,9 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
         weights: (N_WEIGHTS,) laid out as the module's ``W_*`` indices.
         terminal_p: (S, 4, 4) terminal quadratic per scenario (zeros: none).
         grad: (S, N) output, ``dJ_s/du_i``; or shape (0, 0) to skip the gradient.
+        scales: (S, 2) ``(a_s, b_s)``: ``J_s = a_s * (its cost without the soft
+            constraints) + b_s * (its soft-constraint penalties)``; ones: the plain cost.
+            This is how cost and constraints are aggregated over scenarios apart.
 
     Returns:
         (S,) costs.
@@ -173,31 +177,33 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
     k = np.empty((4, 4))
     for s in range(n_scen):
         m, l = thetas[s, 0], thetas[s, 1]
+        a, b = scales[s, 0], scales[s, 1]
         for n in range(4):
             xs[0, n] = x0[n]
         total = 0.0
         for i in range(n_steps):
-            total += _state_cost(xs[i], weights, scratch, W_Q) + weights[W_R] * u[i] * u[i]
+            total += (_state_cost(xs[i], weights, scratch, W_Q, a, b)
+                      + a * weights[W_R] * u[i] * u[i])
             _rk4_forward(xs[i], u[i], m, l, M, g, dt, stages[i], k, xs[i + 1])
         # terminal cost and its gradient dV_f/dx_N
         for n in range(4):
             xbar[n] = 0.0
         xn = xs[n_steps]
-        total += _state_cost(xn, weights, xbar, W_QF)
-        w_e = weights[W_ENERGY]
+        total += _state_cost(xn, weights, xbar, W_QF, a, b)
+        w_e = a * weights[W_ENERGY]
         if w_e > 0.0:
             e = l * xn[3] * xn[3] / (2.0 * g) - math.cos(xn[2])
             total += w_e * (e - 1.0) ** 2
             xbar[2] += 2.0 * w_e * (e - 1.0) * math.sin(xn[2])
             xbar[3] += 2.0 * w_e * (e - 1.0) * l * xn[3] / g
-        for a in range(4):
-            da = xn[a] - weights[W_REF + a]
-            for b in range(4):
-                pab = terminal_p[s, a, b]
+        for r in range(4):
+            dr = xn[r] - weights[W_REF + r]
+            for c in range(4):
+                pab = a * terminal_p[s, r, c]
                 if pab != 0.0:
-                    total += pab * da * (xn[b] - weights[W_REF + b])
-                    xbar[a] += pab * (xn[b] - weights[W_REF + b])
-                    xbar[b] += pab * da
+                    total += pab * dr * (xn[c] - weights[W_REF + c])
+                    xbar[r] += pab * (xn[c] - weights[W_REF + c])
+                    xbar[c] += pab * dr
         costs[s] = total
         if not want_grad:
             continue
@@ -205,10 +211,10 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad):
             ubar = _rk4_backward(xbar, u[i], m, l, M, g, dt, stages[i], k)
             for n in range(4):
                 scratch[n] = 0.0
-            _state_cost(xs[i], weights, scratch, W_Q)
+            _state_cost(xs[i], weights, scratch, W_Q, a, b)
             for n in range(4):
                 xbar[n] += scratch[n]
-            grad[s, i] = ubar + 2.0 * weights[W_R] * u[i]
+            grad[s, i] = ubar + 2.0 * a * weights[W_R] * u[i]
     return costs
 
 
@@ -227,3 +233,26 @@ def rollout(x0, u, theta, weights):
         _rk4_forward(xs[i], u[i], theta[0], theta[1], weights[W_CART], weights[W_GRAV],
                      weights[W_DT], stages, k, xs[i + 1])
     return xs
+
+
+@jit
+def max_cart_positions(x0, u, thetas, weights):
+    """``max_{i<=N} |p_i|`` [m] of plan ``u (N,)`` from ``x0 (4,)`` for each ``thetas (S, 2)``
+    (w = 0): how far each scenario's predicted cart goes, shape ``(S,)``."""
+    out = np.empty(thetas.shape[0])
+    x = np.empty(4)
+    nxt = np.empty(4)
+    stages = np.empty((4, 6))
+    k = np.empty((4, 4))
+    for s in range(thetas.shape[0]):
+        for n in range(4):
+            x[n] = x0[n]
+        far = abs(x0[0])
+        for i in range(u.shape[0]):
+            _rk4_forward(x, u[i], thetas[s, 0], thetas[s, 1], weights[W_CART], weights[W_GRAV],
+                         weights[W_DT], stages, k, nxt)
+            for n in range(4):
+                x[n] = nxt[n]
+            far = max(far, abs(x[0]))
+        out[s] = far
+    return out

@@ -166,12 +166,21 @@ class IpoptPlanSolver:
     def worst_case(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
                    thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> float:
         """``max_s J_s(plan)`` by the compiled kernel."""
-        return float(kernels.plan_costs(x0, plan, thetas, self.weights, terminal_p, self._no_grad).max())
+        return float(kernels.plan_costs(x0, plan, thetas, self.weights, terminal_p, self._no_grad,
+                                        np.ones((len(thetas), 2))).max())
 
     def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
               warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
-              guesses: tuple[NDArray[np.float64], ...] = ()) -> PlanResult:
-        """As :meth:`PlanSolver.solve`; ``value`` and ``warm_value`` are exact maxima."""
+              guesses: tuple[NDArray[np.float64], ...] = (),
+              scales: NDArray[np.float64] | None = None,
+              track_start: float | None = None) -> PlanResult:
+        """As :meth:`PlanSolver.solve`; ``value`` and ``warm_value`` are exact maxima. The
+        paper's worst case of cost and constraints together only: ``scales`` and
+        ``track_start`` must be None."""
+        if scales is not None or track_start is not None:
+            raise ValueError("the IPOPT peer solves the paper's worst case of cost and "
+                             "constraints together: use risk-averse-ipopt with hedge = "
+                             "'paper' and no track_backoff")
         if aggregator.kind != "max":
             raise ValueError(f"the IPOPT peer solves worst-case (max) problems only, got an "
                              f"aggregator of kind {aggregator.kind!r}; use it for risk-averse")
@@ -212,15 +221,19 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
     name = "risk-averse-ipopt"
     traits = AgentTraits(benchmark_peer=True)  # not in a preset's "all": ~14x slower, needs CasADi
     #: IPOPT solves the exact max in place of L-BFGS-B: these keys of the latter mean nothing
+    #: it solves the paper's worst case of cost and constraints (hedge = "paper") only
     ignored_keys = RiskAverseMPC.ignored_keys | {"policy", "max_iterations", "time_budget",
-                                                 "catch_iterations", "smoothing"}
+                                                 "catch_iterations", "smoothing", "hedge",
+                                                 "track_backoff", "constraint_scenarios"}
 
     @dataclasses.dataclass(frozen=True)
     class Config(RiskAverseMPC.Config):
         """:class:`MPCAgent.Config` plus IPOPT's ``ipopt_max_iter``, ``ipopt_tol`` and
         ``ipopt_hessian`` (see :func:`build_epigraph_nlp`); ``policy``, ``max_iterations``,
-        ``catch_iterations``, ``time_budget`` and ``smoothing`` are L-BFGS-B's and refused."""
+        ``catch_iterations``, ``time_budget`` and ``smoothing`` are L-BFGS-B's and refused;
+        ``hedge`` is the paper's (the worst case of cost and constraints together)."""
 
+        hedge: str = "paper"
         ipopt_max_iter: int = 200
         ipopt_tol: float = 1e-8
         ipopt_hessian: str = "limited-memory"

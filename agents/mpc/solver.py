@@ -112,7 +112,9 @@ class Planner(Protocol):
 
     def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
               warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
-              guesses: tuple[NDArray[np.float64], ...] = ()) -> PlanResult:
+              guesses: tuple[NDArray[np.float64], ...] = (),
+              scales: NDArray[np.float64] | None = None,
+              track_start: float | None = None) -> PlanResult:
         """As :meth:`PlanSolver.solve`."""
         ...
 
@@ -145,27 +147,56 @@ class PlanSolver:
         self.max_iterations = int(max_iterations)
         self.time_budget = time_budget
         self._no_grad = np.zeros((0, 0))
+        self._track = (self.weights[kernels.W_PLIM], self.weights[kernels.W_TRACK])
         self._high = np.full(self.horizon, model.force_bound)  # the plan's bounds [N]
         self._low = -self._high
 
     def scenario_costs(self, x0: NDArray[np.float64], plan: NDArray[np.float64],
-                       thetas: NDArray[np.float64], terminal_p: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Planning costs ``(S,)`` of ``plan (N,)`` from ``x0 (4,)`` for ``thetas (S, 2)``."""
-        return kernels.plan_costs(x0, plan, thetas, self.weights, terminal_p, self._no_grad)
+                       thetas: NDArray[np.float64], terminal_p: NDArray[np.float64],
+                       scales: NDArray[np.float64] | None = None,
+                       weights: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """Planning costs ``(S,)`` of ``plan (N,)`` from ``x0 (4,)`` for ``thetas (S, 2)``
+        (``scales``: see :meth:`solve`; ``weights``: the kernel weights, default the cost's)."""
+        return kernels.plan_costs(x0, plan, thetas, self.weights if weights is None else weights,
+                                  terminal_p, self._no_grad,
+                                  np.ones((len(thetas), 2)) if scales is None else scales)
+
+    def weights_for(self, track_start: float | None) -> NDArray[np.float64]:
+        """The kernel weights with the soft track penalty starting at ``|p| = track_start``
+        [m] (clipped at 0) instead of the cost's ``track_limit - track_margin``; the cost's
+        own weights for None or without a track penalty."""
+        if track_start is None or self._track[1] == 0.0:
+            return self.weights
+        weights = self.weights.copy()
+        weights[kernels.W_PLIM] = max(float(track_start), 0.0)
+        return weights
 
     def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
               warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
-              guesses: tuple[NDArray[np.float64], ...] = ()) -> PlanResult:
+              guesses: tuple[NDArray[np.float64], ...] = (),
+              scales: NDArray[np.float64] | None = None,
+              track_start: float | None = None) -> PlanResult:
         """Minimise the aggregated cost from ``x0 (4,)`` over ``thetas (S, 2)``.
 
         ``warm (N,)`` is the warm start; ``guesses`` are further initial plans (restarts):
         the solve starts from the best of them all. ``terminal_p (S, 4, 4)``.
+        ``scales (S, 2)``: scenario s's cost is ``a_s`` times its cost without the soft
+        constraints plus ``b_s`` times their penalties (None: ones, the plain cost), so
+        cost and constraints can be aggregated over the scenarios apart.
+        ``track_start`` [m]: where the soft track penalty starts in this solve (a tightened
+        track, :meth:`weights_for`).
 
         Raises:
-            ValueError: a warm start or guess is not of shape ``(N,)``.
+            ValueError: a warm start or guess is not of shape ``(N,)``, or ``scales`` is
+                not of shape ``(S, 2)``.
         """
         start = time.perf_counter()
         n, bound = self.horizon, self.model.force_bound
+        if scales is None:
+            scales = np.ones((len(thetas), 2))
+        elif np.shape(scales) != (len(thetas), 2):
+            raise ValueError(f"scales must have shape ({len(thetas)}, 2), got {np.shape(scales)}")
+        weights = self.weights_for(track_start)
         for name, plan in (("warm", warm), *(("guess", g) for g in guesses)):
             if np.shape(plan) != (n,):
                 raise ValueError(f"{name} start must have shape ({n},) (the horizon), "
@@ -183,7 +214,7 @@ class PlanSolver:
             if self.time_budget is not None and time.perf_counter() - start > self.time_budget:
                 raise _Budget
             evaluations += 1
-            costs = kernels.plan_costs(x0, z, thetas, self.weights, terminal_p, grads)
+            costs = kernels.plan_costs(x0, z, thetas, weights, terminal_p, grads, scales)
             value, grad = aggregator(costs, grads)
             record(value, z)
             return value, grad
@@ -192,7 +223,7 @@ class PlanSolver:
         candidates = [np.clip(warm, -bound, bound)] + [np.clip(g, -bound, bound) for g in guesses]
         starts: list[tuple[float, NDArray[np.float64]]] = []
         for plan in candidates:
-            costs = self.scenario_costs(x0, plan, thetas, terminal_p)
+            costs = self.scenario_costs(x0, plan, thetas, terminal_p, scales, weights)
             if not starts:
                 aggregator = aggregator.calibrated(costs)
             value = aggregator(costs, np.zeros((len(thetas), n)))[0]

@@ -23,12 +23,19 @@ from numpy.typing import NDArray
 
 from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES
+from riskmpc.agents.estimation.regions import BoxRegion
+from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.agent import MISSPECIFICATION_KEYS, MPCAgent
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import discrete_lqr
+from riskmpc.agents.mpc.solver import Planner
 from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule
 
 _ONE = np.ones(1)
+#: what risk-averse hedges over A_k (see :class:`RiskAverseMPC`)
+HEDGES = ("paper", "constraints")
+#: the candidate points of A_k for ``constraint_scenarios``: its 5 x 5 grid
+CONSTRAINT_CANDIDATES = 25
 
 
 class NominalMPC(MPCAgent):
@@ -118,6 +125,25 @@ class RiskAverseMPC(MPCAgent):
     - ``"paper"``: eq. 14 on the particle filter's level-``level`` credible regions;
     - ``"intersect"``: eq. 14, restricting a C_k that sticks out of A_{k-1} to it.
 
+    ``hedge`` says what is hedged over the scenarios of A_k:
+
+    - ``"paper"``: the worst case (smooth max) of each scenario's cost *and* soft-constraint
+      penalty together (paper eq. 16);
+    - ``"constraints"``: robust constraints with an expected cost: the objective is the
+      cost at the posterior mean (the expectation by certainty equivalence, as for w) plus
+      the sum over the scenarios of their soft-constraint penalties, so the plan keeps
+      each scenario's predicted trajectory inside the constraints (the sum vanishes only
+      when every scenario's does) while the cost is not hedged. (The plain mean of the
+      cost over A_k's corners and centre weights the set's extreme points as if each were
+      likely: it cost 2.4x nominal at theta* = (0.2, 0.5), docs/regime-study.md.)
+
+    On a finite track two more options act on the track constraint, in either mode:
+    ``track_backoff`` [m] tightens it by ``track_backoff * eps_k / eps_0`` (eps_0: the
+    support's radius), a back-off that vanishes as A_k shrinks; ``constraint_scenarios``
+    adds that many points of A_k's 5 x 5 grid, those whose predicted cart goes furthest under
+    the warm start, to the scenarios whose constraints the plan keeps (their cost is not
+    counted in the ``"constraints"`` mode; in ``"paper"`` mode they join the worst case).
+
     ``radius`` in :meth:`diagnostics` is eps_k of A_k (of its planning box),
     ``ambiguity_set`` that box, ``credible_region`` the filter's level-``level`` region.
     """
@@ -135,9 +161,23 @@ class RiskAverseMPC(MPCAgent):
         rule: str = "confidence-sequence"
         grid_nodes: int = 33
         smoothing: float = 0.05
+        hedge: str = "constraints"
+        track_backoff: float = 0.0
+        constraint_scenarios: int = 0
 
         def __post_init__(self) -> None:
             super().__post_init__()
+            if self.hedge not in HEDGES:
+                raise ValueError(f"hedge must be one of {HEDGES}, got {self.hedge!r}")
+            if not (isinstance(self.track_backoff, (int, float)) and not isinstance(self.track_backoff, bool)
+                    and 0.0 <= self.track_backoff < 1e3):
+                raise ValueError(f"track_backoff must be a number of metres in [0, 1000), got "
+                                 f"{self.track_backoff!r}")
+            if (not isinstance(self.constraint_scenarios, (int, np.integer))
+                    or isinstance(self.constraint_scenarios, bool)
+                    or not 0 <= self.constraint_scenarios <= CONSTRAINT_CANDIDATES):
+                raise ValueError(f"constraint_scenarios must be an integer in [0, "
+                                 f"{CONSTRAINT_CANDIDATES}], got {self.constraint_scenarios!r}")
             if self.rule not in AMBIGUITY_RULES:
                 raise ValueError(f"rule must be one of {AMBIGUITY_RULES}, got {self.rule!r}")
             if (not isinstance(self.grid_nodes, (int, np.integer)) or isinstance(self.grid_nodes, bool)
@@ -201,6 +241,33 @@ class RiskAverseMPC(MPCAgent):
         points = points.copy()  # the kernels take writeable arrays
         return points, Aggregator("max", np.full(len(points), 1.0 / len(points)),
                                   smoothing=self.config.smoothing)
+
+    def _constraints(self, x: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
+                     solver: Planner) -> tuple[NDArray[np.float64], Aggregator,
+                                               NDArray[np.float64] | None, float | None, int]:
+        c = self.config
+        on_track = self.model.track_limit is not None and c.track_weight > 0.0
+        track_start = None
+        if on_track and c.track_backoff > 0.0:
+            spread = self.ambiguity_region.radius / max(BoxRegion(self.support.prior_low,
+                                                                  self.support.prior_high).radius, 1e-12)
+            track_start = self.model.track_bound - c.track_margin - c.track_backoff * min(spread, 1.0)
+        n_base = len(thetas)
+        if on_track and c.constraint_scenarios > 0:
+            candidates = np.asarray(self.ambiguity_region.scenarios(CONSTRAINT_CANDIDATES), dtype=float)
+            far = kernels.max_cart_positions(x, self._plan, candidates, solver.weights)
+            chosen = candidates[np.argsort(-far, kind="stable")[:c.constraint_scenarios]]
+            thetas = np.vstack([thetas, chosen])
+        if c.hedge == "paper":
+            if len(thetas) > n_base:
+                aggregator = Aggregator("max", np.full(len(thetas), 1.0 / len(thetas)),
+                                        smoothing=c.smoothing)
+            return thetas, aggregator, None, track_start, n_base
+        # the posterior mean first: its cost (and penalty); then every scenario's penalty
+        thetas = np.vstack([self.filter.mean()[None, :], thetas])
+        scales = np.ones((len(thetas), 2))
+        scales[1:, 0] = 0.0
+        return thetas, Aggregator("mean", np.ones(len(thetas))), scales, track_start, 1
 
     def _region_diagnostics(self) -> Diagnostics:
         region = self.ambiguity_region
