@@ -1,6 +1,6 @@
 """Type-check the riskmpc package with mypy (settings: ``[tool.mypy]`` in pyproject.toml).
 
-pyproject's package-dir mapping (``package/`` is ``riskmpc``, ``envs/`` is ``riskmpc.envs``,
+pyproject's package-dir mapping (``riskmpc-root/`` is ``riskmpc``, ``envs/`` is ``riskmpc.envs``,
 ...) is invisible to mypy in a checkout and hidden behind the editable install's import
 hook. So the packages' files are copied into ``build/mypy/`` in their installed layout
 (from ``[tool.setuptools]``'s ``packages`` and ``package-dir``), mypy checks that copy, and
