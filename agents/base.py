@@ -169,9 +169,8 @@ class BaseAgent:
 def _blas_controller() -> Any:
     """The process's BLAS thread pools, found once (after the agents' imports loaded them).
 
-    Every ``act`` runs with BLAS limited to one thread (about 30 us to switch): agents
-    work on tiny vectors, where OpenBLAS threads only add synchronisation; measured here,
-    a 5-iteration L-BFGS-B solve took 44 ms with 2 BLAS threads and 0.94 ms with one.
+    Every ``act`` runs with BLAS limited to one thread: agents work on tiny vectors, where
+    OpenBLAS threads only add synchronisation (measured in docs/performance.md).
     """
     from threadpoolctl import ThreadpoolController
 

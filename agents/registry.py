@@ -62,8 +62,8 @@ def is_interrupt(exc: BaseException) -> bool:
 
 def _specs() -> list[AgentSpec]:
     """Every registered spec, sorted. Reading the entry points of every installed
-    distribution cost 2.8 ms on one machine and 47 ms on a slower shared one, and one
-    ``riskmpc evaluate`` asks 22-33 times, so the answer is kept for as long as no folder
+    distribution is a scan of every distribution's metadata, and one ``riskmpc evaluate``
+    asks many times (docs/performance.md), so the answer is kept for as long as no folder
     on ``sys.path`` changes (a ``pip install`` or a new path entry is seen at the next
     call; an ``entry_points.txt`` edited in place is not)."""
     key = tuple((entry, _mtime_ns(entry)) for entry in sys.path)
@@ -83,7 +83,7 @@ def _specs_on(path_state: tuple[tuple[str, int | None], ...]) -> tuple[AgentSpec
     (its entries and their modification times: the cache key of :func:`_specs`)."""
     seen: dict[tuple[str, str, str], AgentSpec] = {}
     for dist in metadata.distributions():
-        # entry_points.txt first: parsing every METADATA file costs ~1.5 ms per distribution
+        # entry_points.txt first: METADATA is parsed only for distributions with our group
         eps = [ep for ep in dist.entry_points if ep.group == GROUP]
         if not eps:
             continue

@@ -3,7 +3,7 @@
 
 The fork server imports this module at its start. If :data:`VARIABLE` is set, it names
 the agents of the run (comma-separated); their classes are loaded here (importing their
-modules: ~0.7 s for the MPC family), and every worker forked afterwards inherits them.
+modules once, not in every worker), and every worker forked afterwards inherits them.
 An agent that fails to load is skipped: it fails in its own episodes, with its error
 recorded. Nothing of an episode runs here (an agent's first ``act`` still loads its
 compiled kernels, in the worker).

@@ -11,9 +11,9 @@
 - :func:`cloud_mass`: validation of a weighted cloud in one pass.
 - :func:`eti_box`: the equal-tail credible box; :func:`invert_cdf`: resampling's lookup.
 
-Measured by ``benchmarks/bench_filter.py`` (1000 particles, one core, idle machine): the
-polynomial sin / cos and contiguous particle columns took the residual loop from 65 to
-27 us, the bucket-sorted tails took :func:`eti_box` from 54 to 30 us.
+The polynomial sin / cos and contiguous particle columns let the residual loop vectorise;
+the bucket-sorted tails spare :func:`eti_box` a full sort (``benchmarks/bench_filter.py``
+times both; docs/performance.md).
 """
 
 from __future__ import annotations

@@ -57,8 +57,8 @@ from riskmpc.envs.model import CartPoleModel
 
 def _chi2_4_isf(p: float) -> float:
     """The chi-square(4) quantile with upper-tail mass ``p``: solves the closed-form
-    survival function ``exp(-x/2) (1 + x/2) = p`` by Newton's method in log space (no
-    scipy.stats import, which costs ~0.5 s per evaluation worker)."""
+    survival function ``exp(-x/2) (1 + x/2) = p`` by Newton's method in log space (so an
+    evaluation worker need not import scipy.stats)."""
     x = -2.0 * math.log(p)
     for _ in range(50):
         # g(x) = -x/2 + log(1 + x/2) - log p, g'(x) = -x / (2 (2 + x))

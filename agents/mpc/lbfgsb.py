@@ -2,10 +2,10 @@
 
 ``scipy.optimize.minimize(method="L-BFGS-B")`` wraps the L-BFGS-B routine in bound
 validation, a ``ScalarFunction`` and an ``OptimizeResult`` with an inverse-Hessian
-operator. On this project's 2-core machine that costs ~310 us per call plus ~65 us per
-evaluation, about 3x the planner's own objective at the paper's N = 5 (a 2-dimensional
-toy problem: 309 us with one evaluation, 507 us with four; ``benchmarks/bench_mpc.py
---preset paper --lbfgsb`` compares the two drivers on the planner). :func:`minimize_lbfgsb` calls the very same routine
+operator: a fixed cost per call and per evaluation that matters when the objective itself
+is cheap, as the planner's is at small horizons (``benchmarks/bench_mpc.py --preset paper
+--lbfgsb`` compares the two drivers on the planner; docs/performance.md has the numbers).
+:func:`minimize_lbfgsb` calls the very same routine
 (``scipy.optimize._lbfgsb.setulb``) in the loop ``minimize`` runs, with the same
 evaluation caching and stopping rules, so its iterates, evaluation counts and result are
 bit-identical to ``minimize``'s (``tests/test_mpc_lbfgsb.py``). The routine is private

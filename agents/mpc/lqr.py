@@ -38,8 +38,8 @@ def discrete_lqr_batch(model: CartPoleModel, thetas: ArrayLike, *, tol: float = 
     ``A' = A W^-1 A``, ``G' = G + A W^-1 G A^T``, ``H' = H + A^T H W^-1 A`` with
     ``W = I + G H``, from ``A = A_d``, ``G = B_d R^-1 B_d^T``, ``H = Q``; ``H -> P``
     quadratically). It agrees with ``scipy.linalg.solve_discrete_are`` to ~1e-13
-    (tested) in 8 iterations here, and builds the 81-point :class:`LqrTable` in ~6 ms
-    instead of 90 ms (one ``solve_discrete_are`` per point).
+    (tested) in a few iterations, and builds the 81-point :class:`LqrTable` in one batched
+    pass instead of one ``solve_discrete_are`` per point (timings: docs/performance.md).
 
     Raises:
         ValueError: the doubling did not converge in ``max_iterations``.

@@ -6,8 +6,8 @@ one raw little-endian buffer per tensor storage). Its ``data.pkl`` is read by a 
 unpickler that knows exactly four globals (``collections.OrderedDict``, torch's tensor
 rebuild function, its typed storages, and nothing else) and builds NumPy arrays from the
 raw buffers, so a crafted archive cannot run code, and loading needs neither torch nor
-stable-baselines3 (importing torch costs ~3 s per evaluation worker; the actor's forward
-pass is NumPy anyway). The layer widths are read off the weight shapes and checked against
+stable-baselines3 (no evaluation worker imports torch; the actor's forward pass is NumPy
+anyway). The layer widths are read off the weight shapes and checked against
 *our* feature and action spaces. :func:`read_policy_state` gives the same weights as torch
 tensors, for an SB3 ``SACPolicy`` (:func:`build_sac_policy`, used by training tools).
 """
@@ -255,7 +255,7 @@ def force_space(force_bound: float) -> spaces.Box:
 
 
 class NumpyActor:
-    """The SAC actor's forward pass in NumPy (float64): ~10x faster than torch for one state.
+    """The SAC actor's forward pass in NumPy (float64), for one state at a time.
 
     SB3's actor: hidden layers Linear + ReLU (its default, what ``riskmpc train-rl`` and
     :func:`build_sac_policy` use), then the ``mu`` and ``log_std`` heads.
