@@ -82,6 +82,8 @@ class Diagnostics(TypedDict, total=False):
             (paper eq. 20: ``plan_value <= warm_value``), in cost units.
         mode: ``"swing"`` or ``"catch"`` (which planner settings ran).
         n_scenarios: parameter scenarios planned over in this step.
+        plan: ``(N,)`` [N] the force plan solved in this step (its first force is applied).
+        scenarios: ``(S, 2)`` [kg, m] the parameter scenarios it was planned over.
         ess: effective sample size of the particle filter after this step [particles].
         degenerate: the filter's weights collapsed in this step (it reset them).
         misspecified: the misspecification test has rejected the model at some step so far
@@ -112,6 +114,8 @@ class Diagnostics(TypedDict, total=False):
     warm_value: float
     mode: Literal["swing", "catch"]
     n_scenarios: int
+    plan: NDArray[np.float64]
+    scenarios: NDArray[np.float64]
     ess: float
     degenerate: bool
     misspecified: bool

@@ -1,11 +1,11 @@
 """The sweep's figures (PNG, matplotlib from the ``report`` extra), from the rows of
 :mod:`riskmpc.evaluation.sweep_report`.
 
-Two swept keys: per agent one figure of heatmaps (success, total cost, regret) over the
-two axes, and per learner a map of the mean paired difference learner - reference of
-the total cost (in % of the reference's mean in the cell), where a framed cell with a
-star is significant (Holm-adjusted paired
-Wilcoxon, p < 0.05). One swept key: the same as lines with their 95% intervals. Cells
+Two swept keys: per agent one figure of heatmaps (success, safe, total cost, regret) over
+the two axes, and per learner and metric of the sweep's ``DIFFERENCE_METRICS`` a map of the
+mean paired difference learner - reference (see :func:`_difference_map`), where a framed
+cell with a star is significant (Holm-adjusted paired Wilcoxon, p < 0.05) and too few
+differing pairs are marked "underpowered". One swept key: the same as lines with their 95% intervals. Cells
 whose theta* lies outside the prior box are hatched (maps) or drawn as open markers
 (lines). The axes are the swept values in order, one cell each (the grid need not be
 even).
@@ -22,11 +22,13 @@ import numpy as np
 from riskmpc.evaluation.metrics import metric_info
 from riskmpc.evaluation.plots import _figure, _save
 from riskmpc.evaluation.style import color
+from riskmpc.evaluation.statistics import MIN_PAIRS
 from riskmpc.evaluation.sweep_report import DIFFERENCE_METRICS, MAP_METRICS, Row
 
 #: Axis labels of well-known keys (with units); other keys are shown as they are.
 KEY_LABELS = {"env.params.m": "true pole mass m* [kg]", "env.params.l": "true pole length l* [m]",
-              "env.noise_std": "process noise sigma_w", "max_steps": "steps per episode"}
+              "env.noise_std": "process noise sigma_w", "max_steps": "steps per episode",
+              "env.track_limit": "track limit [m]", "env.force_limit": "force limit [N]"}
 OUT_OF_PRIOR = "hatched: theta* outside the prior box"
 
 
@@ -157,36 +159,53 @@ def _agent_maps(path: Path, axes: list[dict[str, Any]], agent: str, rows: list[R
 
 def _difference_map(path: Path, axes: list[dict[str, Any]], agent: str, reference: str,
                     metric: str, rows: list[Row]) -> None:
-    """Colour and label: the mean paired difference in % of the reference's mean in the
-    cell, on a symmetric log scale (linear within +-1 %), so that both the few-% interior
-    and the large differences far out read."""
-    from matplotlib.colors import SymLogNorm
+    """Colour and label: the mean paired difference, in % of the reference's mean in the
+    cell for a cost-like metric and in absolute terms (a difference of rates) for a 0/1
+    outcome, on a linear diverging scale whose ends are the largest significant difference
+    (the largest difference when none is significant): larger ones saturate. A framed cell
+    with a star is significant; "underpowered" marks a cell whose paired episodes differ
+    in fewer than ``MIN_PAIRS`` pairs, too few for any test to reach p < 0.05."""
+    from matplotlib.colors import TwoSlopeNorm
 
     values, outside, found = _grid(axes, rows, "difference", agent, metric)
-    base, _, _ = _grid(axes, rows, "mean", reference, metric)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        relative = np.where(base > 0, 100.0 * values / base, math.nan)
-    bound = max(float(np.nanmax(np.abs(relative))) if np.isfinite(relative).any() else 1.0, 2.0)
-    norm = SymLogNorm(linthresh=1.0, linscale=0.6, vmin=-bound, vmax=bound, base=10)
+    fraction = metric_info(metric).kind == "fraction"
+    if fraction:
+        shown, unit = values, "difference of rates"
+    else:
+        base, _, _ = _grid(axes, rows, "mean", reference, metric)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shown = np.where(base > 0, 100.0 * values / base, math.nan)
+        unit = f"% of {reference}'s mean"
+    significant = [abs(shown[c]) for c, r in found.items() if r.significant and math.isfinite(shown[c])]
+    finite = np.abs(shown[np.isfinite(shown)])
+    bound = max(significant) if significant else (float(finite.max()) if finite.size else 1.0)
+    bound = bound if bound > 0 else 1.0
+    norm = TwoSlopeNorm(vcenter=0.0, vmin=-bound, vmax=bound)
     texts = np.full(values.shape, "", dtype=object)
+    weak = 0
     for (iy, ix), r in found.items():
-        if math.isfinite(relative[iy, ix]):
-            texts[iy, ix] = f"{relative[iy, ix]:+.1f}%" + ("*" if r.significant else "")
+        if math.isfinite(shown[iy, ix]):
+            text = f"{shown[iy, ix]:+.2f}" if fraction else f"{shown[iy, ix]:+.1f}%"
+            texts[iy, ix] = text + ("*" if r.significant else "")
+        if r.underpowered:
+            weak += 1
+            texts[iy, ix] += "\nunderpowered"
     fig, subplots = _figure(figsize=(7.6, 6.2))
     ax = subplots()
-    bar = _heatmap(fig, ax, axes, relative, outside, "RdBu_r", norm,
-                   f"mean paired difference [% of {reference}'s mean "
-                   f"{metric_info(metric).label}]", texts)
-    ticks = [t for t in (-100, -30, -10, -3, -1, 0, 1, 3, 10, 30, 100) if abs(t) <= bound]
-    bar.set_ticks(ticks, labels=[f"{t:+d}%" if t else "0" for t in ticks])
+    # blue: better for the agent (a lower cost, a higher rate)
+    _heatmap(fig, ax, axes, np.clip(shown, -bound, bound), outside, "RdBu" if fraction else "RdBu_r",
+             norm, f"mean paired difference [{unit}]", texts)
     for (iy, ix), r in found.items():
         if r.significant:
             ax.add_patch(_patch(ix, iy, fill=False, edgecolor="black", linewidth=1.6))
     n = max((r.n for r in found.values()), default=0)
-    ax.set_title(f"{metric_info(metric).label}: {agent} minus {reference} (blue: {agent} "
-                 f"cheaper)\nframed *: Holm-adjusted paired Wilcoxon p < 0.05 over the "
-                 f"{len(found)} cells; up to {n} paired episodes per cell\n{OUT_OF_PRIOR}",
-                 fontsize=9)
+    scale = ("colour scale ends: the largest significant difference" if significant
+             else "no cell significant; colour scale ends: the largest difference")
+    ax.set_title(f"{metric_info(metric).label}: {agent} minus {reference} (blue: better for "
+                 f"{agent})\nframed *: Holm-adjusted paired Wilcoxon p < 0.05 over the "
+                 f"{len(found)} cells\n{scale}\n{weak} of {len(found)} cells underpowered "
+                 f"(< {MIN_PAIRS} differing pairs); up to {n} paired episodes per cell\n"
+                 f"{OUT_OF_PRIOR}", fontsize=8)
     _save(fig, path)
 
 
@@ -242,7 +261,7 @@ def _difference_lines(path: Path, axis: dict[str, Any], learners: list[str], ref
         x, mean, low, high, inside = _line_values(axis, rows, "difference", agent, metric)
         _line(ax, x, mean, low, high, inside, color(agent), f"{agent} - {reference}")
         sig = [r.significant for r in sorted(
-            (r for r in rows if r.kind == "difference" and r.agent == agent),
+            (r for r in rows if r.kind == "difference" and r.agent == agent and r.metric == metric),
             key=lambda r: axis["values"].index(r.values[axis["key"]]))]
         ax.scatter(x[np.array(sig, dtype=bool)], mean[np.array(sig, dtype=bool)], marker="*",
                    s=90, color=color(agent), zorder=4)

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from riskmpc.evaluation.metrics import metric_info
-from riskmpc.evaluation.statistics import ALPHA, holm, mean_interval, signed_rank
+from riskmpc.evaluation.statistics import ALPHA, MIN_PAIRS, holm, mean_interval, signed_rank
 from riskmpc.evaluation.store import ResultsStore, StoreError, write_atomic
 from riskmpc.evaluation.style import FLOOR_AGENTS, ordered
 from riskmpc.evaluation.summary import (common_episodes, describe, metric_values, oracle_agent,
@@ -39,7 +39,7 @@ CSV_METRICS = MAP_METRICS + ("tracking_error", "violations", "early_violations",
 #: Learner minus reference, with the paired test.
 DIFFERENCE_METRICS = ("total_cost", "safe", "success")
 COLUMNS = ("row", "agent", "metric", "n", "mean", "ci_low", "ci_high", "p", "p_holm",
-           "significant")
+           "significant", "nonzero", "underpowered")
 
 
 @dataclass(frozen=True)
@@ -58,11 +58,20 @@ class Row:
     ci_high: float
     p: float | None = None
     p_holm: float | None = None
+    nonzero: int | None = None
 
     @property
     def significant(self) -> bool | None:
         """Holm-adjusted p < 0.05 (None when the test was not run)."""
         return None if self.p_holm is None else self.p_holm < ALPHA
+
+    @property
+    def underpowered(self) -> bool | None:
+        """A difference row with too few non-zero paired differences for the two-sided
+        paired test to reach p < 0.05 at all (fewer than
+        :data:`~riskmpc.evaluation.statistics.MIN_PAIRS`: with n of one sign the exact
+        test's p is 2 / 2^n); None for a mean."""
+        return None if self.nonzero is None else self.nonzero < MIN_PAIRS
 
 
 def read_index(out: Path) -> dict[str, Any]:
@@ -125,7 +134,7 @@ def _difference(base: dict[str, Any], values: Any, agent: str, reference: str, m
     ci = mean_interval(d, metric_info(metric).kind, -math.inf, math.inf)
     return Row(**base, kind="difference", agent=agent, metric=metric, n=int(d.size),
                mean=float(d.mean()) if d.size else math.nan, ci_low=ci.low, ci_high=ci.high,
-               p=signed_rank(d).p_value)
+               p=signed_rank(d).p_value, nonzero=int(np.count_nonzero(d)))
 
 
 def _with_holm(rows: list[Row]) -> list[Row]:
@@ -151,7 +160,9 @@ def rows_csv(index: dict[str, Any], rows: list[Row]) -> str:
         writer.writerow([r.cell, *(r.values[k] for k in keys), r.in_prior, r.kind, r.agent,
                          r.metric, r.n, _num(r.mean), _num(r.ci_low), _num(r.ci_high),
                          _num(r.p), _num(r.p_holm),
-                         "" if r.significant is None else r.significant])
+                         "" if r.significant is None else r.significant,
+                         "" if r.nonzero is None else r.nonzero,
+                         "" if r.underpowered is None else r.underpowered])
     return buf.getvalue()
 
 

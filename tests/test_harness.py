@@ -128,20 +128,22 @@ def test_every_agent_meets_the_same_truth_and_noise(plugins, tmp_path):
 
 
 # --- metrics -----------------------------------------------------------------------------
-def synthetic(q_post, estimate=None, covered=None):
-    """A trajectory with the given post-step angles (T,), at rest at p = 0, u = 0."""
+def synthetic(q_post, estimate=None, covered=None, p_post=None, track=math.inf):
+    """A trajectory with the given post-step angles (T,), at rest at p = 0 (or the
+    post-step cart positions ``p_post``, on a track ``|p| <= track``), u = 0."""
     model = CartPoleModel()
     theta = np.array([0.2, 0.5])
     rec = TrajectoryRecorder(np.zeros(4), theta)
     prev = np.zeros(4)
-    for q in q_post:
-        state = np.array([0.0, 0.0, q, 0.0])
+    for k, q in enumerate(q_post):
+        state = np.array([0.0 if p_post is None else p_post[k], 0.0, q, 0.0])
         cost = float(model.stage_cost(prev, 0.0))
         diag = {} if estimate is None else {
             "estimate": estimate, "radius": 0.1, "iterations": 3, "solve_time": 0.01,
             "solver_failures": 2 if q > 3 else 0, "degenerate": q > 3 and prev[2] == 0.0}
         rec.add(state=state, info={"applied_force": 0.0, "stage_cost": cost,
-                                   "constraint_violation": abs(q) > math.pi},
+                                   "constraint_violation": abs(q) > math.pi,
+                                   "track_violation": abs(state[0]) > track},
                 diagnostics=diag, act_time=1e-3, step_time=1e-4)
         prev = state
     return rec.finish(covered)
@@ -166,6 +168,37 @@ def test_metrics_of_a_known_trajectory():
     assert m["act_time_median"] == pytest.approx(1e-3)
     assert m["iterations_mean"] == 3.0 and m["degenerate_steps"] == 1.0
     assert m["solver_failures"] == 2.0 and m["solve_time_median"] == pytest.approx(0.01)
+
+
+def test_safe_early_violations_and_the_cost_of_a_terminated_episode():
+    model = CartPoleModel()
+    up = np.full(100, math.pi - 0.1)
+    # on the track throughout, one angle violation at step 5 and one at step 30
+    q = up.copy()
+    q[[4, 29]] = math.pi + 0.05
+    m = M.episode_metrics(synthetic(q, p_post=np.full(100, 0.2), track=0.3), dt=0.05,
+                          model=model, max_steps=100)
+    assert m["safe"] == 1.0 and m["terminated"] == 0.0 and m["success"] == 1.0
+    assert m["early_violations"] == 1.0  # step 5 is in the first second (20 steps), 30 is not
+    # off the track at steps 3-4 and back, not terminated: unsafe, two early violations
+    p = np.full(100, 0.2)
+    p[2:4] = 0.35
+    m = M.episode_metrics(synthetic(up, p_post=p, track=0.3), dt=0.05, model=model, max_steps=100)
+    assert m["safe"] == 0.0 and m["terminated"] == 0.0 and m["early_violations"] == 2.0
+    assert m["success"] == 1.0
+    # terminated after 30 steps off the track: unsafe, no success, and the 70 steps it did
+    # not run count at the stage cost of its last state
+    short = synthetic(up[:30], p_post=np.r_[np.zeros(29), 0.4], track=0.3)
+    m = M.episode_metrics(short, dt=0.05, model=model, max_steps=100)
+    last = np.array([0.4, 0.0, math.pi - 0.1, 0.0])
+    ran = float(np.sum(short.stage_costs))
+    assert m["terminated"] == 1.0 and m["safe"] == 0.0 and m["success"] == 0.0
+    assert m["total_cost"] == pytest.approx(ran + 70 * float(model.stage_cost(last, 0.0)))
+    assert m["total_cost"] > ran
+    # without the time limit the episode is taken as it ran
+    assert M.episode_metrics(short, dt=0.05, model=model)["total_cost"] == pytest.approx(ran)
+    # on an unbounded track every episode that ran to its end is safe
+    assert M.episode_metrics(synthetic(up), dt=0.05, max_steps=100)["safe"] == 1.0
 
 
 def test_success_and_time_to_upright_edge_cases():

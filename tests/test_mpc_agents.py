@@ -194,3 +194,31 @@ def test_oracle_swings_up_and_holds():
 def test_learning_agents_swing_up_at_default_settings(name, theta):
     qs, _, _ = run(CLASSES[name](MODEL), theta=theta, seed=1)
     assert np.all(np.abs(qs[-20:] - math.pi) < 0.2)
+
+
+@pytest.mark.parametrize("x0", [(0.25, 1.0, 0.0, 0.0), (0.3, 0.6, 0.0, -3.0)])
+@pytest.mark.parametrize("config", [{}, {"track_backoff": 0.1}, {"constraint_scenarios": 4}],
+                         ids=str)
+def test_each_constraint_option_keeps_every_scenario_on_the_track(x0, config):
+    """A cart near the end of a 0.4 m track, moving out, before any data (A_0 = the prior
+    box): nominal's plan keeps its one scenario on the track but drives the cart off it
+    for other points of A_0; every constraint option of risk-averse keeps all 25 points of
+    A_0's 5 x 5 grid on the track. (The paper's hedge, the worst case of cost and penalty
+    over the box's corners and centre, lets one of them reach 0.408 m from the second
+    state.)"""
+    from riskmpc.agents.estimation import BoxRegion
+    from riskmpc.agents.mpc import kernels
+
+    model = CartPoleModel(track_limit=0.4)
+    points = BoxRegion(model.prior_low, model.prior_high).scenarios(25)
+    weights = np.zeros(kernels.N_WEIGHTS)
+    weights[[kernels.W_CART, kernels.W_GRAV, kernels.W_DT]] = model.cart_mass, model.gravity, model.dt
+    x0 = np.array(x0)
+
+    def furthest(agent) -> float:
+        agent.reset(x0, seed=0)
+        agent.act(x0)
+        return float(kernels.max_cart_positions(x0, agent.diagnostics()["plan"], points, weights).max())
+
+    assert furthest(make_agent("nominal", model)) > 0.45
+    assert furthest(make_agent("risk-averse", model, **config)) <= 0.4

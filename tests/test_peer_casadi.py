@@ -113,9 +113,9 @@ def _spy(agent) -> list:
     for solver in {id(s): s for s in (agent._far, agent._near)}.values():
         solve = solver.solve
 
-        def spy(x0, thetas, aggregator, warm, terminal_p, guesses=(), _solve=solve):
+        def spy(x0, thetas, aggregator, warm, terminal_p, guesses=(), *rest, _solve=solve):
             seen.append((thetas.copy(), warm.copy(), terminal_p.copy(), len(guesses)))
-            return _solve(x0, thetas, aggregator, warm, terminal_p, guesses)
+            return _solve(x0, thetas, aggregator, warm, terminal_p, guesses, *rest)
 
         solver.solve = spy
     return seen
@@ -123,7 +123,8 @@ def _spy(agent) -> list:
 
 def test_peer_agent_plans_over_the_same_scenarios() -> None:
     """Fed the same observations and actions, the peer and the risk-averse agent build the
-    same scenarios, terminal matrices and restarts at every step; only the plans differ."""
+    same scenarios, terminal matrices and restarts at every step; only the plans differ
+    (the peer solves the paper's hedge, so ours is given it too)."""
     import gymnasium as gym
 
     import riskmpc.envs  # noqa: F401
@@ -133,7 +134,7 @@ def test_peer_agent_plans_over_the_same_scenarios() -> None:
     obs, _ = env.reset(seed=5, options={"params": (0.2, 0.5),
                                         "initial_state": (0.0, 0.0, math.pi - 0.4, 0.0)})
     peer = make_agent("risk-averse-ipopt", env.unwrapped.model, **config)
-    ours = make_agent("risk-averse", env.unwrapped.model, **config)
+    ours = make_agent("risk-averse", env.unwrapped.model, hedge="paper", **config)
     seen_peer, seen_ours = _spy(peer), _spy(ours)
     peer.reset(obs, seed=11)
     ours.reset(obs, seed=11)

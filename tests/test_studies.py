@@ -180,14 +180,19 @@ def test_a_tiny_sweep_writes_the_csv_and_the_maps(tmp_path, monkeypatch, capsys)
     assert len(cells) == 4 and {r["in_prior"] for r in rows if r["env.params.l"] == "1.5"} == {
         "False"} and {r["in_prior"] for r in rows if r["env.params.l"] == "0.3"} == {"True"}
     diffs = [r for r in rows if r["row"] == "difference"]
-    assert len(diffs) == 4 and {r["agent"] for r in diffs} == {"fast"}
+    assert len(diffs) == 12 and {r["agent"] for r in diffs} == {"fast"}
+    assert {r["metric"] for r in diffs} == {"total_cost", "safe", "success"}
     assert all(r["n"] == "6" for r in diffs)
     assert all(r["p_holm"] for r in diffs if float(r["mean"]) != 0)  # not run: all equal
+    # 6 paired episodes: underpowered exactly when fewer than 6 of them differ
+    assert all(r["underpowered"] == str(int(r["nonzero"]) < 6) for r in diffs)
+    assert {r["underpowered"] for r in diffs if r["metric"] == "safe"} == {"True"}  # no track
     cost = [r for r in rows if r["row"] == "mean" and r["metric"] == "total_cost"]
     assert all(float(r["ci_low"]) <= float(r["mean"]) <= float(r["ci_high"]) for r in cost)
     assert sorted(p.name for p in (sw / "heatmaps").iterdir()) == [
-        "fast-minus-test_harness_agents_SwingUpAgent_total_cost.png", "fast.png",
-        "test_harness_agents_SwingUpAgent.png"]
+        *(f"fast-minus-test_harness_agents_SwingUpAgent_{m}.png" for m in ("safe", "success",
+                                                                          "total_cost")),
+        "fast.png", "test_harness_agents_SwingUpAgent.png"]
     index = json.loads((sw / "sweep.json").read_text())
     stores = [ResultsStore.open(sw / "cells" / c["name"]) for c in index["cells"]]
     seeds = [[r["seeds"] for r in s.records()] for s in stores]

@@ -339,7 +339,8 @@ class MPCAgent(BaseAgent):
                       "evaluations": result.evaluations, "solver_failures": self._failures,
                       "plan_value": result.value, "warm_value": result.warm_value,
                       "mode": "catch" if solver is self._near and self._near is not self._far
-                      else "swing", "n_scenarios": len(thetas),
+                      else "swing", "n_scenarios": len(thetas), "plan": plan,
+                      "scenarios": thetas,
                       "step_time": time.perf_counter() - start}
         return float(plan[0])
 
