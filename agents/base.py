@@ -14,6 +14,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from riskmpc.agents.config import config_fields
 from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.envs.model import CartPoleModel
 
@@ -51,26 +52,20 @@ class Agent(Protocol):
         :class:`~riskmpc.agents.diagnostics.Diagnostics` it has (estimate, radius, ...)."""
 
 
-def check_config_keys(config_cls: type, agent_name: str, keys: Iterable[str],
-                      ignored: frozenset[str] = frozenset()) -> None:
+def check_config_keys(config_cls: type, agent_name: str, keys: Iterable[str]) -> None:
     """Raise :class:`ConfigError`, naming the allowed keys, if one of ``keys`` is not a
-    field of the ``config_cls`` dataclass or is in ``ignored`` (a field the agent inherits
-    but never reads)."""
-    fields = {f.name for f in dataclasses.fields(config_cls) if f.init}
-    given = set(keys)
-    unknown, unused = sorted(given - fields), sorted(given & ignored)
-    if unknown or unused:
-        parts = ([f"unknown config key(s) {unknown}"] if unknown else []) + (
-            [f"config key(s) {unused} that it does not use"] if unused else [])
-        raise ConfigError(f"{' and '.join(parts)} for agent {agent_name!r}; "
-                          f"allowed: {sorted(fields - ignored)}")
+    field of the ``config_cls`` dataclass (:func:`riskmpc.agents.config.config_fields`)."""
+    fields = config_fields(config_cls) or set()
+    unknown = sorted(set(keys) - fields)
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {unknown} for agent {agent_name!r}; "
+                          f"allowed: {sorted(fields)}")
 
 
-def build_config(config_cls: type, agent_name: str, config: dict[str, Any],
-                 ignored: frozenset[str] = frozenset()) -> Any:
+def build_config(config_cls: type, agent_name: str, config: dict[str, Any]) -> Any:
     """Make a ``config_cls`` dataclass from ``config``; its keys are checked by
     :func:`check_config_keys`, its values by the dataclass (both raise :class:`ConfigError`)."""
-    check_config_keys(config_cls, agent_name, config, ignored)
+    check_config_keys(config_cls, agent_name, config)
     try:
         return config_cls(**config)
     except ConfigError:
@@ -82,18 +77,15 @@ def build_config(config_cls: type, agent_name: str, config: dict[str, Any],
 class BaseAgent:
     """Shared plumbing: config handling, input checks and SB3's ``predict``.
 
-    Subclasses set ``name`` and ``Config`` (a dataclass whose fields are the agent's
-    config keys, validated in ``__post_init__``) and implement :meth:`_reset` and
-    :meth:`_act`. ``traits`` is the plain
-    :class:`~riskmpc.agents.diagnostics.AgentTraits` (the oracle and the benchmark peer
-    override it). ``ignored_keys`` names the fields of
-    ``Config`` (inherited from a shared config) that this agent never reads: passing one
-    is a :class:`ConfigError`, like an unknown key.
+    Subclasses set ``name`` and ``Config`` (a dataclass whose fields are exactly the
+    agent's config keys, validated in ``__post_init__``; built from the sections of
+    :mod:`riskmpc.agents.config`) and implement :meth:`_reset` and :meth:`_act`.
+    ``traits`` is the plain :class:`~riskmpc.agents.diagnostics.AgentTraits` (the oracle
+    and the benchmark peer override it).
     """
 
     name: ClassVar[str] = "base"
     traits: ClassVar[AgentTraits] = AgentTraits()
-    ignored_keys: ClassVar[frozenset[str]] = frozenset()
 
     @dataclasses.dataclass(frozen=True)
     class Config:
@@ -103,14 +95,14 @@ class BaseAgent:
         if not isinstance(model, CartPoleModel):
             raise TypeError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
         self.model = model
-        self.config = build_config(type(self).Config, self.name, config, self.ignored_keys)
+        self.config = build_config(type(self).Config, self.name, config)
         self._started = False
 
     @classmethod
     def check_config_keys(cls, keys: Iterable[str]) -> None:
         """Raise :class:`ConfigError` if this agent does not accept one of ``keys`` (without
         building it: values are checked when it is built)."""
-        check_config_keys(cls.Config, cls.name, keys, cls.ignored_keys)
+        check_config_keys(cls.Config, cls.name, keys)
 
     # --- to implement ---------------------------------------------------------------
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:

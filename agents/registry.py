@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
+from riskmpc.agents.config import config_fields
 from riskmpc.agents.diagnostics import AgentTraits
 from riskmpc.envs.model import CartPoleModel
 
@@ -152,6 +153,13 @@ def _import(target: str, what: str) -> Any:
             raise
         raise AgentLoadError(f"{what} failed to load: {type(exc).__name__}: {exc}") from exc
     return obj
+
+
+def config_keys(agent: Any) -> set[str] | None:
+    """The config keys an agent class (or instance) takes: the fields of its ``Config``
+    dataclass; None for a plug-in without one (or for None). The one place the harness
+    asks which keys an agent takes."""
+    return config_fields(getattr(agent, "Config", None))
 
 
 def agent_traits(agent: Any) -> AgentTraits:

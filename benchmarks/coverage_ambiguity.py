@@ -70,13 +70,13 @@ def coverage(episodes: int, level: float, seed: int) -> dict:
                     # the agent's own set, checked after each act (it saw every transition so far)
                     env = gym.make("riskmpc/HiddenCartPole-v0")
                     x, _ = env.reset(seed=seed + e, options={"params": tuple(theta)})
-                    agent = make_agent("risk-averse", MODEL, rule=rule, level=level)
+                    agent = make_agent("risk-averse", MODEL, rule=rule, coverage=level, credible_level=level)
                     held: list[bool] = []
                     run_episode(env, agent, x, seed=seed + e,
                                 observers=[lambda _: held.append(_holds(agent, theta))])
                     ok = all(held)
-                    pf = agent.filter
-                    final = agent.ambiguity_region
+                    pf = agent.estimator.filter
+                    final = agent.estimator.ambiguity_region()
                 else:
                     steps = episode(theta, seed + e, "random")
                     pf = ParticleFilter(MODEL, 1000, rng=np.random.default_rng(seed + e),
@@ -105,9 +105,10 @@ def coverage(episodes: int, level: float, seed: int) -> dict:
 
 
 def _holds(agent, theta: np.ndarray) -> bool:
-    if agent.grid is not None:
-        return bool(agent.grid.contains(theta))
-    return bool(agent.ambiguity.region.contains(theta))
+    estimator = agent.estimator
+    if estimator.grid is not None:
+        return bool(estimator.grid.contains(theta))
+    return bool(estimator.ambiguity_region().contains(theta))
 
 
 def calibration(trajectories: int, seed: int) -> dict:

@@ -30,7 +30,7 @@ def add_preset_options(parser: argparse.ArgumentParser, episodes_help: str,
     parser.add_argument("--set", action="append", default=[], dest="overrides",
                         metavar="KEY=VALUE",
                         help="change a preset key (TOML value, checked like the file's), e.g. "
-                             "env.noise_std=0.02, agent.risk-averse.level=0.95, "
+                             "env.noise_std=0.02, agent.risk-averse.coverage=0.95, "
                              "env.params.m=0.3; repeatable")
     parser.add_argument("--episodes", type=int, default=None, help=episodes_help)
     parser.add_argument("--seed", type=int, default=None, help="root seed (>= 0)")

@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "env.params.m=0.05:0.5:6 (repeatable: at most two swept keys)")
     p.add_argument("--values", action="append", default=[], metavar="KEY=A,B,...",
                    help="sweep KEY over the listed TOML values, e.g. "
-                        "agent.risk-averse.level=0.8,0.9,0.99")
+                        "agent.risk-averse.coverage=0.8,0.9,0.99")
     add_preset_options(p, "episodes per agent and cell")
     p.add_argument("--reference", default="nominal", metavar="AGENT",
                    help="the agent the learners' difference maps are against (default: nominal)")

@@ -198,7 +198,8 @@ def episode_metrics(traj: Trajectory, dt: float, model: CartPoleModel | None = N
     shorter than ``max_steps`` (its time limit; None: as long as it ran) was terminated:
     its cost counts the steps it did not run (:func:`unrun_cost`, needs ``model``)."""
     terminated = max_steps is not None and len(traj.actions) < max_steps
-    unrun = unrun_cost(traj, model, max_steps) if terminated and model is not None else 0.0
+    unrun = (unrun_cost(traj, model, max_steps) if max_steps is not None and terminated
+             and model is not None else 0.0)
     q = traj.states[1:, 2]
     early = max(1, round(EARLY_SECONDS / dt))
     settled = within(q, SUCCESS_TOLERANCE)

@@ -57,14 +57,14 @@ def split_assignment(text: str, option: str = "--set") -> tuple[str, str]:
 
 def key_path(key: str) -> tuple[str, ...]:
     """The table path of ``key`` (see the module docstring), e.g.
-    ``agent.ra-99.level -> ("agent", "ra-99", "level")``."""
+    ``agent.ra-99.coverage -> ("agent", "ra-99", "coverage")``."""
     parts = key.split(".")
     if not all(parts):
         raise OverrideError(f"{key!r} is not a preset key: empty component")
     if parts[0] == "agent":
         if len(parts) < 3:
             raise OverrideError(f"{key!r}: an agent key is agent.NAME.KEY, e.g. "
-                                "agent.risk-averse.level")
+                                "agent.risk-averse.coverage")
         return ("agent", ".".join(parts[1:-1]), parts[-1])
     return tuple(parts)
 

@@ -15,7 +15,7 @@
   A variant's name is not an installed agent's, and it configures a real agent (not
   another variant).
 - **[agents-common]** holds keys shared by every agent of the run. Each selected agent
-  takes the common keys its ``Config`` has (and uses: not its ``ignored_keys``); its own
+  takes the common keys its ``Config`` has; its own
   ``[agent.NAME]`` table overrides them. An agent without a ``Config`` dataclass takes
   none. A common key that no installed agent takes is an error (a typo); one that only
   unselected agents take is unused, silently (``--agents random`` on a preset whose
@@ -29,7 +29,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,7 +36,7 @@ from typing import Any
 
 from riskmpc.agents.base import ConfigError
 from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, agent_traits,
-                                     is_import_path, load_agent_class)
+                                     config_keys, is_import_path, load_agent_class)
 
 VARIANT_KEY = "agent"
 
@@ -85,16 +84,6 @@ def select_agents(value: Any, tables: dict[str, dict[str, Any]], common: dict[st
                         "(see `help(riskmpc.agents.mpc.agent.MPCAgent.Config)`)")
     return AgentSelection(tuple(names), {n: variants[n] for n in names if n in variants},
                           configs, tuple(warnings))
-
-
-def config_keys(cls: Any) -> set[str] | None:
-    """The config keys agent class ``cls`` takes: its ``Config`` dataclass's fields but
-    its ``ignored_keys``; None for a class without a ``Config`` dataclass (or None)."""
-    config_cls = getattr(cls, "Config", None)
-    if config_cls is None or not dataclasses.is_dataclass(config_cls):
-        return None
-    ignored = frozenset(getattr(cls, "ignored_keys", frozenset()))
-    return {f.name for f in dataclasses.fields(config_cls) if f.init} - ignored
 
 
 def _class_or_none(name: str) -> Any:

@@ -88,9 +88,9 @@ def cpu() -> dict[str, Any]:
 
 
 def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> dict[str, Any]:
-    """Every key agent ``name`` uses (its ``Config`` dataclass's fields but its
-    ``ignored_keys``) with ``overrides`` applied, defaults included (``params`` of an agent that is given the true theta reads "the
-    episode's true theta"); an agent without a ``Config`` dataclass gives its overrides
+    """Every key agent ``name`` takes (the fields of its ``Config`` dataclass) with
+    ``overrides`` applied, defaults included (``params`` of an agent that is given the
+    true theta reads "the episode's true theta"); an agent without a ``Config`` dataclass gives its overrides
     and a note; a failure gives ``{"error": ...}``."""
     from riskmpc.agents.base import build_config
     from riskmpc.agents.registry import agent_traits, load_agent_class
@@ -103,10 +103,8 @@ def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> d
             return {**overrides, "note": "no Config dataclass: only the run's overrides"}
         oracle = agent_traits(cls).requires_true_params
         kwargs = agent_kwargs(cls, overrides, stand_in_theta(model))
-        ignored = frozenset(getattr(cls, "ignored_keys", frozenset()))
-        resolved = dataclasses.asdict(build_config(config_cls, name, kwargs, ignored))
-        for key in ignored:
-            del resolved[key]
+        config = build_config(config_cls, name, kwargs)
+        resolved = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init}
         if oracle:
             resolved["params"] = "the episode's true theta"
         return _jsonable(resolved)

@@ -7,7 +7,7 @@ in every cell (common random numbers): where the swept key leaves the plant's ra
 draws alone (theta* fixed per cell, an agent setting, a noise level scaling the same
 draws) the cells differ only by the key. A swept key is any preset key of
 :mod:`riskmpc.evaluation.overrides` (``env.params.m``, ``env.noise_std``,
-``agent.risk-averse.level``, ...); values outside the prior box are allowed (the cell is
+``agent.risk-averse.coverage``, ...); values outside the prior box are allowed (the cell is
 marked out of prior).
 
 Layout of the sweep folder ``DIR``::

@@ -442,7 +442,7 @@ def test_bad_agent_values_are_rejected_before_running(plugins, tmp_path):
      r"allowed: \['delay', 'gain'\]"),
     # a table of an agent the run does not select is checked too
     (["random"], {"oracle": {"n_particles": 100}},
-     r"\[agent.oracle\]: config key\(s\) \['n_particles'\] that it does not use"),
+     r"\[agent.oracle\]: unknown config key\(s\) \['n_particles'\] for agent 'oracle'"),
     (["random"], {"risk-avers": {"horizon": 5}},
      r"no agent 'risk-avers'; did you mean \[agent.risk-averse\]\?"),
 ])
@@ -490,10 +490,11 @@ def test_shipped_presets():
     for name in ("nominal", "tube", "stochastic", "risk-averse"):
         assert configs[name]["n_particles"] == 1000
         assert configs[name]["resample_ess"] == 1.0  # resampling at every step
-    assert configs["risk-averse"]["level"] == 0.9
+    assert configs["risk-averse"]["credible_level"] == 0.9
     assert configs["risk-averse"]["rule"] == "paper"  # eq. 14 as written
+    assert configs["risk-averse"]["hedge"] == "paper"  # the worst case of cost and constraints
     for name in ("nominal", "tube", "stochastic"):
-        assert "level" not in configs[name]  # the level is the risk-averse agent's
+        assert "credible_level" not in configs[name]  # the level is the risk-averse agent's
     assert "n_scenarios" not in configs["nominal"] and "n_particles" not in configs["oracle"]
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents import ConfigError, agent_traits, load_agent_class, make_agent
+from riskmpc.agents import ConfigError, agent_traits, config_keys, load_agent_class, make_agent
 from riskmpc.envs.cartpole import HiddenCartPoleEnv
 from riskmpc.envs.model import CartPoleModel, CartPoleParams
 
@@ -24,7 +24,7 @@ CLASSES = {name: load_agent_class(name) for name in ALL}  # the registry scan, o
 def build(name, **config):
     """Agent ``name`` with the FAST settings it uses, then ``config``."""
     cls = CLASSES[name]
-    fast = {k: v for k, v in FAST.items() if k not in cls.ignored_keys}
+    fast = {k: v for k, v in FAST.items() if k in config_keys(cls)}
     extra = {"params": (0.2, 0.5)} if name == "oracle" else {}
     return cls(MODEL, **{**fast, **config, **extra})
 
@@ -43,8 +43,8 @@ def run(agent, theta=(0.2, 0.5), steps=100, seed=0):
     return np.array(qs), np.array(actions), diags
 
 
-@pytest.mark.parametrize("config", [{"horizon": 0}, {"horizon": 2.5}, {"level": 1.0},
-                                    {"level": 0.0}, {"policy": "greedy"}, {"alpha": 0.0},
+@pytest.mark.parametrize("config", [{"horizon": 0}, {"horizon": 2.5}, {"credible_level": 1.0},
+                                    {"credible_level": 0.0}, {"policy": "greedy"}, {"alpha": 0.0},
                                     {"terminal_cost": "quartic"}, {"region": "box"},
                                     {"n_scenarios": 0}, {"time_budget": -1.0},
                                     {"n_particles": 1}, {"energy_weight": -1.0},
@@ -58,19 +58,24 @@ def test_bad_config_raises_before_any_episode(name, config):
 
 
 @pytest.mark.parametrize("name, unused", [
-    ("oracle", {"n_particles": 100}), ("oracle", {"resample_ess": 1.0}), ("oracle", {"level": 0.9}),
-    ("oracle", {"region": "eti"}), ("oracle", {"n_scenarios": 9}), ("risk-averse", {"alpha": 0.2}),
-    ("nominal", {"n_scenarios": 9}), ("nominal", {"alpha": 0.2}), ("stochastic", {"smoothing": 0.1}),
-    ("tube", {"alpha": 0.2})])
+    ("oracle", {"n_particles": 100}), ("oracle", {"resample_ess": 1.0}),
+    ("oracle", {"credible_level": 0.9}), ("oracle", {"region": "eti"}),
+    ("oracle", {"n_scenarios": 9}), ("risk-averse", {"alpha": 0.2}), ("nominal", {"n_scenarios": 9}),
+    ("nominal", {"alpha": 0.2}), ("stochastic", {"smoothing": 0.1}), ("tube", {"alpha": 0.2}),
+    ("tube", {"misspecification": "off"}), ("nominal", {"coverage": 0.9}),
+    ("risk-averse", {"level": 0.9})])
 def test_keys_an_agent_does_not_use_are_refused_with_the_allowed_ones(name, unused):
-    with pytest.raises(ConfigError, match=rf"\['{next(iter(unused))}'\] that it does not use.*"
+    """Each agent's ``Config`` holds exactly the keys it reads: any other is refused,
+    naming the allowed ones (``level`` is two keys now: credible_level and coverage)."""
+    with pytest.raises(ConfigError, match=rf"unknown config key\(s\) \['{next(iter(unused))}'\].*"
                                           r"allowed: \[.*'horizon'"):
         build(name, **unused)
 
 
 def test_keys_an_agent_uses_are_accepted():
     assert build("cvar", alpha=0.3).config.alpha == 0.3
-    assert build("nominal", level=0.8, region="hpd").config.level == 0.8  # its diagnostics' region
+    assert build("nominal", credible_level=0.8, region="hpd").config.credible_level == 0.8
+    assert build("risk-averse", coverage=0.95).config.coverage == 0.95
     assert build("risk-averse", n_scenarios=9, smoothing=0.1).config.n_scenarios == 9
     assert build("oracle", horizon=5).config.horizon == 5
 
@@ -126,9 +131,10 @@ def test_actions_are_finite_bounded_and_diagnostics_complete(name):
         assert np.all(low <= high) and d["radius"] >= 0
         # the reported region is the filter's level-0.9 ETI box: each axis holds 90% of the
         # posterior weight, so the box holds >= 80% (union bound), and nothing off the prior
-        region, level = d["credible_region"], agent.config.level
-        inside = np.asarray(region.contains(agent.filter.particles), dtype=float)
-        assert agent.filter.weights @ inside >= 2 * level - 1 - 1e-9
+        region, level = d["credible_region"], agent.config.credible_level
+        cloud = agent.estimator.filter
+        inside = np.asarray(region.contains(cloud.particles), dtype=float)
+        assert cloud.weights @ inside >= 2 * level - 1 - 1e-9
         assert not bool(region.contains(2 * MODEL.prior_high))
         assert 0 < d["ess"] <= FAST["n_particles"]
 

@@ -155,5 +155,5 @@ def test_peer_agent_plans_over_the_same_scenarios() -> None:
 @pytest.mark.parametrize("key, value", [("max_iterations", 10), ("policy", "optimal"),
                                         ("smoothing", 0.1)])
 def test_lbfgsb_keys_are_refused(key, value) -> None:
-    with pytest.raises(ConfigError, match=rf"\['{key}'\] that it does not use"):
+    with pytest.raises(ConfigError, match=rf"unknown config key\(s\) \['{key}'\]"):
         make_agent("risk-averse-ipopt", MODEL, **{key: value})

@@ -192,7 +192,7 @@ def test_provenance_is_recorded_and_reported(tmp_path):
     assert s["cpu"]["cores"] >= 1 and "model" in s["cpu"]
     assert s["git"] is None or len(s["git"]["commit"]) == 40
     nominal = s["agent_configs"]["nominal"]
-    assert nominal["horizon"] >= 1 and {"n_particles", "level", "policy"} <= set(nominal)
+    assert nominal["horizon"] >= 1 and {"n_particles", "credible_level", "policy"} <= set(nominal)
     assert not {"n_scenarios", "alpha"} & set(nominal)  # keys nominal does not use
     assert s["agent_configs"]["random"] == {}
     ResultsStore.open(root, writer=True).close()  # a --resume adds a session

@@ -117,12 +117,12 @@ def test_agents_common_applies_the_keys_each_agent_takes():
     raw = {"agents": ["nominal", "oracle", "random", "ra-99"],
            "agents-common": {"horizon": 7, "n_particles": 200},
            "agent": {"nominal": {"horizon": 9},
-                     "ra-99": {"agent": "risk-averse", "level": 0.99}}}
+                     "ra-99": {"agent": "risk-averse", "coverage": 0.99}}}
     config, warnings = parse_run_config("test", raw)
     assert config.agent_configs["nominal"] == {"horizon": 9, "n_particles": 200}
     assert config.agent_configs["oracle"] == {"horizon": 7}  # no filter: no n_particles
     assert "random" not in config.agent_configs and warnings == []
-    assert config.agent_configs["ra-99"] == {"horizon": 7, "n_particles": 200, "level": 0.99}
+    assert config.agent_configs["ra-99"] == {"horizon": 7, "n_particles": 200, "coverage": 0.99}
     assert config.variants == {"ra-99": "risk-averse"}
     _, warnings = parse_run_config("test", {"agents": ["random"],
                                             "agents-common": {"horizon": 7}})
@@ -134,10 +134,10 @@ def test_agents_common_applies_the_keys_each_agent_takes():
 # --- --set --------------------------------------------------------------------------------
 def test_overrides_change_any_preset_key():
     config, _ = load_run_config("default", overrides=[
-        "env.noise_std=0.02", "agent.risk-averse.level=0.95", "env.params.m=0.3",
+        "env.noise_std=0.02", "agent.risk-averse.coverage=0.95", "env.params.m=0.3",
         "agents=[\"nominal\", \"risk-averse\"]", "agent.risk-averse.rule=paper"])
     assert config.env.noise_std == 0.02 and config.env.params == (0.3, 0.5)
-    assert config.agent_configs["risk-averse"]["level"] == 0.95
+    assert config.agent_configs["risk-averse"]["coverage"] == 0.95
     assert config.agent_configs["risk-averse"]["rule"] == "paper"  # a bare word: a string
     assert config.agents == ("nominal", "risk-averse")
 
@@ -225,7 +225,7 @@ def test_a_tiny_sweep_writes_the_csv_and_the_maps(tmp_path, monkeypatch, capsys)
     (["--grid", "env.params.m=0.1:0.4"], "expected KEY=LO:HI:N"),
     (["--grid", "env.params.m=-0.1:0.4:2"], "sweep cell env.params.m=-0.1: env.params must "
                                             "be positive"),
-    (["--values", "agent.tube.level=0.8,0.9", "--agents", "nominal"],
+    (["--values", "agent.tube.credible_level=0.8,0.9", "--agents", "nominal"],
      "run the same config: the swept key changes nothing for the selected agents"),
     (["--values", "env.noise_std=0.01,0.02", "--reference", "oracle", "--agents", "nominal"],
      "--reference 'oracle' is not an agent of the sweep"),

@@ -30,8 +30,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.config import ConfigSection, check_choice, check_int, check_number
 from riskmpc.agents.diagnostics import AgentTraits
+from riskmpc.agents.estimation.estimator import AmbiguityConfig, FilterConfig, MisspecificationConfig
 from riskmpc.agents.mpc import kernels
+from riskmpc.agents.mpc.agent import PlanningConfig, ScenarioConfig
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.solver import Planner, PlanningCost, PlanResult
 from riskmpc.agents.mpc.variants import RiskAverseMPC
@@ -214,38 +217,47 @@ class IpoptPlanSolver:
                           solve_time=time.perf_counter() - start)
 
 
+@dataclasses.dataclass(frozen=True)
+class IpoptConfig(ConfigSection):
+    """IPOPT's ``ipopt_max_iter``, ``ipopt_tol`` and ``ipopt_hessian`` (see
+    :func:`build_epigraph_nlp`)."""
+
+    ipopt_max_iter: int = 200
+    ipopt_tol: float = 1e-8
+    ipopt_hessian: str = "limited-memory"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_int(self, "ipopt_max_iter")
+        check_number(self, "ipopt_tol", 0.0, 1.0, open_low=True, open_high=True)
+        check_choice(self, "ipopt_hessian", HESSIANS)
+
+
 class RiskAverseIpoptMPC(RiskAverseMPC):
     """:class:`RiskAverseMPC` whose plan is solved by IPOPT (the exact max) instead of
     L-BFGS-B: filter, ambiguity set, scenarios, terminal cost and warm start unchanged."""
 
     name = "risk-averse-ipopt"
     traits = AgentTraits(benchmark_peer=True)  # not in a preset's "all": ~14x slower, needs CasADi
-    #: IPOPT solves the exact max in place of L-BFGS-B: these keys of the latter mean nothing
-    #: it solves the paper's worst case of cost and constraints (hedge = "paper") only
-    ignored_keys = RiskAverseMPC.ignored_keys | {"policy", "max_iterations", "time_budget",
-                                                 "catch_iterations", "smoothing", "hedge",
-                                                 "track_backoff", "constraint_scenarios"}
 
     @dataclasses.dataclass(frozen=True)
-    class Config(RiskAverseMPC.Config):
-        """:class:`MPCAgent.Config` plus IPOPT's ``ipopt_max_iter``, ``ipopt_tol`` and
-        ``ipopt_hessian`` (see :func:`build_epigraph_nlp`); ``policy``, ``max_iterations``,
-        ``catch_iterations``, ``time_budget`` and ``smoothing`` are L-BFGS-B's and refused;
-        ``hedge`` is the paper's (the worst case of cost and constraints together)."""
+    class Config(PlanningConfig, FilterConfig, MisspecificationConfig, ScenarioConfig,
+                 AmbiguityConfig, IpoptConfig):
+        """Risk-averse's keys but L-BFGS-B's (``policy``, ``max_iterations``,
+        ``catch_iterations``, ``time_budget``, ``smoothing``): IPOPT solves the exact max;
+        and the paper's hedge only (the worst case of cost and constraints together), so
+        no ``hedge``, ``track_backoff`` or ``constraint_scenarios``; plus IPOPT's
+        :class:`IpoptConfig`."""
 
-        hedge: str = "paper"
-        ipopt_max_iter: int = 200
-        ipopt_tol: float = 1e-8
-        ipopt_hessian: str = "limited-memory"
-
-        def __post_init__(self) -> None:
-            super().__post_init__()
-            if not (isinstance(self.ipopt_max_iter, int) and self.ipopt_max_iter >= 1):
-                raise ValueError(f"ipopt_max_iter must be an integer >= 1, got {self.ipopt_max_iter!r}")
-            if not (isinstance(self.ipopt_tol, (int, float)) and 0 < self.ipopt_tol < 1):
-                raise ValueError(f"ipopt_tol must lie in (0, 1), got {self.ipopt_tol!r}")
-            if self.ipopt_hessian not in HESSIANS:
-                raise ValueError(f"ipopt_hessian must be one of {HESSIANS}, got {self.ipopt_hessian!r}")
+        # what the shared agent code reads, fixed here (not config keys)
+        policy: str = dataclasses.field(default="optimal", init=False)
+        max_iterations: int = dataclasses.field(default=1, init=False)
+        catch_iterations: int = dataclasses.field(default=1, init=False)
+        time_budget: float | None = dataclasses.field(default=None, init=False)
+        smoothing: float = dataclasses.field(default=0.05, init=False)
+        hedge: str = dataclasses.field(default="paper", init=False)
+        track_backoff: float = dataclasses.field(default=0.0, init=False)
+        constraint_scenarios: int = dataclasses.field(default=0, init=False)
 
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)

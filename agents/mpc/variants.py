@@ -16,16 +16,18 @@ Smooth max and CVaR: see :mod:`riskmpc.agents.mpc.aggregation` (log-sum-exp with
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc.agents.config import ConfigSection, check_choice, check_int, check_number
 from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
-from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES
+from riskmpc.agents.estimation.estimator import AmbiguityConfig, Estimator, FilterConfig
 from riskmpc.agents.estimation.regions import BoxRegion
 from riskmpc.agents.mpc import kernels
-from riskmpc.agents.mpc.agent import MISSPECIFICATION_KEYS, MPCAgent
+from riskmpc.agents.mpc.agent import (MPCAgent, PlanningConfig, ScenarioConfig, SmoothingConfig,
+                                      SolverConfig)
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import discrete_lqr
 from riskmpc.agents.mpc.solver import Planner
@@ -42,11 +44,9 @@ class NominalMPC(MPCAgent):
     """Certainty-equivalent MPC on the posterior mean (paper Section 7, "Nominal MPC")."""
 
     name = "nominal"
-    #: one scenario, averaged: no scenario count, no smoothing
-    ignored_keys = MPCAgent.ignored_keys | {"n_scenarios", "smoothing"}
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
-        return self.filter.mean()[None, :], Aggregator("mean", _ONE)
+        return self.estimates.mean()[None, :], Aggregator("mean", _ONE)
 
 
 class TubeMPC(MPCAgent):
@@ -56,12 +56,14 @@ class TubeMPC(MPCAgent):
 
     name = "tube"
     learns = False
-    ignored_keys = MPCAgent.ignored_keys | MISSPECIFICATION_KEYS
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(PlanningConfig, SolverConfig, FilterConfig, ScenarioConfig, SmoothingConfig):
+        """The planner's, the filter's (for the reported estimate), ``n_scenarios`` and
+        ``smoothing`` keys; no misspecification test (it does not learn)."""
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         super()._reset(observation, seed)
-        from riskmpc.agents.estimation import BoxRegion
-
         self.tube = BoxRegion(self.model.prior_low, self.model.prior_high)
         self._tube_points = np.asarray(self.tube.scenarios(self.config.n_scenarios), dtype=float)
         self._tube_lqr = self._lqr.lookup(self._tube_points) if self._lqr is not None else None
@@ -75,54 +77,90 @@ class TubeMPC(MPCAgent):
         assert self._tube_lqr is not None, "planning with the LQR terminal cost builds the table"
         return self._tube_lqr
 
-    def _region_diagnostics(self) -> Diagnostics:
-        out = super()._region_diagnostics()
-        out["radius"] = float(self.tube.radius)
+    def diagnostics(self) -> Diagnostics:
+        out = super().diagnostics()
+        if "radius" in out:
+            out["radius"] = float(self.tube.radius)
         return out
 
 
-class _PosteriorDraws(MPCAgent):
-    """``n_scenarios`` particles drawn from the posterior every step."""
-
-    def _draws(self) -> NDArray[np.float64]:
-        return np.asarray(self.filter.sample(self.config.n_scenarios, self.rng), dtype=float)
-
-
-class StochasticMPC(_PosteriorDraws):
+class StochasticMPC(MPCAgent):
     """Risk-neutral MPC: the expected cost over ``n_scenarios`` posterior draws."""
 
     name = "stochastic"
-    ignored_keys = MPCAgent.ignored_keys | {"smoothing"}  # the mean needs no smoothing
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(MPCAgent.Config, ScenarioConfig):
+        """Nominal's keys and ``n_scenarios`` (the mean needs no smoothing)."""
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
-        draws = self._draws()
+        draws = self.estimates.sample(self.config.n_scenarios)
         return draws, Aggregator("mean", np.full(len(draws), 1.0 / len(draws)))
 
 
-class CVaRMPC(_PosteriorDraws):
+@dataclasses.dataclass(frozen=True)
+class CVaRConfig(ConfigSection):
+    """``alpha``: the CVaR tail fraction in (0, 1]."""
+
+    alpha: float = 0.2
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number(self, "alpha", 0.0, 1.0, open_low=True)
+
+
+class CVaRMPC(MPCAgent):
     """CVaR_alpha of the cost over ``n_scenarios`` posterior draws (a coherent risk measure
     of the paper's framework, Section 3)."""
 
     name = "cvar"
-    ignored_keys: ClassVar[frozenset[str]] = frozenset()
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(MPCAgent.Config, ScenarioConfig, SmoothingConfig, CVaRConfig):
+        """Nominal's keys, ``n_scenarios``, ``smoothing`` and ``alpha``."""
 
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
-        draws = self._draws()
+        draws = self.estimates.sample(self.config.n_scenarios)
         return draws, Aggregator("cvar", np.full(len(draws), 1.0 / len(draws)),
                                  smoothing=self.config.smoothing, alpha=self.config.alpha)
 
 
-class RiskAverseMPC(MPCAgent):
-    """Bayesian risk-averse MPC (paper Algorithm 1): the worst case over ``n_scenarios``
-    points (corners and centre) of the ambiguity set A_k at level ``level``.
+@dataclasses.dataclass(frozen=True)
+class HedgeConfig(ConfigSection):
+    """What risk-averse hedges over A_k and how its constraints are kept (see
+    :class:`RiskAverseMPC`).
 
-    ``rule`` says how A_k is built (A_0 = the prior box for every rule):
+    Attributes:
+        hedge: "constraints" (robust constraints, the cost at the posterior mean) or
+            "paper" (the smooth worst case of cost and constraints together, eq. 16).
+        track_backoff: [m] tightening of the track at the support's full radius, scaled
+            by eps_k / eps_0 (0: none).
+        constraint_scenarios: points of A_k's 5 x 5 grid added for the constraints (0: none).
+    """
+
+    hedge: str = "constraints"
+    track_backoff: float = 0.0
+    constraint_scenarios: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_choice(self, "hedge", HEDGES)
+        check_number(self, "track_backoff", 0.0, 1e3, open_high=True)
+        check_int(self, "constraint_scenarios", 0, CONSTRAINT_CANDIDATES)
+
+
+class RiskAverseMPC(MPCAgent):
+    """Bayesian risk-averse MPC (paper Algorithm 1): plans over ``n_scenarios`` points
+    (corners and centre) of the ambiguity set A_k.
+
+    ``rule`` says how its estimator builds A_k (A_0 = the prior box for every rule;
+    :class:`~riskmpc.agents.estimation.estimator.AmbiguityConfig`):
 
     - ``"confidence-sequence"`` (default): the time-uniform set
-      ``A_k = A_{k-1} ∩ {theta : pi_k(theta) >= (1 - level) pi_0(theta)}`` on the exact
+      ``A_k = A_{k-1} ∩ {theta : pi_k(theta) >= (1 - coverage) pi_0(theta)}`` on the exact
       grid likelihood (:class:`~riskmpc.agents.estimation.GridPosterior`, ``grid_nodes``
-      per axis), which holds theta* at every step at once with probability >= ``level``;
-    - ``"paper"``: eq. 14 on the particle filter's level-``level`` credible regions;
+      per axis), which holds theta* at every step at once with probability >= ``coverage``;
+    - ``"paper"``: eq. 14 on the particle filter's level-``credible_level`` regions;
     - ``"intersect"``: eq. 14, restricting a C_k that sticks out of A_{k-1} to it.
 
     ``hedge`` says what is hedged over the scenarios of A_k:
@@ -145,95 +183,29 @@ class RiskAverseMPC(MPCAgent):
     counted in the ``"constraints"`` mode; in ``"paper"`` mode they join the worst case).
 
     ``radius`` in :meth:`diagnostics` is eps_k of A_k (of its planning box),
-    ``ambiguity_set`` that box, ``credible_region`` the filter's level-``level`` region.
+    ``ambiguity_set`` that box, ``credible_region`` the filter's level-``credible_level``
+    region (eq. 14's candidate C_k under the eq. 14 rules).
     """
 
     name = "risk-averse"
+    keeps_ambiguity = True
 
     @dataclasses.dataclass(frozen=True)
-    class Config(MPCAgent.Config):
-        """:class:`MPCAgent.Config` plus ``rule`` (see the class) and ``grid_nodes`` (odd,
-        >= 9: nodes per axis of the confidence sequence's grid). ``smoothing`` is 0.05
-        here (0.01 for the others): with 0.01 the paired median cost ratio to nominal at
-        theta* = (0.05, 0.25) was 1.067 over 50 episodes, with 0.05 1.042 (and 1.008 /
-        0.997 / 1.000 / 1.009 at the other corners and (0.2, 0.5))."""
+    class Config(MPCAgent.Config, ScenarioConfig, SmoothingConfig, AmbiguityConfig, HedgeConfig):
+        """Nominal's keys, ``n_scenarios``, ``smoothing``, the ambiguity set's
+        (:class:`~riskmpc.agents.estimation.estimator.AmbiguityConfig`) and
+        :class:`HedgeConfig`. ``smoothing`` (used by the "paper" hedge) is 0.05 here, 0.01
+        for the others: with 0.01 the paired median cost ratio to nominal at theta* =
+        (0.05, 0.25) was 1.067 over 50 episodes, with 0.05 1.042."""
 
-        rule: str = "confidence-sequence"
-        grid_nodes: int = 33
         smoothing: float = 0.05
-        hedge: str = "constraints"
-        track_backoff: float = 0.0
-        constraint_scenarios: int = 0
-
-        def __post_init__(self) -> None:
-            super().__post_init__()
-            if self.hedge not in HEDGES:
-                raise ValueError(f"hedge must be one of {HEDGES}, got {self.hedge!r}")
-            if not (isinstance(self.track_backoff, (int, float)) and not isinstance(self.track_backoff, bool)
-                    and 0.0 <= self.track_backoff < 1e3):
-                raise ValueError(f"track_backoff must be a number of metres in [0, 1000), got "
-                                 f"{self.track_backoff!r}")
-            if (not isinstance(self.constraint_scenarios, (int, np.integer))
-                    or isinstance(self.constraint_scenarios, bool)
-                    or not 0 <= self.constraint_scenarios <= CONSTRAINT_CANDIDATES):
-                raise ValueError(f"constraint_scenarios must be an integer in [0, "
-                                 f"{CONSTRAINT_CANDIDATES}], got {self.constraint_scenarios!r}")
-            if self.rule not in AMBIGUITY_RULES:
-                raise ValueError(f"rule must be one of {AMBIGUITY_RULES}, got {self.rule!r}")
-            if (not isinstance(self.grid_nodes, (int, np.integer)) or isinstance(self.grid_nodes, bool)
-                    or self.grid_nodes < 9 or self.grid_nodes % 2 == 0):
-                raise ValueError(f"grid_nodes must be an odd integer >= 9, got {self.grid_nodes!r}")
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
         super()._reset(observation, seed)
-        self._new_ambiguity()
-
-    def _new_ambiguity(self) -> None:
-        """A_0 = the support (the prior box, or the box a recovery widened it to)."""
-        from riskmpc.agents.estimation import AmbiguitySet, GridPosterior
-
-        c, support = self.config, self.support
-        self.grid: GridPosterior | None = None
-        self.ambiguity: AmbiguitySet | None = None
-        if c.rule == "confidence-sequence":
-            self.grid = GridPosterior(support, level=c.level, n_nodes=c.grid_nodes)
-        else:
-            self.ambiguity = AmbiguitySet(c.level, c.region, c.n_scenarios, rule=c.rule,
-                                          support=(support.prior_low, support.prior_high))
         self._points: tuple[Any, NDArray[np.float64] | None] = (None, None)
 
-    def _restart_estimators(self, transitions: NDArray[np.float64]) -> None:
-        """The filter and A_k restart on the new support from the kept transitions.
-
-        What the guarantee becomes: Ville's bound holds for a prior fixed before the data
-        it is applied to. Here the new support was chosen *from* the replayed transitions,
-        so ``P(theta* in A_k for all k) >= level`` is no longer proven after a recovery;
-        it holds again, for the transitions that follow, with respect to the new support
-        taken as the prior given the past. The report's ``ambiguity_coverage`` measures it.
-        """
-        super()._restart_estimators(transitions)
-        self._new_ambiguity()  # eq. 14's set is updated from the new filter in _scenarios
-        if self.grid is not None:
-            for row in transitions:
-                self.grid.update(row[:4], float(row[4]), row[5:])
-
-    def _observe(self, x_prev: NDArray[np.float64], u_prev: float, x: NDArray[np.float64]) -> None:
-        if self.grid is not None:
-            self.grid.update(x_prev, u_prev, x)
-
-    @property
-    def ambiguity_region(self) -> Any:
-        """A_k as the planner uses it (a :class:`~riskmpc.agents.estimation.BoxRegion`
-        for the confidence sequence)."""
-        if self.grid is not None:
-            return self.grid.ambiguity_box()
-        assert self.ambiguity is not None, "one of the two is built"
-        return self.ambiguity.region
-
     def _scenarios(self) -> tuple[NDArray[np.float64], Aggregator]:
-        if self.ambiguity is not None:
-            self.ambiguity.update(self.filter.particles, self.filter.weights)
-        region = self.ambiguity_region
+        region = self.estimates.ambiguity_region()
         cached, points = self._points
         if cached is not region or points is None:  # A_k often stays the same for many steps
             points = np.array(region.scenarios(self.config.n_scenarios), dtype=float)
@@ -245,16 +217,16 @@ class RiskAverseMPC(MPCAgent):
     def _constraints(self, x: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
                      solver: Planner) -> tuple[NDArray[np.float64], Aggregator,
                                                NDArray[np.float64] | None, float | None, int]:
-        c = self.config
+        c, estimator = self.config, self.estimates
         on_track = self.model.track_limit is not None and c.track_weight > 0.0
         track_start = None
         if on_track and c.track_backoff > 0.0:
-            spread = self.ambiguity_region.radius / max(BoxRegion(self.support.prior_low,
-                                                                  self.support.prior_high).radius, 1e-12)
+            spread = estimator.ambiguity_region().radius / max(estimator.support_radius(), 1e-12)
             track_start = self.model.track_bound - c.track_margin - c.track_backoff * min(spread, 1.0)
         n_base = len(thetas)
         if on_track and c.constraint_scenarios > 0:
-            candidates = np.asarray(self.ambiguity_region.scenarios(CONSTRAINT_CANDIDATES), dtype=float)
+            candidates = np.asarray(estimator.ambiguity_region().scenarios(CONSTRAINT_CANDIDATES),
+                                    dtype=float)
             far = kernels.max_cart_positions(x, self._plan, candidates, solver.weights)
             chosen = candidates[np.argsort(-far, kind="stable")[:c.constraint_scenarios]]
             thetas = np.vstack([thetas, chosen])
@@ -264,21 +236,10 @@ class RiskAverseMPC(MPCAgent):
                                         smoothing=c.smoothing)
             return thetas, aggregator, None, track_start, n_base
         # the posterior mean first: its cost (and penalty); then every scenario's penalty
-        thetas = np.vstack([self.filter.mean()[None, :], thetas])
+        thetas = np.vstack([estimator.mean()[None, :], thetas])
         scales = np.ones((len(thetas), 2))
         scales[1:, 0] = 0.0
         return thetas, Aggregator("mean", np.ones(len(thetas))), scales, track_start, 1
-
-    def _region_diagnostics(self) -> Diagnostics:
-        region = self.ambiguity_region
-        if self.ambiguity is not None:
-            candidate = self.ambiguity.candidate or region
-        else:
-            candidate = self.filter.credible_region(self.config.level, self.config.region)
-        low, high = region.bounding_box()
-        return {"credible_region": candidate, "radius": float(region.radius),
-                "ambiguity_set": region, "ambiguity_low": np.asarray(low, dtype=float),
-                "ambiguity_high": np.asarray(high, dtype=float)}
 
 
 class OracleMPC(MPCAgent):
@@ -299,15 +260,12 @@ class OracleMPC(MPCAgent):
 
     name = "oracle"
     traits = AgentTraits(requires_true_params=True)
-    uses_filter = False
     learns = False
-    #: no filter, no credible regions, one scenario (the true theta), averaged
-    ignored_keys = MPCAgent.ignored_keys | MISSPECIFICATION_KEYS | {
-        "n_particles", "resample_ess", "level", "region", "n_scenarios", "smoothing"}
 
     @dataclasses.dataclass(frozen=True)
-    class Config(MPCAgent.Config):
-        """:class:`MPCAgent.Config` plus ``params``: the true ``(m [kg], l [m])`` (required),
+    class Config(PlanningConfig, SolverConfig):
+        """The planner's keys (no estimator: it knows theta; one scenario, averaged) plus
+        ``params``: the true ``(m [kg], l [m])`` (required),
         ``param_schedule``: the env's ``[(time [s], (m, l)), ...]`` when theta changes
         during the episode (the oracle then knows the changes too), ``select_energy_weights``
         (other energy weights to choose from) and ``selection_steps`` (length of the
@@ -344,6 +302,9 @@ class OracleMPC(MPCAgent):
         self._candidates: dict[float, OracleMPC] = {}
         self._delegate: OracleMPC | None = None
 
+    def _new_estimator(self) -> Estimator | None:
+        return None  # it knows theta
+
     def _know(self, params: CartPoleParams) -> None:
         """Plan with ``params`` from now on (exact LQR terms for them)."""
         self._theta = params.as_array()[None, :]
@@ -366,8 +327,7 @@ class OracleMPC(MPCAgent):
 
     def _candidate(self, energy_weight: float) -> OracleMPC:
         if energy_weight not in self._candidates:
-            config = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)
-                      if f.name not in self.ignored_keys}
+            config = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)}
             config.update(energy_weight=energy_weight, select_energy_weights=())
             self._candidates[energy_weight] = OracleMPC(self.model, **config)
         return self._candidates[energy_weight]
