@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import os
+import re
 import sys
 from dataclasses import dataclass
 from importlib import metadata
@@ -43,14 +44,27 @@ class DuplicateAgentError(ValueError):
     """Two installed distributions register an agent under one name."""
 
 
+class MissingExtraError(ImportError):
+    """An optional dependency is not installed; the message names the extra that brings it
+    and the command that installs it (see :func:`install_command`)."""
+
+
+def install_command(extra: str, distribution: str = "riskmpc") -> str:
+    """``pip install "riskmpc[extra]"``: how to install ``distribution``'s ``extra``."""
+    return f'pip install "{distribution}[{extra}]"'
+
+
 @dataclass(frozen=True)
 class AgentSpec:
-    """One registered agent: its name, ``module:attr`` target and the distribution it comes from."""
+    """One registered agent: its name, ``module:attr`` target, the distribution it comes
+    from and the extras of that distribution it needs to run (the entry point's
+    ``[extra, ...]`` suffix, e.g. ``"riskmpc.agents.mpc.peer_casadi:RiskAverseIpoptMPC [bench]"``)."""
 
     name: str
     target: str
     distribution: str
     version: str
+    extras: tuple[str, ...] = ()
 
 
 def is_interrupt(exc: BaseException) -> bool:
@@ -89,7 +103,8 @@ def _specs_on(path_state: tuple[tuple[str, int | None], ...]) -> tuple[AgentSpec
             continue
         dist_name, version = dist.metadata["Name"] or "?", dist.version or "?"
         for ep in eps:
-            spec = AgentSpec(ep.name, ep.value, dist_name, version)
+            spec = AgentSpec(ep.name, f"{ep.module}:{ep.attr}" if ep.attr else ep.module,
+                             dist_name, version, tuple(ep.extras))
             seen.setdefault((spec.name, spec.target, spec.distribution), spec)
     return tuple(sorted(seen.values(), key=lambda s: (s.name, s.distribution)))
 
@@ -119,6 +134,46 @@ def get_agent_spec(name: str) -> AgentSpec:
         raise DuplicateAgentError(f"agent name {name!r} is registered more than once ({where}); "
                                   "uninstall one of the distributions")
     return specs[0]
+
+
+def missing_extras(spec: AgentSpec) -> list[str]:
+    """The extras of ``spec`` (see :class:`AgentSpec`) with a requirement that is not
+    installed: the agent imports, but running it would fail on that import. Read off the
+    distribution's own metadata (``pyproject.toml``'s optional dependencies)."""
+    try:
+        requires = metadata.requires(spec.distribution) or []
+    except metadata.PackageNotFoundError:
+        return []
+    missing = []
+    for extra in spec.extras:
+        names = [_requirement_name(r) for r in requires if _marker_extra(r) == _normalise(extra)]
+        if any(n != _normalise(spec.distribution) and not _installed(n) for n in names):
+            missing.append(extra)
+    return missing
+
+
+def _normalise(name: str) -> str:
+    """A distribution name in its normal form (PEP 503: lower case, runs of ``-_.`` as ``-``)."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _requirement_name(requirement: str) -> str:
+    match = re.match(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)", requirement)
+    return _normalise(match.group(1)) if match else ""
+
+
+def _marker_extra(requirement: str) -> str | None:
+    """The extra of a ``Requires-Dist`` line (``...; extra == "bench"``), None if it has none."""
+    match = re.search(r"""extra\s*==\s*["']([^"']+)["']""", requirement.partition(";")[2])
+    return _normalise(match.group(1)) if match else None
+
+
+def _installed(distribution: str) -> bool:
+    try:
+        metadata.version(distribution)
+    except metadata.PackageNotFoundError:
+        return False
+    return True
 
 
 def is_import_path(name: str) -> bool:

@@ -24,6 +24,7 @@ import signal
 from collections.abc import Generator, Iterable, Iterator
 from typing import TYPE_CHECKING, Any
 
+from riskmpc.agents.registry import MissingExtraError, install_command
 from riskmpc.evaluation import lifeline
 from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
 from riskmpc.evaluation.workers import DEPTH, run_pool
@@ -182,13 +183,14 @@ def connect_dask(scheduler: str | None, workers: int | None, timeout: float = 10
     Raises:
         ValueError: ``scheduler`` is not an address of the form ``tcp://HOST:PORT``.
         ConnectionError: nothing answers there within ``timeout`` (one line, the address).
-        ImportError: the ``cluster`` extra is not installed.
+        MissingExtraError: the ``cluster`` extra is not installed (one line, with the
+            install command).
     """
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError as exc:
-        raise ImportError("the dask backend needs the 'cluster' extra: "
-                          "pip install 'riskmpc[cluster]'") from exc
+        raise MissingExtraError("--backend dask needs the 'cluster' extra: "
+                                f"{install_command('cluster')}") from exc
     if not (isinstance(timeout, (int, float)) and 0 < timeout < math.inf):
         raise ValueError(f"--connect-timeout must be a positive number of seconds, got {timeout!r}")
     _limit_threads()

@@ -1,17 +1,27 @@
-"""``riskmpc agents``: what is installed, plug-ins included."""
+"""``riskmpc agents``: what is installed, plug-ins included.
+
+An agent's status is ``ok``; ``needs extra E: pip install "riskmpc[E]"`` when it imports but
+an extra its entry point declares is not installed (running it would fail on that import);
+``DUPLICATE NAME`` or ``BROKEN: ...`` (the exit code is then 1).
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from riskmpc.agents.registry import AgentLoadError, list_agents, load_agent_class
+from riskmpc.agents.registry import (AgentLoadError, install_command, list_agents,
+                                     load_agent_class, missing_extras)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("agents", help="list the installed agents and where they come from",
                               description="List every agent registered in the 'riskmpc.agents' "
                                           "entry-point group, with its distribution, and check "
-                                          "that it imports.")
+                                          "that it imports and that the extras it needs are "
+                                          "installed.",
+                              epilog="exit codes: 0 every agent imports (some may need an extra, "
+                                     "named in its status); 1 an agent is broken or its name is "
+                                     "registered twice")
     p.set_defaults(func=run)
 
 
@@ -31,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
                     cause = exc.__cause__ or exc
                     status = f"BROKEN: {type(cause).__name__}: {cause}"
                     problems += 1
+                else:
+                    status = "; ".join(f"needs extra {e}: {install_command(e, spec.distribution)}"
+                                       for e in missing_extras(spec)) or status
             rows.append((name, f"{spec.distribution} {spec.version}", spec.target, status))
     header = ("agent", "package", "target", "status")
     widths = [max(len(r[i]) for r in rows + [header]) for i in range(3)]

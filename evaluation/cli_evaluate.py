@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from riskmpc.agents.registry import MissingExtraError
 from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_options,
                                             add_output_flags, add_preset_options)
 from riskmpc.evaluation.interrupts import exit_code, signal_name
@@ -22,8 +23,9 @@ EXIT_FAILED_EPISODES = 1
 EXIT_BAD_INPUT = 2
 EXIT_ABORTED = 3
 EXIT_CODES = ("exit codes: 0 every episode ran; 1 some episode failed (see report.md); "
-              "2 invalid input or an unusable results folder (nothing ran); 3 stopped by an "
-              "OS error (a full disk, a folder made read-only): the finished episodes are "
+              "2 invalid input, an unusable results folder or a missing extra (nothing ran); "
+              "3 stopped by an OS error (a full disk, a folder made read-only): the finished "
+              "episodes are "
               "kept and --resume completes the run; 130 Ctrl-C (SIGINT), 143 SIGTERM: the "
               "workers are stopped, the finished episodes kept, --resume completes the run")
 
@@ -50,11 +52,11 @@ def run(args: argparse.Namespace) -> int:
 
 def guarded(command: str, body: Callable[[argparse.Namespace], int],
             args: argparse.Namespace) -> int:
-    """``body(args)``; an invalid input or an OS error before the run is one line on
-    stderr and exit code 2 (its traceback with ``--debug``)."""
+    """``body(args)``; an invalid input, a missing extra or an OS error before the run is
+    one line on stderr and exit code 2 (its traceback with ``--debug``)."""
     try:
         return body(args)
-    except (PresetError, StoreError, ValueError, OSError) as exc:
+    except (PresetError, StoreError, ValueError, OSError, MissingExtraError) as exc:
         if args.debug:
             raise
         print(f"riskmpc {command}: error: {_one_line(exc)}", file=sys.stderr)
@@ -136,7 +138,48 @@ def default_out(name: str) -> Path:
     return Path("runs") / f"{name}-{stamp}-{secrets.token_hex(3)}"
 
 
-_OPTIONS = {"agents": "--agents", "seed": "--seed", "episodes": "--episodes"}
+_OPTIONS = {"agents": "--agents", "seed": "--seed"}
+_MISSING = object()
+
+
+def _differences(mine: Any, theirs: Any, where: str = "") -> list[tuple[str, Any]]:
+    """``(dotted key, the run's value)`` of every leaf where config ``mine`` differs from
+    the run's ``theirs`` (the value :data:`_MISSING` if the run has no such key)."""
+    if not (isinstance(mine, dict) and isinstance(theirs, dict)):
+        return [] if mine == theirs else [(where, theirs)]
+    out = []
+    for key in sorted(set(mine) | set(theirs)):
+        path = f"{where}.{key}" if where else str(key)
+        out += (_differences(mine[key], theirs[key], path) if key in mine and key in theirs
+                else [(path, theirs.get(key, _MISSING))])
+    return out
+
+
+def _blamed(args: argparse.Namespace, differ: list[tuple[str, Any]]) -> str:
+    """The option that was given and makes the first difference: ``--agents``, ``--seed``,
+    ``--set KEY`` or (else) the PRESET."""
+    keys = [k for k, _ in differ]
+    for key, option in _OPTIONS.items():
+        if getattr(args, key, None) is not None and key in keys:
+            return option
+    for override in args.overrides or []:
+        name = override.partition("=")[0].strip()
+        path = "agent_configs." + name[len("agent."):] if name.startswith("agent.") else name
+        if any(k == path or k.startswith(path + ".") for k in keys):
+            return f"--set {name}"
+    return f"PRESET {args.preset}"
+
+
+def _shown(differ: list[tuple[str, Any]], most: int = 3) -> str:
+    """The first ``most`` differing keys with the run's value (when it is short): one line
+    however large the configs."""
+    def one(key: str, value: Any) -> str:
+        if value is _MISSING:
+            return f"{key} (not in the run)"
+        text = repr(value)
+        return f"{key} (the run's: {text})" if len(text) <= 40 else key
+    more = f" and {len(differ) - most} more" if len(differ) > most else ""
+    return "it differs in " + ", ".join(one(k, v) for k, v in differ[:most]) + more
 
 
 def _resumed_config(args: argparse.Namespace) -> tuple[RunConfig, list[str]]:
@@ -164,13 +207,11 @@ def _resumed_config(args: argparse.Namespace) -> tuple[RunConfig, list[str]]:
         raise PresetError(f"--episodes {episodes} is fewer than the {stored.episodes} episodes "
                           f"of the run in {args.out}: a run can be extended, not shortened")
     mine, theirs = replace(given, episodes=stored.episodes).to_json(), stored.to_json()
-    differ = sorted(k for k in mine if mine[k] != theirs[k])
+    differ = sorted(_differences(mine, theirs), key=lambda d: (d[0].count("."), d[0]))
     if differ:
-        option = next((_OPTIONS[k] for k in differ if k in _OPTIONS), "PRESET")
-        shown = {k: theirs[k] for k in differ}
-        raise PresetError(f"{option} contradicts the run in {args.out} (its {shown}); leave "
-                          "the option out to resume with the run's own config, or choose "
-                          "another --out")
+        raise PresetError(f"{_blamed(args, differ)} contradicts the run in {args.out}: "
+                          f"{_shown(differ)}; leave it out to resume with the run's own "
+                          "config, or choose another --out")
     return given, warnings
 
 

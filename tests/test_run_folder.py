@@ -47,7 +47,7 @@ def test_resume_reads_the_runs_own_config_and_extends_it(run, capsys):
     assert "2 episode(s) run, 3 already done" in capsys.readouterr().out
     assert json.loads((run / "config.json").read_text())["episodes"] == 5
     assert resume("tiny.toml", "--episodes", "5") == 0  # the preset agrees but for episodes
-    for options, message in ((["--seed", "4"], "--seed contradicts the run in run (its {'seed': 0})"),
+    for options, message in ((["--seed", "4"], "--seed contradicts the run in run: it differs in seed (the run's: 0);"),
                              (["--agents", "nominal"], "--agents contradicts"),
                              (["--episodes", "2"], "--episodes 2 is fewer than the 5")):
         assert resume(*options) == 2

@@ -1,0 +1,79 @@
+"""Errors a user meets before anything runs: one line naming the fix, a documented exit
+code. A missing extra (``--backend dask`` without ``cluster``; an agent whose entry point
+declares an extra that is not installed) and a ``--resume`` that contradicts the run."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from riskmpc.agents.registry import list_agents, missing_extras
+from riskmpc.evaluation.cli import main
+
+TESTS = Path(__file__).parent
+sys.path.insert(0, str(TESTS))
+try:
+    from test_harness_agents import install_distribution
+    from test_plugins import GOOD
+    from test_run_folder import EVALUATE, run  # noqa: F401  (run: a finished tiny run)
+finally:
+    sys.path.remove(str(TESTS))
+
+
+
+def test_dask_backend_without_the_cluster_extra_is_one_line_and_exit_2(tmp_path, monkeypatch,
+                                                                        capsys):
+    for module in ("dask", "dask.distributed"):
+        monkeypatch.setitem(sys.modules, module, None)  # import fails as if not installed
+    out = tmp_path / "run"
+    code = main(["evaluate", "--agents", "random", "--episodes", "1", "--backend", "dask",
+                 "--no-figures", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err == ("riskmpc evaluate: error: --backend dask needs the 'cluster' extra: "
+                   'pip install "riskmpc[cluster]"\n')
+    assert not out.exists()  # nothing ran
+
+
+@pytest.mark.parametrize("options, blamed, shown", [
+    # the PRESET was named, --agents never passed: the preset is to blame, not --agents
+    (["paper"], "PRESET paper", "it differs in agents (the run's: ['random']), max_steps "
+                                "(the run's: 5), name (the run's: 'tiny') and 5 more;"),
+    (["--agents", "nominal"], "--agents", "agents (the run's: ['random'])"),
+    (["tiny.toml", "--set", "env.noise_std=0.02"], "--set env.noise_std",
+     "env.noise_std (the run's: 0.01)"),
+])
+def test_a_resume_conflict_names_the_option_and_key_in_one_short_line(run, capsys, options,
+                                                                      blamed, shown):
+    capsys.readouterr()
+    assert main(EVALUATE + ["--out", "run", "--resume", *options]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"riskmpc evaluate: error: {blamed} contradicts the run in run: ")
+    assert shown in err
+    assert err.count("\n") == 1 and len(err) < 300
+
+
+def test_agents_says_which_extra_an_agent_needs(tmp_path, monkeypatch, capsys):
+    info = install_distribution(tmp_path, "riskmpc-needy",
+                                {"needy": "riskmpc_needy:ZeroForce [gpu]",
+                                 "content": "riskmpc_needy:ZeroForce [np]"},
+                                {"riskmpc_needy": GOOD})
+    with open(info / "METADATA", "a") as fh:  # extra gpu is missing, extra np is installed
+        fh.write("Provides-Extra: gpu\nRequires-Dist: riskmpc-no-such-package>=1; "
+                 'extra == "gpu"\nProvides-Extra: np\nRequires-Dist: numpy; extra == "np"\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    specs = {name: s[0] for name, s in list_agents().items()}
+    assert specs["needy"].target == "riskmpc_needy:ZeroForce" and specs["needy"].extras == ("gpu",)
+    assert missing_extras(specs["needy"]) == ["gpu"] and missing_extras(specs["content"]) == []
+    assert main(["agents"]) == 0  # an extra left out is a choice, not a broken install
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows["needy"].endswith('needs extra gpu: pip install "riskmpc-needy[gpu]"')
+    assert rows["content"].endswith("ok") and rows["random"].endswith("ok")
+
+
+def test_the_casadi_peer_declares_the_bench_extra():
+    spec = list_agents()["risk-averse-ipopt"][0]
+    assert spec.extras == ("bench",)
+    assert spec.target == "riskmpc.agents.mpc.peer_casadi:RiskAverseIpoptMPC"
