@@ -10,6 +10,11 @@ completed when it closes it::
                    "cpu": {"model": ..., "cores": 2}, "platform": ...,
                    "agent_configs": {agent: {every Config key: value}}}]}
 
+``git`` is the code's commit (:func:`code_state`): the checkout riskmpc runs from (an
+editable install), else the commit it was built from (an installed wheel; ``"source":
+"build"``: the short hash that setuptools-scm put into the version, see
+:func:`build_state`), else null (built without git: the version is then ``0.0``).
+
 A variant (``[agent.NAME] agent = "risk-averse"``) is recorded under its own name with
 ``"agent"``: the agent it configures, then its resolved config.
 
@@ -25,6 +30,7 @@ import json
 import math
 import os
 import platform
+import re
 import subprocess
 import time
 from datetime import datetime, timezone
@@ -70,6 +76,32 @@ def git_state() -> dict[str, Any] | None:
                 "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
     except (OSError, subprocess.SubprocessError, ValueError):
         return None
+
+
+#: setuptools-scm's ``node-and-date`` local version: ``+gHASH``, then ``.dYYYYMMDD`` only when
+#: the tree had uncommitted changes at build time
+_BUILT_FROM = re.compile(r"\+g(?P<commit>[0-9a-f]{7,40})(?P<dirty>\.d\d{8})?$")
+
+
+def build_state(version: str | None = None) -> dict[str, Any] | None:
+    """``{"commit", "dirty", "source": "build"}`` of the commit riskmpc was built from, read
+    off its version (``0.1.devN+gHASH[.dYYYYMMDD]``, setuptools-scm at build time;
+    ``version`` defaults to the installed one), or None (built without git: ``0.0``)."""
+    if version is None:
+        try:
+            version = metadata.version("riskmpc")
+        except metadata.PackageNotFoundError:
+            return None
+    match = _BUILT_FROM.search(version)
+    if match is None:
+        return None
+    return {"commit": match["commit"], "dirty": match["dirty"] is not None, "source": "build"}
+
+
+def code_state() -> dict[str, Any] | None:
+    """The commit of the running code: :func:`git_state` (a checkout), else
+    :func:`build_state` (an installed build), else None (unknown)."""
+    return git_state() or build_state()
 
 
 def cpu() -> dict[str, Any]:
@@ -129,7 +161,7 @@ def session(config: dict[str, Any]) -> dict[str, Any]:
     except Exception as exc:  # a config without agents/env (tests of the store alone)
         agent_configs = {"error": f"{type(exc).__name__}: {exc}"}
     return {"start": now(), "end": None, "wall_time_s": None, "versions": versions(),
-            "git": git_state(), "cpu": cpu(), "platform": platform.platform(),
+            "git": code_state(), "cpu": cpu(), "platform": platform.platform(),
             "agent_configs": agent_configs}
 
 

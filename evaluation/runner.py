@@ -86,7 +86,7 @@ def check_same_code(out: Path) -> None:
         return
     last = sessions[-1]
     was = ((last.get("versions") or {}).get("riskmpc"), (last.get("git") or {}).get("commit"))
-    now = (provenance.versions()["riskmpc"], (provenance.git_state() or {}).get("commit"))
+    now = (provenance.versions()["riskmpc"], (provenance.code_state() or {}).get("commit"))
     if was != now:
         def text(version_commit: tuple[Any, Any]) -> str:
             version, commit = version_commit
