@@ -143,26 +143,73 @@ class BaseAgent:
         """Nothing by default (see :class:`~riskmpc.agents.diagnostics.Diagnostics`)."""
         return {}
 
-    def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,
-                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
-        """SB3's ``PolicyPredictor.predict`` for one environment.
+    def predict(self, observation: ArrayLike, state: tuple[NDArray[np.int64], ...] | None = None,
+                episode_start: ArrayLike | None = None, deterministic: bool = True
+                ) -> tuple[NDArray[np.float32], tuple[NDArray[np.int64], ...]]:
+        """SB3's ``PolicyPredictor.predict``, for ``n >= 1`` environments.
 
-        ``observation`` is ``(4,)`` or a batch ``(1, 4)`` from a single-env VecEnv; the
-        agent resets itself where ``episode_start`` is true (or before its first call).
-        Returns ``(action, state)`` with action ``(1,)`` or ``(1, 1)`` to match.
+        ``observation`` is ``(4,)`` or a batch ``(n, 4)`` from an ``n``-env VecEnv. Each env
+        index ``i`` has its own agent (env 0 is this one, the others are copies of it made at
+        the first batched call), reset where ``episode_start[i]`` is true (and before its first
+        step): ``n`` episodes run side by side without sharing an estimator.
+
+        Reproducible: the ``j``-th episode of env ``i`` in a rollout is reset with the seed
+        :func:`predict_seed` ``(seed, i, j)`` (``seed``: :attr:`predict_root_seed`, 0 unless
+        set). The returned state is ``(episodes (n,),)``, the episodes each env has started;
+        pass it back (as ``evaluate_policy`` does): ``state=None`` starts a rollout, so two
+        ``evaluate_policy`` runs on equally seeded VecEnvs give the same numbers.
+        ``deterministic`` is ignored: an agent's own ``Config`` says how it acts.
+
+        Returns:
+            ``(action, state)``: action ``(1,)`` for a ``(4,)`` observation, else ``(n, 1)``
+            forces [N].
         """
         obs = np.asarray(observation, dtype=float)
         batched = obs.ndim == 2
-        if batched and obs.shape[0] != 1:
-            raise ValueError(f"{self.name} is stateful and drives one environment; got a batch of "
-                             f"{obs.shape[0]} observations: use a single-env VecEnv (n_envs=1)")
-        single = obs[0] if batched else obs
-        starting = not self._started or (episode_start is not None
-                                         and bool(np.asarray(episode_start).reshape(-1)[0]))
-        if starting:
-            self.reset(single)
-        action = self.act(single)
-        return (action[None, :] if batched else action), state
+        batch = obs if batched else obs[None, :]
+        n = batch.shape[0]
+        agents = self._env_agents(n)
+        episodes = (np.zeros(n, dtype=np.int64) if state is None
+                    else np.array(state[0], dtype=np.int64).reshape(-1))
+        if episodes.shape != (n,):
+            raise ValueError(f"{self.name}: state is for {episodes.size} environments, the "
+                             f"observation for {n}; pass back the state predict returned")
+        starts = (np.zeros(n, dtype=bool) if episode_start is None
+                  else np.asarray(episode_start, dtype=bool).reshape(-1))
+        if starts.shape != (n,):
+            raise ValueError(f"{self.name}: episode_start has {starts.size} entries for {n} "
+                             "observations")
+        actions = np.empty((n, 1), dtype=np.float32)
+        for i, (agent, x) in enumerate(zip(agents, batch)):
+            if starts[i] or not agent._started:
+                agent.reset(x, seed=predict_seed(self.predict_root_seed, i, int(episodes[i])))
+                episodes[i] += 1
+            actions[i] = agent.act(x)
+        return (actions if batched else actions[0]), (episodes,)
+
+    #: The root of :meth:`predict`'s episode seeds (set it to draw other episodes).
+    predict_root_seed: int = 0
+
+    def _env_agents(self, n: int) -> list[BaseAgent]:
+        """The agents of env indices ``0 .. n-1`` for :meth:`predict`: this one, then copies."""
+        agents: list[BaseAgent] = self.__dict__.setdefault("_predict_agents", [self])
+        while len(agents) < n:
+            agents.append(self._copy_for_predict())
+        return agents[:n]
+
+    def _copy_for_predict(self) -> BaseAgent:
+        """A fresh agent like this one: same class, model and config (its own state)."""
+        fields = dataclasses.fields(self.config)
+        config = {f.name: getattr(self.config, f.name) for f in fields
+                  if f.init and f.name not in self.ignored_keys}
+        return type(self)(self.model, **config)
+
+
+def predict_seed(root: int, env_index: int, episode: int) -> int:
+    """The reset seed of episode ``episode`` of env ``env_index`` in a :meth:`BaseAgent.predict`
+    rollout with root seed ``root`` (a 32-bit draw of ``SeedSequence((root, env_index,
+    episode))``: independent streams for every env and episode)."""
+    return int(np.random.SeedSequence((root, env_index, episode)).generate_state(1)[0])
 
 
 @functools.cache

@@ -27,7 +27,7 @@ import pytest
 #: Test modules that run numba kernels in the test process (found by refusing every
 #: kernel compile in a run without the reproducibility test).
 KERNEL_MODULES = frozenset({
-    "test_agents_base", "test_estimation_filter", "test_estimation_grid",
+    "test_agents_base", "test_predict", "test_estimation_filter", "test_estimation_grid",
     "test_estimation_posterior", "test_estimation_regions", "test_estimation_resampling",
     "test_mpc_agents", "test_mpc_kernels", "test_mpc_lbfgsb", "test_mpc_solver",
     "test_peer_casadi", "test_task_settings"})

@@ -114,14 +114,16 @@ def test_sb3_evaluate_policy_drives_an_agent_unchanged():
     assert agent.resets == 3  # one reset per episode, from episode_start
 
 
-def test_predict_shapes_and_refuses_batches_of_several_envs():
+def test_predict_shapes_for_one_and_several_envs():
     agent = _ConstantAgent(CartPoleModel())
     action, state = agent.predict(np.zeros(4))
-    assert action.shape == (1,) and state is None
+    assert action.shape == (1,) and state[0].tolist() == [1]  # one episode started
     action, _ = agent.predict(np.zeros((1, 4)), episode_start=np.array([True]))
     assert action.shape == (1, 1)
-    with pytest.raises(ValueError, match="n_envs=1"):
-        agent.predict(np.zeros((2, 4)))
+    action, state = agent.predict(np.zeros((3, 4)))
+    assert action.shape == (3, 1) and state[0].tolist() == [0, 1, 1]  # env 0 had started
+    with pytest.raises(ValueError, match="state is for 3 environments, the observation for 2"):
+        agent.predict(np.zeros((2, 4)), state=state)
 
 
 def test_traits_are_read_in_one_place_and_checked():
