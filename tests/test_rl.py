@@ -152,7 +152,8 @@ def test_tiny_training_run_writes_a_loadable_model(tiny_run: Path):
 def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
     import torch
 
-    from riskmpc.agents.rl.policy_archive import (NumpyActor, build_sac_policy, force_space,
+    from riskmpc.agents.rl.actors import NumpyActor
+    from riskmpc.agents.rl.policy_archive import (build_sac_policy, force_space,
                                                   read_policy_arrays, read_policy_state)
 
     actor = build_sac_policy(read_policy_state(tiny_run / "model.zip"), force_space(10.0)).actor
@@ -168,8 +169,10 @@ def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
 
 @needs_sb3
 def test_unknown_algorithm_is_a_clear_cli_error(tmp_path: Path, capsys):
-    assert main(["train-rl", "--algo", "dqn", "--out", str(tmp_path), "--no-progress"]) == 2
-    assert "continuous actions" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:  # argparse's choices: usage and one line, exit 2
+        main(["train-rl", "--algo", "dqn", "--out", str(tmp_path), "--no-progress"])
+    assert stop.value.code == 2
+    assert "invalid choice: 'dqn'" in capsys.readouterr().err
 
 
 # --- the shipped policy ------------------------------------------------------------------
@@ -254,7 +257,7 @@ def test_malicious_archive_is_refused_without_running_code(tmp_path: Path):
     assert not marker.exists()
 
 
-def test_malicious_data_entry_is_never_read(tmp_path: Path):
+def test_malicious_data_entry_is_never_unpickled(tmp_path: Path):
     marker = tmp_path / "pwned"
     with zipfile.ZipFile(shipped_policy_path()) as shipped:
         weights = shipped.read("policy.pth")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import io
+import json
 import math
 import os
 import pickle
@@ -27,12 +28,11 @@ from typing import Any, Literal
 import numpy as np
 from gymnasium import spaces
 
-from riskmpc.agents.rl.features import FEATURE_DIM, feature_space
+from riskmpc.agents.rl.actors import NumpyActor, layer_keys
+from riskmpc.agents.rl.features import feature_space
 from riskmpc.agents.rl.sb3_import import import_sb3
 
 WEIGHTS_ENTRY = "policy.pth"
-#: SB3's clamp of the SAC actor's log standard deviation (``sac.policies.LOG_STD_MIN/MAX``).
-LOG_STD_BOUNDS = (-20.0, 2.0)
 _STORAGE_DTYPES = {"DoubleStorage": np.float64, "FloatStorage": np.float32,
                    "HalfStorage": np.float16, "LongStorage": np.int64, "IntStorage": np.int32,
                    "ShortStorage": np.int16, "CharStorage": np.int8, "ByteStorage": np.uint8,
@@ -178,6 +178,34 @@ def read_policy_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return dict(state)
 
 
+def read_policy_settings(path: str | os.PathLike) -> dict[str, Any]:
+    """What the forward pass needs from the archive's ``data`` entry, read as JSON (never
+    unpickled): ``activation`` (the ``torch.nn`` class name of ``policy_kwargs.
+    activation_fn``, None when not set: SB3's default) and ``use_sde``. An archive
+    without a readable ``data`` entry gives ``{"activation": None, "use_sde": False}``.
+
+    Raises:
+        ValueError: ``data`` is larger than :data:`MAX_WEIGHTS_BYTES`.
+    """
+    settings: dict[str, Any] = {"activation": None, "use_sde": False}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if "data" not in archive.namelist():
+                return settings
+            data = json.loads(_read_entry(archive, "data"))
+    except pickle.UnpicklingError as exc:
+        raise ValueError(f"refusing {path}: {exc}") from None
+    except (zipfile.BadZipFile, OSError, ValueError, RuntimeError):
+        return settings
+    kwargs = data.get("policy_kwargs") if isinstance(data, dict) else None
+    text = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
+    if isinstance(text, str):  # SB3 writes "<class 'torch.nn.modules.activation.ReLU'>"
+        match = re.search(r"\.(\w+)'>$", text)
+        settings["activation"] = match.group(1) if match else text
+    settings["use_sde"] = bool(isinstance(data, dict) and data.get("use_sde") is True)
+    return settings
+
+
 def _archive_problem(exc: BaseException) -> str:
     """The first line of ``exc``'s message, saying so for an encrypted or a truncated
     (or otherwise damaged) archive."""
@@ -198,32 +226,13 @@ def read_policy_state(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _hidden_widths(state: dict[str, Any], prefix: str) -> list[int]:
-    return [int(state[k].shape[0]) for k in _layer_keys(state, prefix)]
-
-
-def _layer_keys(state: dict[str, Any], prefix: str) -> list[str]:
-    """``prefix{i}.weight`` keys in layer order ``i``."""
-    pattern = re.compile(rf"^{re.escape(prefix)}(\d+)\.weight$")
-    layers = sorted((int(m.group(1)), k) for k in state if (m := pattern.match(k)))
-    return [k for _, k in layers]
+    return [int(state[k].shape[0]) for k in layer_keys(state, prefix)]
 
 
 def check_sac_state(state: dict[str, Any], n_actions: int, source: str = "model") -> None:
     """Raise ``ValueError`` unless ``state`` holds a SAC actor mapping our ``(6,)`` features
-    to ``n_actions`` forces."""
-    if "actor.latent_pi.0.weight" not in state or "actor.mu.weight" not in state:
-        raise ValueError(f"{source} is not a SAC policy (no actor.latent_pi / actor.mu weights); "
-                         "the 'sac' agent loads models trained with --algo sac")
-    n_in = int(state["actor.latent_pi.0.weight"].shape[1])
-    n_out = int(state["actor.mu.weight"].shape[0])
-    if (n_in, n_out) != (FEATURE_DIM, n_actions):
-        raise ValueError(f"{source} does not fit this environment: it maps {n_in} observations "
-                         f"to {n_out} actions, but the cart-pole policy maps the {FEATURE_DIM} "
-                         f"features of riskmpc.agents.rl.features.policy_features to "
-                         f"{n_actions} force; retrain it with `riskmpc train-rl`")
-    if "actor.log_std.weight" not in state:
-        raise ValueError(f"{source}: gSDE actors are not supported; train with SB3's default "
-                         "(use_sde=False), as `riskmpc train-rl` does")
+    to ``n_actions`` forces (:class:`~riskmpc.agents.rl.actors.NumpyActor`'s checks)."""
+    NumpyActor(state, "sac", n_actions, source=source)
 
 
 def build_sac_policy(state: dict[str, Any], action_space: spaces.Box, source: str = "model") -> Any:
@@ -252,43 +261,3 @@ def force_space(force_bound: float) -> spaces.Box:
     """The env's action space ``Box(-force_bound, force_bound, (1,), float32)``."""
     bound = np.float32(force_bound)
     return spaces.Box(-bound, bound, shape=(1,), dtype=np.float32)
-
-
-class NumpyActor:
-    """The SAC actor's forward pass in NumPy (float64): ~10x faster than torch for one state.
-
-    SB3's actor: hidden layers Linear + ReLU (its default, what ``riskmpc train-rl`` and
-    :func:`build_sac_policy` use), then the ``mu`` and ``log_std`` heads.
-
-    Args:
-        state: SAC policy weights by SB3's names (``actor.latent_pi.{i}.weight/bias``,
-            ``actor.mu.*``, ``actor.log_std.*``), arrays or tensors; checked with
-            :func:`check_sac_state` and for consistent layer widths.
-        source: names the weights in error messages.
-    """
-
-    def __init__(self, state: dict[str, Any], n_actions: int = 1, source: str = "model") -> None:
-        check_sac_state(state, n_actions, source)
-
-        def layer(prefix: str) -> tuple[np.ndarray, np.ndarray]:
-            return (np.asarray(state[f"{prefix}weight"], dtype=np.float64),
-                    np.asarray(state[f"{prefix}bias"], dtype=np.float64))
-
-        self.hidden = [layer(k[:-len("weight")]) for k in _layer_keys(state, "actor.latent_pi.")]
-        self.mu, self.log_std = layer("actor.mu."), layer("actor.log_std.")
-        width = FEATURE_DIM
-        for i, (w, b) in enumerate([*self.hidden, self.mu, self.log_std]):
-            if w.ndim != 2 or w.shape[1] != width or b.shape != w.shape[:1]:
-                raise ValueError(f"{source} has weights that do not fit a SAC actor: a layer "
-                                 f"of shape {w.shape} (bias {b.shape}) after width {width}")
-            if i < len(self.hidden):
-                width = w.shape[0]  # both heads read the last hidden layer
-        self.log_std_bounds = LOG_STD_BOUNDS
-
-    def __call__(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(mean, log_std)`` of the pre-tanh Gaussian, each ``(1,)``, for ``features (6,)``."""
-        h = np.asarray(features, dtype=np.float64)
-        for w, b in self.hidden:
-            h = np.maximum(w @ h + b, 0.0)
-        log_std = np.clip(self.log_std[0] @ h + self.log_std[1], *self.log_std_bounds)
-        return self.mu[0] @ h + self.mu[1], log_std
