@@ -11,6 +11,10 @@ their processes. The episode itself runs in the project's one episode loop,
 trajectory; :func:`start_episode` and :func:`build_task_agent` are how every other caller
 (``riskmpc bench``, the benchmark scripts) starts the same episode with the same agent.
 
+A record's ``compile_time`` [s] is what the agent's ``act`` calls spent compiling numba
+kernels in that episode (0 once they are compiled, see :mod:`riskmpc.evaluation.warmup`);
+its trajectory's ``act_time`` leaves it out.
+
 A record's ``ambiguity_set`` is true when the agent's diagnostics carry an
 ``ambiguity_set`` (the set its planner hedges over, e.g. ``risk-averse``'s A_k): only
 then is its ``radius`` an ambiguity radius, and the report draws it.
@@ -18,20 +22,22 @@ then is its ``radius`` an ambiguity radius, and the report draws it.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 import traceback
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import gymnasium as gym
 import numpy as np
+from numba.core import event
 from numpy.typing import NDArray
 
 import riskmpc.envs  # noqa: F401  (registers the environment in this process)
 from riskmpc.agents.base import Agent
-from riskmpc.agents.diagnostics import Diagnostics
+from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.agents.registry import agent_traits, is_interrupt
 from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
 from riskmpc.evaluation.agent_builder import agent_class, build_agent
@@ -145,8 +151,8 @@ def run_task(task: Task) -> Outcome:
     try:
         record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
         agent = build_task_agent(task, model, theta_true)
-        traj, record["ambiguity_set"] = _rollout(agent, env, obs, theta_true,
-                                                 record["seeds"]["agent"])
+        traj, record["ambiguity_set"], record["compile_time"] = _rollout(
+            agent, env, obs, theta_true, record["seeds"]["agent"])
     except BaseException as exc:  # the agent fails alone, even by SystemExit
         if is_interrupt(exc):
             raise  # Ctrl-C in the main process (serial backend) stops the run
@@ -171,12 +177,71 @@ def failed_outcome(task: Task, error: str) -> Outcome:
     return _failed(record, error, None, start)
 
 
+class CompileClock(event.Listener):
+    """Seconds numba spent compiling (cache misses; loading from the cache is not a
+    compile) while installed, outermost compiles only (a kernel compiles its callees
+    inside its own compile). ``announce`` is called once, at the first compile."""
+
+    def __init__(self, announce: Callable[[], None] | None = None) -> None:
+        self.seconds = 0.0
+        self.compiles = 0
+        self._depth, self._start = 0, 0.0
+        self._announce = announce
+
+    def on_start(self, event: Any) -> None:
+        if self._depth == 0:
+            self._start = time.perf_counter()
+            if self._announce is not None:
+                self._announce()
+                self._announce = None
+        self._depth += 1
+
+    def on_end(self, event: Any) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            self.seconds += time.perf_counter() - self._start
+            self.compiles += 1
+
+
+@contextlib.contextmanager
+def compile_clock(announce: Callable[[], None] | None = None) -> Iterator[CompileClock]:
+    """A :class:`CompileClock` installed for the ``with`` block."""
+    clock = CompileClock(announce)
+    with event.install_listener("numba:compile", clock):
+        yield clock
+
+
+class _CompileTimed:
+    """``agent`` with the seconds its last ``act`` spent compiling numba kernels (read off
+    ``clock``, a :class:`CompileClock`) in :attr:`compiling`
+    (the episode loop never reads ``traits``: the harness read the agent's own)."""
+
+    traits: ClassVar[AgentTraits] = AgentTraits()
+
+    def __init__(self, agent: Agent, clock: CompileClock) -> None:
+        self.agent, self.clock, self.compiling = agent, clock, 0.0
+
+    def reset(self, observation: Any, *, seed: int | None = None) -> None:
+        self.agent.reset(observation, seed=seed)
+
+    def act(self, observation: Any) -> NDArray[np.float32]:
+        before = self.clock.seconds
+        action = self.agent.act(observation)
+        self.compiling = self.clock.seconds - before
+        return action
+
+    def diagnostics(self) -> Diagnostics:
+        return self.agent.diagnostics()
+
+
 class _Recording:
     """The observer of :func:`run_episode` that records the trajectory: the new state,
     the env's info, the agent's diagnostics and the true theta of the step (the env's
-    hidden one, which a ``param_schedule`` changes) after every step."""
+    hidden one, which a ``param_schedule`` changes) after every step. ``act_time``
+    leaves out what the ``act`` spent compiling kernels (see :mod:`~riskmpc.evaluation.
+    warmup`)."""
 
-    def __init__(self, agent: Agent, env: gym.Env, x0: NDArray[np.float64],
+    def __init__(self, agent: _CompileTimed, env: gym.Env, x0: NDArray[np.float64],
                  theta_true: NDArray[np.float64]) -> None:
         self.agent, self.recorder = agent, TrajectoryRecorder(x0, theta_true)
         self.env = cast(HiddenCartPoleEnv, env.unwrapped)
@@ -185,18 +250,22 @@ class _Recording:
     def __call__(self, step: Step) -> None:
         self.diagnostics = self.agent.diagnostics() or {}
         self.recorder.add(state=step.next_observation, info=step.info,
-                          diagnostics=self.diagnostics, act_time=step.act_time,
+                          diagnostics=self.diagnostics,
+                          act_time=max(step.act_time - self.agent.compiling, 0.0),
                           step_time=step.env_time, theta=self.env.hidden_params.as_array())
 
 
 def _rollout(agent: Agent, env: gym.Env, obs: np.ndarray, theta_true: np.ndarray,
-             agent_seed: int) -> tuple[Trajectory, bool]:
-    """The episode's trajectory and whether the agent reports an ambiguity set."""
-    recording = _Recording(agent, env, obs, theta_true)
-    run_episode(env, agent, obs, seed=agent_seed, observers=[recording])
+             agent_seed: int) -> tuple[Trajectory, bool, float]:
+    """The episode's trajectory, whether the agent reports an ambiguity set, and the
+    seconds its ``act`` calls spent compiling kernels."""
+    with compile_clock() as clock:
+        timed = _CompileTimed(agent, clock)
+        recording = _Recording(timed, env, obs, theta_true)
+        run_episode(env, timed, obs, seed=agent_seed, observers=[recording])
     cartpole = cast(HiddenCartPoleEnv, env.unwrapped)
     theta_final = cartpole.hidden_params.as_array()  # differs with a param_schedule
     region = recording.diagnostics.get("credible_region")
     covered = None if region is None else bool(region.contains(theta_final))
     return (recording.recorder.finish(covered, theta_final),
-            "ambiguity_set" in recording.diagnostics)
+            "ambiguity_set" in recording.diagnostics, clock.seconds)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
 import sys
 from collections.abc import Iterator
 from contextlib import closing
@@ -9,11 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from riskmpc.evaluation import logs, provenance
+from riskmpc.evaluation import logs, provenance, warmup
 from riskmpc.evaluation.agent_builder import check_agents
 from riskmpc.evaluation.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
                                          start_fork_server)
-from riskmpc.evaluation.episode import iter_tasks
+from riskmpc.evaluation.episode import iter_tasks, tasks_for
 from riskmpc.evaluation.presets import PresetError, RunConfig, parse_run_config
 from riskmpc.evaluation.store import ResultsStore, StoreError, read_config
 from riskmpc.evaluation.trajectory import Trajectory
@@ -120,8 +123,12 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     """
     log = log or logs.LOGGER.warning
     check_backend(backend, workers, scheduler)
-    if backend == "process":  # loads the agents in the background while the checks run
-        start_fork_server([config.agent_class(a) for a in config.agents])
+    quiet = not (progress and logs.LOGGER.isEnabledFor(logging.INFO))  # the compile notice
+    first = tasks_for(config, [(a, 0) for a in config.agents])  # what the warm-up runs
+    if backend == "process":  # loads and warms up the agents while the checks run
+        with _environment({warmup.TASKS_VARIABLE: warmup.encode_tasks(first),
+                           warmup.QUIET_VARIABLE: "1" if quiet else None}):
+            start_fork_server([config.agent_class(a) for a in config.agents])
     broken = check_agents(config)
     if resume and not force:
         check_same_code(out)
@@ -132,6 +139,8 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
         notes = store.notes + [f"agent {name!r} cannot run; its episodes fail: {msg}"
                                for name, msg in broken.items()]
         try:
+            if backend == "serial":  # the process backend's fork server warmed up
+                warmup.warm_up(first, quiet)
             return _run(config, store, notes, backend, workers, dask, progress, log)
         except OSError as exc:
             raise RunAborted(f"{os_error_message(exc, store.root)}; the finished episodes "
@@ -142,6 +151,18 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     finally:
         if dask is not None:
             dask.close()
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str | None]) -> Iterator[None]:
+    """The environment variables ``values`` set (but those that are None) for the block."""
+    given = {k: v for k, v in values.items() if v is not None}
+    os.environ.update(given)
+    try:
+        yield
+    finally:
+        for name in given:
+            os.environ.pop(name, None)
 
 
 def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
