@@ -53,14 +53,25 @@ def cell(s: Stat, metric: str) -> str:
     return fmt(s.mean) if ci == "n/a" else f"{fmt(s.mean)} {ci}"
 
 
+def fmt_seconds(x: float | None) -> str:
+    """A duration [s] in a human unit, 3 significant digits: ``0.0936 ms``, ``1.52 s``."""
+    if x is None or not math.isfinite(x):
+        return "n/a"
+    return f"{x * 1e3:.3g} ms" if abs(x) < 1.0 else f"{x:.3g} s"
+
+
 def rows(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...]) -> list[list[str]]:
-    """One row per (metric, agent) under :data:`HEADER`."""
+    """One row per (metric, agent) under :data:`HEADER`; durations in ms or s (:func:`fmt_seconds`)."""
     out = []
     for metric in metrics:
+        seconds = metric_info(metric).unit == "s"
+        num, name = (fmt_seconds, metric_info(metric).label) if seconds else (fmt, label(metric))
         for agent, per in summary.items():
             s = per[metric]
-            out.append([label(metric), agent, str(s.n), fmt(s.mean), fmt(s.median), fmt(s.std),
-                        interval(s.ci_low, s.ci_high), s.ci_method])
+            ci = "n/a" if not (math.isfinite(s.ci_low) and math.isfinite(s.ci_high)) else \
+                f"[{num(s.ci_low)}, {num(s.ci_high)}]"
+            out.append([name, agent, str(s.n), num(s.mean), num(s.median), num(s.std), ci,
+                        s.ci_method])
     return out
 
 

@@ -72,3 +72,18 @@ def test_a_quiet_warm_up_says_nothing(task, capsys):
     assert capsys.readouterr().err == ""
     assert run_task(task).record["compile_time"] == 0.0
 
+
+
+def test_the_printed_table_gives_durations_in_human_units(tmp_path, monkeypatch, capsys):
+    from riskmpc.evaluation.cli import main
+    from riskmpc.evaluation.report_tables import fmt_seconds
+
+    assert [fmt_seconds(x) for x in (9.363e-05, 0.0123, 1.5, float("nan"))] == [
+        "0.0936 ms", "12.3 ms", "1.5 s", "n/a"]
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "--agents", "random", "--episodes", "2", "--backend", "serial",
+                 "--no-progress", "--no-figures", "--out", "run"]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines()
+              if line.startswith("act time median")]
+    words = row.split()  # act time median random 2 0.0712 ms 0.0712 ms ...
+    assert words[3:5] == ["random", "2"] and words[6] == "ms" and "e-0" not in row
