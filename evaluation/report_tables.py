@@ -54,10 +54,13 @@ def cell(s: Stat, metric: str) -> str:
 
 
 def fmt_seconds(x: float | None) -> str:
-    """A duration [s] in a human unit, 3 significant digits: ``0.0936 ms``, ``1.52 s``."""
+    """A duration [s] in a human unit, 3 significant digits: ``1.52 s``, ``0.0936 ms``
+    (from 0.01 ms), ``0.0148 us`` (below), ``0 ms``."""
     if x is None or not math.isfinite(x):
         return "n/a"
-    return f"{x * 1e3:.3g} ms" if abs(x) < 1.0 else f"{x:.3g} s"
+    if abs(x) >= 1.0:
+        return f"{x:.3g} s"
+    return f"{x * 1e3:.3g} ms" if abs(x) >= 1e-5 or x == 0 else f"{x * 1e6:.3g} us"
 
 
 def rows(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...]) -> list[list[str]]:

@@ -5,7 +5,7 @@ minute or two of one core. That run prints one line on stderr with its time, ``r
 compiling kernels (first run only)... done in 93.1 s``, and keeps the compile out of
 every recorded ``act_time``, two ways:
 
-- :func:`warm_up` runs each agent of the run (its config, the run's env) for
+- :func:`warm_up` runs each of riskmpc's own agents of the run (its config, the run's env) for
   :data:`WARMUP_STEPS` untimed, discarded steps before the first episode, or for a whole
   episode when they compile: in the process backend's fork server (so every worker
   forked from it inherits the compiled kernels, and they are compiled once, not once per
@@ -36,6 +36,7 @@ from collections.abc import Iterator
 from riskmpc.evaluation.agent_builder import agent_class
 from riskmpc.evaluation.episode import (CompileClock, Task, build_task_agent, compile_clock,
                                         start_episode)
+from riskmpc.evaluation.rollout import Step, run_episode
 
 VARIABLE = "RISKMPC_PRELOAD_AGENTS"
 #: the tasks to warm up (:func:`encode_tasks`), one per agent of the run
@@ -72,23 +73,32 @@ def compile_notice(quiet: bool = False) -> Iterator[CompileClock]:
                 sys.stderr.flush()
 
 
+class _Enough(Exception):
+    """Ends a warm-up episode once its steps compile nothing more."""
+
+
 def warm_up(tasks: list[Task], quiet: bool = False) -> None:
-    """Run the agent of each task (the run's config and env, its episode's start) for
-    :data:`WARMUP_STEPS` steps, or a whole episode when they compile, untimed and
-    discarded, inside :func:`compile_notice`; an agent that fails is skipped (it fails in
-    its own episodes)."""
+    """Run the agent of each task (the run's config and env, its episode's start) in the
+    episode loop for :data:`WARMUP_STEPS` steps, or a whole episode when they compile,
+    untimed and discarded, inside :func:`compile_notice`. Only riskmpc's own agent classes
+    are warmed up: a plug-in's code runs only in the workers, where a plug-in that ends its
+    process fails alone. An agent that fails is skipped (it fails in its own episodes)."""
     with compile_notice(quiet) as clock:
         for task in tasks:
             try:
+                if not agent_class(task.agent_class).__module__.startswith("riskmpc."):
+                    continue
                 env, obs, theta, _ = start_episode(task)
                 agent = build_task_agent(task, env.unwrapped.model, theta)  # type: ignore[attr-defined]
-                agent.reset(obs, seed=0)
-                before, steps, done = clock.compiles, 0, False
-                while not done and (steps < WARMUP_STEPS or clock.compiles > before):
-                    obs, _, terminated, truncated, _ = env.step(agent.act(obs))
+                before = clock.compiles
+
+                def enough(step: Step) -> None:
                     agent.diagnostics()  # as the recorder reads them (credible regions, ...)
-                    steps, done = steps + 1, terminated or truncated
-            except BaseException:  # even SystemExit: the warm-up must not stop the run
+                    if step.index + 1 >= WARMUP_STEPS and clock.compiles == before:
+                        raise _Enough
+
+                run_episode(env, agent, obs, seed=0, observers=[enough])
+            except BaseException:  # _Enough, an agent's failure, even SystemExit: go on
                 continue
 
 
