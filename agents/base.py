@@ -192,8 +192,7 @@ class BaseAgent:
     def _copy_for_predict(self) -> BaseAgent:
         """A fresh agent like this one: same class, model and config (its own state)."""
         fields = dataclasses.fields(self.config)
-        config = {f.name: getattr(self.config, f.name) for f in fields
-                  if f.init and f.name not in self.ignored_keys}
+        config = {f.name: getattr(self.config, f.name) for f in fields if f.init}
         return type(self)(self.model, **config)
 
 
