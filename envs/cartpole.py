@@ -210,7 +210,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         bound = self.model.force_bound
         u = min(max(u_raw, -bound), bound)
         if self.param_schedule is not None:
-            self._params = self.param_schedule.at(self._steps * self.model.dt) or self.initial_params
+            self._params = self.param_schedule.theta_at(self._steps, self.model.dt, self.initial_params)
         m, l = self._params.mass, self._params.length
         model = self.model
         cost = model.stage_cost_scalar(self._state, u)  # reward -c(x_k, u_k): state before the step

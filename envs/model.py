@@ -104,6 +104,12 @@ class ParamSchedule:
                 current = params
         return current
 
+    def theta_at(self, step: int, dt: float, initial: CartPoleParams) -> CartPoleParams:
+        """The parameters in force during step ``step`` (0-based; from time ``step * dt``
+        [s] to the next step): the last change at or before that time, else ``initial``.
+        The one rule the env, the vector env and the oracle follow."""
+        return self.at(step * dt) or initial
+
     def to_list(self) -> list[list[object]]:
         """Plain-JSON form ``[[time, [m, l]], ...]``."""
         return [[t, [p.mass, p.length]] for t, p in self.changes]

@@ -420,10 +420,13 @@ class HiddenCartPoleVectorEnv(VectorEnv):
     def _follow_schedule(self, active: NDArray[np.bool_]) -> None:
         """theta of each stepping env from the schedule at its time, as the single env."""
         schedule, dt = self.param_schedule, self.model.dt
+        assert schedule is not None, "called only with a schedule"
         for i in np.flatnonzero(active):
-            params = schedule.at(int(self._steps[i]) * dt) or self._initial_params[i]  # type: ignore[union-attr]
+            initial = self._initial_params[i]
+            assert initial is not None, "every stepping env was reset"
+            params = schedule.theta_at(int(self._steps[i]), dt, initial)
             self._params[i] = params
-            self._theta[i] = params.mass, params.length  # type: ignore[union-attr]
+            self._theta[i] = params.mass, params.length
 
     def _per_env_seeds(self, seed: Any) -> list[int | None]:
         n = self.num_envs

@@ -9,11 +9,13 @@ always on the episodes both finished ok (``n`` is shown):
   Tested by the paired Wilcoxon signed-rank test of d = a - b, one-sided in the claimed
   direction (``p``) and, to be able to refute, one-sided in the opposite direction
   (``p_opposite``). Effect: median of d with its distribution-free 95% interval.
-- ``"spread"``: ``a``'s values vary more than ``b``'s: one-sided Brown-Forsythe tests
-  (:func:`~riskmpc.evaluation.statistics.variance_greater`) in both directions.
-- ``"comparable"``: two-sided paired Wilcoxon (``p``), and an equivalence check: the 95%
-  interval of the median paired difference lies within +-:data:`EQUIVALENCE_MARGIN` of
-  the median of both agents' values.
+- ``"spread"``: ``a``'s values vary more than ``b``'s: one-sided paired spread tests
+  (:func:`~riskmpc.evaluation.statistics.spread_greater_paired`) in both directions.
+- ``"comparable"``: an equivalence check: the 95% interval of the median paired
+  difference lies within +-:data:`EQUIVALENCE_MARGIN` of the median of both agents'
+  values (``equivalent``), or wholly outside that margin (``beyond_margin``); the
+  two-sided paired Wilcoxon p (``p``) is shown beside it but does not decide (a
+  difference can be significant and still far inside the margin).
 
 Every p-value enters one family with the report's other tests and is Holm-adjusted there
 (:func:`riskmpc.evaluation.statistics.holm`); "significant" means Holm-adjusted p <
@@ -27,9 +29,17 @@ Every p-value enters one family with the report's other tests and is Holm-adjust
   **refuted** if some comparison is significant in the opposite direction;
   **reproduced** if every comparison is significant in the claimed direction;
   **not significant** otherwise.
-- ``comparable`` claims: **refuted** if some two-sided test is significant;
-  **reproduced** if none is and every equivalence check holds; **not significant**
-  (neither a difference nor equivalence shown) otherwise.
+- ``comparable`` claims (equivalence decides): **reproduced** if every equivalence check
+  holds; **refuted** if some comparison's interval lies wholly beyond the margin (a
+  difference larger than the margin is shown); **not significant** (neither shown)
+  otherwise.
+
+**Stability** (:func:`stability`): the verdict is recomputed on :data:`RESAMPLES` bootstrap
+resamples of the common episodes (paired: one draw of episode indices for every agent;
+Holm over the claims' own p-values in each resample, with the seed :data:`STABILITY_SEED`).
+A claim whose verdict is "reproduced" or "refuted" but holds in fewer than
+:data:`STABLE_SHARE` of the resamples is reported as **fragile**, with the share: a verdict
+that the last bits of a run (another CPU, another BLAS) can flip.
 
 So "risk-averse has the lowest total cost" is reproduced when risk-averse's paired cost
 is significantly lower than each of nominal's, tube's and stochastic's, and refuted when
@@ -43,11 +53,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from riskmpc.evaluation.statistics import (ALPHA, MIN_PAIRS, NO_INTERVAL, TestResult,
-                                           median_interval, signed_rank, variance_greater)
+from riskmpc.evaluation.statistics import (ALPHA, MIN_PAIRS, NO_INTERVAL, TestResult, holm,
+                                           median_interval, signed_rank, spread_greater_paired)
 from riskmpc.evaluation.summary import Values, paired
 
 EQUIVALENCE_MARGIN = 0.10  # relative to the median of both agents' values
+RESAMPLES = 200            # bootstrap resamples of a verdict's stability
+STABILITY_SEED = 0
+STABLE_SHARE = 0.95        # a verdict holding in fewer resamples is fragile
 RA, NOMINAL, TUBE, STOCHASTIC = "risk-averse", "nominal", "tube", "stochastic"
 PAPER_AGENTS = (NOMINAL, TUBE, STOCHASTIC, RA)
 OPPOSITE = {"less": "greater", "greater": "less"}
@@ -77,6 +90,7 @@ class Comparison:
     p_holm: float | None = None
     p_opposite_holm: float | None = None
     equivalent: bool = False
+    beyond_margin: bool = False
     note: str = ""
 
 
@@ -126,7 +140,7 @@ def check_comparison(values: Values, c: Comparison) -> Comparison:
     xa, xb = paired(values, c.a, c.b, c.metric)
     n = int(xa.size)
     if c.kind == "spread":
-        forward, backward = variance_greater(xa, xb), variance_greater(xb, xa)
+        forward, backward = spread_greater_paired(xa, xb), spread_greater_paired(xb, xa)
         effect = float(np.std(xa, ddof=1) - np.std(xb, ddof=1)) if n > 1 else math.nan
         return replace(c, n=n, effect=effect, p=forward.p_value,
                        p_opposite=backward.p_value, note=forward.note)
@@ -137,9 +151,11 @@ def check_comparison(values: Values, c: Comparison) -> Comparison:
     if c.kind == "comparable":
         res = TestResult(None, 1.0) if identical else signed_rank(d)
         scale = EQUIVALENCE_MARGIN * float(np.median(np.r_[xa, xb])) if n else math.nan
-        equivalent = bool(math.isfinite(ci.low) and -scale <= ci.low and ci.high <= scale)
+        finite = math.isfinite(ci.low) and math.isfinite(ci.high)
+        equivalent = bool(finite and -scale <= ci.low and ci.high <= scale)
+        beyond = bool(finite and (ci.low > scale or ci.high < -scale))
         return replace(c, n=n, effect=effect, ci_low=ci.low, ci_high=ci.high, p=res.p_value,
-                       equivalent=equivalent, note=res.note)
+                       equivalent=equivalent, beyond_margin=beyond, note=res.note)
     if identical:
         return replace(c, n=n, effect=effect, ci_low=ci.low, ci_high=ci.high, p=1.0,
                        p_opposite=1.0, note="identical on every episode")
@@ -178,11 +194,54 @@ def verdict(claim: Claim) -> str:
     if any(c.p is None for c in comps):
         return "not testable"
     if all(c.kind == "comparable" for c in comps):
-        if any(_significant(c.p_holm) for c in comps):
-            return "refuted"
-        return "reproduced" if all(c.equivalent for c in comps) else "not significant"
+        if all(c.equivalent for c in comps):
+            return "reproduced"
+        return "refuted" if any(c.beyond_margin for c in comps) else "not significant"
     if any(_significant(c.p_opposite_holm) for c in comps):
         return "refuted"
     if all(_significant(c.p_holm) for c in comps):
         return "reproduced"
     return "not significant"
+
+
+def resample(values: Values, episodes: list[int], draw: np.ndarray) -> Values:
+    """``values`` on the episodes ``episodes[draw]`` (a bootstrap draw of indices into
+    ``episodes``), renumbered 0..n-1, for every agent and metric alike (paired)."""
+    picked = [episodes[i] for i in draw]
+    return {agent: {metric: {j: per[e] for j, e in enumerate(picked) if e in per}
+                    for metric, per in metrics.items()}
+            for agent, metrics in values.items()}
+
+
+def stability(values: Values, claims: list[Claim], resamples: int = RESAMPLES,
+              seed: int = STABILITY_SEED) -> list[float | None]:
+    """Per claim, the share of bootstrap resamples of the paper agents' common episodes in
+    which its verdict is the same as in ``claims`` (with Holm-adjusted p-values); None
+    for a claim that is not testable."""
+    present = [a for a in PAPER_AGENTS if a in values and values[a]["total_cost"]]
+    episodes = sorted(set.intersection(*(set(values[a]["total_cost"]) for a in present))) \
+        if present else []
+    verdicts = [verdict(cl) for cl in claims]
+    if len(episodes) < MIN_PAIRS:
+        return [None] * len(claims)
+    rng = np.random.default_rng(seed)
+    same = np.zeros(len(claims))
+    sub = {a: values[a] for a in present}
+    for _ in range(resamples):
+        checked = check_claims(resample(sub, episodes, rng.integers(0, len(episodes), len(episodes))))
+        checked = with_holm(checked, holm(p_values(checked)))
+        same += [verdict(cl) == v for cl, v in zip(checked, verdicts)]
+    return [None if v == "not testable" else float(k / resamples) for k, v in zip(same, verdicts)]
+
+
+def stable_verdict(claim: Claim, share: float | None) -> str:
+    """The verdict with its stability: "fragile (reproduced in 71 % of resamples)" when a
+    "reproduced"/"refuted" verdict holds in fewer than :data:`STABLE_SHARE` of them,
+    else the verdict with its share."""
+    v = verdict(claim)
+    if share is None:
+        return v
+    if v in ("reproduced", "refuted") and share < STABLE_SHARE:
+        return f"fragile ({v} in {share:.0%} of resamples)"
+    return f"{v} (stable: {share:.0%} of resamples)" if v in ("reproduced", "refuted") \
+        else f"{v} ({share:.0%} of resamples)"

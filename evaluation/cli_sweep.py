@@ -22,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "preset keys (e.g. the true theta*, env.params.m and env.params.l), on the "
                     "same episode seeds in every cell, into one resumable folder; then write "
                     "sweep.csv (per cell, agent and metric: n, mean, 95% interval) and "
-                    "heatmaps/ (per agent: success, total cost, regret; per learner: the "
+                    "heatmaps/ (per agent: success, safe, total cost, cost / oracle; per learner: the "
                     "paired difference to --reference with Holm-corrected Wilcoxon tests).",
         epilog=EXIT_CODES)
     p.add_argument("--grid", action="append", default=[], metavar="KEY=LO:HI:N",

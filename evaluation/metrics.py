@@ -54,8 +54,10 @@ forces u_0 .. u_{T-1}, q_k the (unwrapped) pole angle of x_k:
   steps whose particle filter reported a degenerate weight set.
 - ``act_time_median/p95/max`` [s]: wall time of ``agent.act`` per step, measured by the
   harness; ``solve_time_median`` [s]: the agent's own reported solve time per step.
-- ``regret`` = total_cost / the oracle's total_cost on the same episode (see the report);
-  ``regret_best`` = total_cost / the lowest total_cost of any agent on that episode.
+- ``oracle_ratio`` = total_cost / the oracle's total_cost on the same episode (see the
+  report). Not a regret: the oracle is a local MPC, no lower bound, and a learner can
+  beat it in an episode (a ratio below 1). ``best_ratio`` = total_cost / the lowest
+  total_cost of any agent on that episode (>= 1).
 
 Each metric's physical range (``low``, ``high`` of :class:`MetricInfo`) and kind
 (``fraction``: a 0/1 outcome per episode; ``count``: steps; ``continuous``) live in
@@ -137,12 +139,12 @@ METRICS: dict[str, MetricInfo] = {
     "solve_time_median": MetricInfo("reported solve time median", "s", timing=True),
 }
 #: Derived across agents in the report, not per episode.
-REGRET = MetricInfo("regret (cost / oracle cost)", "")
+ORACLE_RATIO = MetricInfo("cost / oracle's cost", "")
 #: ``total_cost`` over the lowest ``total_cost`` of any agent of the run on the same
 #: episode (>= 1; the oracle is local, so a learner can beat it in an episode).
-REGRET_BEST = MetricInfo("regret (cost / best agent's cost)", "", low=1.0)
+BEST_RATIO = MetricInfo("cost / best agent's cost", "", low=1.0)
 #: The metrics derived across agents, after the per-episode ones.
-DERIVED = {"regret": REGRET, "regret_best": REGRET_BEST}
+DERIVED = {"oracle_ratio": ORACLE_RATIO, "best_ratio": BEST_RATIO}
 
 
 def metric_info(name: str) -> MetricInfo:

@@ -28,7 +28,7 @@ from riskmpc.evaluation.summary import (REFERENCE_AGENT, Stat, Values, beats_ora
 
 #: Shown in the printed table and report.md; summary.csv/md hold every metric.
 MAIN_METRICS = ("total_cost", "tracking_error", "estimation_error", "violations", "success",
-                "upright", "safe", "early_violations", "regret", "act_time_median")
+                "upright", "safe", "early_violations", "oracle_ratio", "act_time_median")
 FIGURES = {"metrics.png": "The paper's four metrics per episode: box (quartiles) and every "
                           "episode as a dot, on the common episodes; `random` is drawn but "
                           "does not set the scale.",
@@ -86,8 +86,9 @@ def write_report(out: Path, *, figures: bool = True,
     figure_note = _write_figures(store, values, summary, records, agents, config, common) \
         if figures else "figures not requested"
     parts = _report_md(config, values, common, summary, tests_md, family_size, oracle)
+    shares = claims_module.stability(values, claims)
     parts += ["## The paper's claims (Section 7)", "", _CLAIMS_INTRO, "",
-              tables.claims_markdown(claims), ""]
+              tables.claims_markdown(claims, shares), ""]
     parts += _problems(records, store.notes)
     if warn:
         for note in store.notes:
@@ -102,15 +103,19 @@ def write_report(out: Path, *, figures: bool = True,
 _CLAIMS_INTRO = (
     "Each claim is tested on the episodes both agents finished (n), against the paper's four "
     "controllers only. `a < b`: paired Wilcoxon signed-rank test of a - b, one-sided in the "
-    "claimed direction and in the opposite one; `varies more than`: one-sided "
-    "Brown-Forsythe test; `~`: two-sided Wilcoxon plus an equivalence check (the median "
-    f"difference's 95% interval within ±{claims_module.EQUIVALENCE_MARGIN:.0%} of the median). "
-    "p-values are Holm-adjusted over the report's whole family. Verdict: **reproduced** if every "
-    "comparison is significant (Holm p < 0.05) in the claimed direction (for `~`: no "
-    "significant difference and equivalence shown); **refuted** if one is significant in the "
-    "opposite direction (for `~`: a significant difference); **not significant** otherwise; "
-    "**not testable** if an agent is missing or a test could not run. Effect: median paired "
-    "difference a - b with its 95% interval (for `varies more than`: std(a) - std(b)).")
+    "claimed direction and in the opposite one; `varies more than`: one-sided paired spread "
+    "test (signed-rank test of the paired absolute deviations from each agent's median); `~`: "
+    "an equivalence check (the median difference's 95% interval within "
+    f"±{claims_module.EQUIVALENCE_MARGIN:.0%} of the median), the two-sided Wilcoxon p shown "
+    "beside it. p-values are Holm-adjusted over the report's whole family. Verdict: "
+    "**reproduced** if every comparison is significant (Holm p < 0.05) in the claimed "
+    "direction (for `~`: equivalence shown); **refuted** if one is significant in the opposite "
+    "direction (for `~`: a difference beyond the margin shown); **not significant** otherwise; "
+    "**not testable** if an agent is missing or a test could not run. Each verdict carries "
+    f"its stability: the share of {claims_module.RESAMPLES} bootstrap resamples of the "
+    "episodes that give the same verdict; a reproduced or refuted claim below "
+    f"{claims_module.STABLE_SHARE:.0%} is **fragile**. Effect: median paired difference "
+    "a - b with its 95% interval (for `varies more than`: std(a) - std(b)).")
 
 
 def _episodes_line(config: dict[str, Any], values: Values, common: set[int]) -> str:
@@ -139,8 +144,9 @@ def _report_md(config: dict[str, Any], values: Values, common: set[int],
             "in episode i (common random numbers).", "",
             _episodes_line(config, values, common), "",
             *_task_lines(env, values),
-            "Regret reference: " + (f"`{oracle}`." if oracle else "none (no oracle in the run: "
-                                    "regret is n/a).") + " `regret_best` divides by the lowest "
+            "`oracle_ratio` (cost / the oracle's cost; not a regret, the oracle is no lower "
+            "bound) against: " + (f"`{oracle}`." if oracle else "none (no oracle in the run: "
+                                  "n/a).") + " `best_ratio` divides by the lowest "
             "cost of any agent in the same episode." + _beats_oracle_line(values, oracle), "",
             "## Summary", "",
             f"Mean over the {len(common)} common episodes with the 95% interval of the mean, "
@@ -197,7 +203,7 @@ def _beats_oracle_line(values: Values, oracle: str | None) -> str:
     if not flagged:
         return " No agent cost less than the oracle in any episode."
     return (" The oracle is a reference, not a lower bound: episodes where an agent cost "
-            "less than it: " + ", ".join(flagged) + " (per episode: `regret` < 1 in "
+            "less than it: " + ", ".join(flagged) + " (per episode: `oracle_ratio` < 1 in "
             "[episodes.csv](episodes.csv)).")
 
 

@@ -9,18 +9,18 @@ import math
 import statistics
 from typing import Any
 
-from riskmpc.evaluation.claims import Claim, verdict
+from riskmpc.evaluation.claims import Claim, stable_verdict
 from riskmpc.evaluation.metrics import DERIVED, METRICS, metric_info
 from riskmpc.evaluation.summary import REFERENCE_AGENT, PairedTest, Stat, Values
 
 HEADER = ["metric", "agent", "n", "mean", "median", "std", "95% CI of the mean", "CI method"]
 SYMBOL = {"less": "<", "greater": ">", "spread": "varies more than", "comparable": "~"}
 TEST = {"less": "Wilcoxon, one-sided", "greater": "Wilcoxon, one-sided",
-        "spread": "Brown-Forsythe, one-sided", "comparable": "Wilcoxon, two-sided + equivalence"}
+        "spread": "paired spread (signed-rank), one-sided", "comparable": "equivalence (+ Wilcoxon p)"}
 
 
 def label(metric: str) -> str:
-    """``label [unit]`` of a metric (or of ``"regret"``)."""
+    """``label [unit]`` of a metric (or of ``"oracle_ratio"``)."""
     info = metric_info(metric)
     return f"{info.label} [{info.unit}]" if info.unit and info.unit != "fraction" else info.label
 
@@ -110,19 +110,22 @@ def tests_markdown(tests: list[PairedTest], note: str | None) -> str:
     return markdown(header, body) if body else "no baselines to test against."
 
 
-def claims_markdown(claims: list[Claim]) -> str:
-    """One row per comparison; the claim and its verdict on its first row."""
+def claims_markdown(claims: list[Claim], shares: list[float | None] | None = None) -> str:
+    """One row per comparison; the claim and its verdict (with its stability over
+    bootstrap resamples, ``shares``, when given) on its first row."""
+    shares = shares or [None] * len(claims)
     header = ["claim", "verdict", "comparison", "test", "n", "effect [95% CI]",
               "p claimed (Holm)", "p opposite (Holm)"]
     body = []
-    for cl in claims:
+    for cl, share in zip(claims, shares):
         for i, c in enumerate(cl.comparisons):
             effect = (f"std diff {fmt(c.effect)}" if c.kind == "spread" else
                       f"{fmt(c.effect)} {interval(c.ci_low, c.ci_high)}")
             if c.kind == "comparable":
-                effect += " (equivalent)" if c.equivalent else " (not shown equivalent)"
+                effect += (" (equivalent)" if c.equivalent else " (differs by more than the "
+                           "margin)" if c.beyond_margin else " (not shown equivalent)")
             body.append([f"{cl.key}. {cl.text}" if i == 0 else "",
-                         f"**{verdict(cl)}**" if i == 0 else "",
+                         f"**{stable_verdict(cl, share)}**" if i == 0 else "",
                          f"`{c.a}` {SYMBOL[c.kind]} `{c.b}`, {label(c.metric)}", TEST[c.kind],
                          str(c.n), effect if c.n else c.note,
                          fmt_p(c.p_holm), fmt_p(c.p_opposite_holm)])
@@ -145,7 +148,7 @@ def summary_csv(summary: dict[str, dict[str, Stat]]) -> str:
 
 
 def episodes_csv(records: list[dict[str, Any]], values: Values) -> str:
-    """One row per record: status, true theta, every metric and the regret."""
+    """One row per record: status, true theta, every metric and the cost ratios."""
     names = list(METRICS) + list(DERIVED)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")

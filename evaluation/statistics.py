@@ -9,8 +9,8 @@ Plain functions of arrays; the report decides what to apply them to:
 - :func:`median_interval`: the distribution-free 95% interval of a median from order
   statistics (the sign-test interval), used for the median paired difference.
 - :func:`signed_rank`: the paired Wilcoxon signed-rank test, two- or one-sided.
-- :func:`variance_greater`: a one-sided Brown-Forsythe test (absolute deviations from the
-  median, compared by a t-test: Levene's test centred on the median, with a direction).
+- :func:`spread_greater_paired`: a one-sided paired spread test (the signed-rank test of
+  the paired absolute deviations from each sample's median).
 - :func:`holm`: Holm's step-down adjustment of a family of p-values.
 """
 
@@ -139,22 +139,17 @@ def signed_rank(d: ArrayLike, alternative: str = "two-sided") -> TestResult:
     return TestResult(float(res.statistic), float(res.pvalue))
 
 
-def variance_greater(x: ArrayLike, y: ArrayLike) -> TestResult:
-    """One-sided Brown-Forsythe test that ``x`` is more spread out than ``y``: Student's t
-    (pooled) on the absolute deviations from each sample's median (for two samples the
-    square of this t is the Brown-Forsythe/Levene(center="median") F). Treats the samples
-    as independent; with paired, positively correlated episodes it is conservative."""
+def spread_greater_paired(x: ArrayLike, y: ArrayLike) -> TestResult:
+    """One-sided paired test that ``x`` is more spread out than ``y`` on the same episodes:
+    the Wilcoxon signed-rank test (:func:`signed_rank`, ``"greater"``) of the paired
+    differences of the absolute deviations from each sample's median,
+    ``|x_i - med x| - |y_i - med y|`` (the Brown-Forsythe idea, paired: common random
+    numbers make the two samples dependent, which an unpaired test ignores)."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    if min(x.size, y.size) < MIN_PAIRS:
-        return TestResult(None, None,
-                          f"not run: {min(x.size, y.size)} episodes, need >= {MIN_PAIRS}")
-    zx, zy = np.abs(x - np.median(x)), np.abs(y - np.median(y))
-    if np.all(zx == zx[0]) and np.all(zy == zy[0]) and zx[0] == zy[0]:
-        return TestResult(None, None, "not run: equal spread on every episode")
-    from scipy import stats
-
-    res = stats.ttest_ind(zx, zy, alternative="greater")
-    return TestResult(float(res.statistic), float(res.pvalue))
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples must have one shape, got {x.shape} and {y.shape}")
+    return signed_rank(np.abs(x - np.median(x)) - np.abs(y - np.median(y)), "greater") \
+        if x.size else TestResult(None, None, "not run: no paired episodes")
 
 
 def holm(p_values: list[float | None]) -> list[float | None]:

@@ -1,5 +1,5 @@
 """Statistics over episodes: per (agent, metric) the mean with a 95% interval inside the
-metric's range, regret against the oracle, and paired Wilcoxon signed-rank tests of
+metric's range, cost ratios to the oracle and the best agent, and paired Wilcoxon signed-rank tests of
 ``risk-averse`` against each baseline with the median paired difference and its interval.
 
 Every comparison between agents is paired: it uses the episodes where both agents have an
@@ -76,15 +76,15 @@ def describe(values: list[float], metric: str = "total_cost") -> Stat:
 
 
 def oracle_agent(records: list[dict[str, Any]], agents: list[str]) -> str | None:
-    """The regret reference: the first agent (in ``agents`` order) built with the true theta."""
+    """The cost-ratio reference: the first agent (in ``agents`` order) built with the true theta."""
     oracles = {r["agent"] for r in records if r.get("oracle")}
     return next((a for a in agents if a in oracles), None)
 
 
 def metric_values(records: list[dict[str, Any]], agents: list[str]) -> Values:
-    """``{agent: {metric: {episode: value}}}`` of the ok episodes, regret included
+    """``{agent: {metric: {episode: value}}}`` of the ok episodes, oracle_ratio included
     (``total_cost / oracle total_cost`` on the same episode, when an oracle ran) and
-    ``regret_best`` (``total_cost / the lowest total_cost of the episode``)."""
+    ``best_ratio`` (``total_cost / the lowest total_cost of the episode``)."""
     out: Values = {a: {m: {} for m in METRICS} for a in agents}
     for rec in records:
         if rec["status"] == "ok" and rec["agent"] in out:
@@ -100,17 +100,17 @@ def metric_values(records: list[dict[str, Any]], agents: list[str]) -> Values:
     for agent in agents:
         costs = out[agent]["total_cost"]
         reference = out[oracle]["total_cost"] if oracle else {}
-        out[agent]["regret"] = {e: c / reference[e] for e, c in costs.items()
+        out[agent]["oracle_ratio"] = {e: c / reference[e] for e, c in costs.items()
                                 if e in reference and reference[e] > 0}
-        out[agent]["regret_best"] = {e: c / best[e] for e, c in costs.items() if best[e] > 0}
+        out[agent]["best_ratio"] = {e: c / best[e] for e, c in costs.items() if best[e] > 0}
     return out
 
 
 def beats_oracle(values: Values, oracle: str) -> dict[str, tuple[int, int]]:
     """Per agent other than ``oracle``: ``(episodes it cost less than the oracle, episodes
     both finished)``."""
-    return {agent: (sum(r < 1.0 for r in per["regret"].values()), len(per["regret"]))
-            for agent, per in values.items() if agent != oracle and per["regret"]}
+    return {agent: (sum(r < 1.0 for r in per["oracle_ratio"].values()), len(per["oracle_ratio"]))
+            for agent, per in values.items() if agent != oracle and per["oracle_ratio"]}
 
 
 def finished_episodes(values: Values) -> dict[str, set[int]]:

@@ -1,7 +1,7 @@
 """The sweep's figures (PNG, matplotlib from the ``report`` extra), from the rows of
 :mod:`riskmpc.evaluation.sweep_report`.
 
-Two swept keys: per agent one figure of heatmaps (success, safe, total cost, regret) over
+Two swept keys: per agent one figure of heatmaps (success, safe, total cost, cost / oracle) over
 the two axes, and per learner and metric of the sweep's ``DIFFERENCE_METRICS`` a map of the
 mean paired difference learner - reference (see :func:`_difference_map`), where a framed
 cell with a star is significant (Holm-adjusted paired Wilcoxon, p < 0.05) and too few

@@ -31,8 +31,8 @@ from riskmpc.evaluation.summary import (common_episodes, describe, metric_values
                                         paired)
 from riskmpc.evaluation.sweep import CELLS, INDEX
 
-#: Mapped per agent (regret only when an oracle ran).
-MAP_METRICS = ("success", "safe", "total_cost", "regret")
+#: Mapped per agent (oracle_ratio only when an oracle ran).
+MAP_METRICS = ("success", "safe", "total_cost", "oracle_ratio")
 #: In sweep.csv as well.
 CSV_METRICS = MAP_METRICS + ("tracking_error", "violations", "early_violations", "terminated",
                              "estimation_error", "upright", "ambiguity_coverage")

@@ -499,15 +499,15 @@ def test_shipped_presets():
 
 
 # --- summary and report ------------------------------------------------------------------
-def test_summary_statistics_and_regret(plugins, tmp_path):
+def test_summary_statistics_and_cost_ratios(plugins, tmp_path):
     evaluate(config_of(["swingup", "truth"], episodes=4, params=None), tmp_path,
              backend="serial", progress=False)
     records = ResultsStore.open(tmp_path).records()
     values = metric_values(records, ["swingup", "truth"])
     cost = {(r["agent"], r["episode"]): r["metrics"]["total_cost"] for r in records}
     for e in range(4):
-        assert values["swingup"]["regret"][e] == cost["swingup", e] / cost["truth", e]
-        assert values["truth"]["regret"][e] == 1.0
+        assert values["swingup"]["oracle_ratio"][e] == cost["swingup", e] / cost["truth", e]
+        assert values["truth"]["oracle_ratio"][e] == 1.0
     x = np.array(list(values["swingup"]["total_cost"].values()))
     s = summarise(values)["swingup"]["total_cost"]
     lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
@@ -515,7 +515,7 @@ def test_summary_statistics_and_regret(plugins, tmp_path):
     assert (s.ci_low, s.ci_high) == (pytest.approx(lo), pytest.approx(hi))
     assert describe([1.0, None, math.nan]).n == 1
     no_oracle = metric_values([r for r in records if r["agent"] == "swingup"], ["swingup"])
-    assert no_oracle["swingup"]["regret"] == {}
+    assert no_oracle["swingup"]["oracle_ratio"] == {}
 
 
 def test_paired_wilcoxon_tests():
@@ -552,7 +552,7 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
         if name.endswith(".png"):
             assert data[:8] == b"\x89PNG\r\n\x1a\n"
     report = (tmp_path / "report.md").read_text()
-    assert "Regret reference: `truth`." in report and "![" in report
+    assert "bound) against: `truth`." in report and "![" in report
     csv_rows = (tmp_path / "summary.csv").read_text().splitlines()
     assert csv_rows[0] == "agent,metric,n,mean,median,std,ci95_low,ci95_high,ci_method"
     assert any(r.startswith("random,estimation_error,0,,") for r in csv_rows)
@@ -561,8 +561,8 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
     row = next(r for r in episodes if r["agent"] == "swingup" and r["episode"] == "1")
     truth = next(r for r in episodes if r["agent"] == "truth" and r["episode"] == "1")
     regret = float(row["total_cost"]) / float(truth["total_cost"])
-    assert float(row["regret"]) == pytest.approx(regret)
-    assert row["true_mass"] == truth["true_mass"] and float(truth["regret"]) == 1.0
+    assert float(row["oracle_ratio"]) == pytest.approx(regret)
+    assert row["true_mass"] == truth["true_mass"] and float(truth["oracle_ratio"]) == 1.0
 
 
 def test_package_exports_the_harness_lazily():

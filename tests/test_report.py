@@ -21,7 +21,7 @@ from riskmpc.evaluation.cli import main
 from riskmpc.evaluation.metrics import METRICS
 from riskmpc.evaluation.presets import parse_run_config
 from riskmpc.evaluation.statistics import (holm, median_interval,
-                                           variance_greater)
+                                           spread_greater_paired)
 from riskmpc.evaluation.seeding import episode_seeds
 from riskmpc.evaluation.store import ResultsStore, write_atomic
 from riskmpc.evaluation.summary import describe
@@ -75,12 +75,15 @@ def test_holm_against_a_hand_computed_example():
     assert holm([0.6, 0.7]) == [1.0, 1.0] and holm([]) == []
 
 
-def test_brown_forsythe_direction():
+def test_paired_spread_test_direction():
     rng = np.random.default_rng(1)
     wide, narrow = rng.normal(0, 10, 40), rng.normal(0, 1, 40)
-    assert variance_greater(wide, narrow).p_value < 1e-6
-    assert variance_greater(narrow, wide).p_value > 0.99
-    assert variance_greater(wide[:3], narrow[:3]).p_value is None
+    assert spread_greater_paired(wide, narrow).p_value < 1e-6
+    assert spread_greater_paired(narrow, wide).p_value > 0.99
+    assert spread_greater_paired(wide[:3], narrow[:3]).p_value is None
+    # paired: a common episode effect (shared by both agents) is no spread of either
+    shared = rng.normal(0, 100, 40)
+    assert spread_greater_paired(shared + narrow, shared + narrow * 0.9).p_value > 0.05
 
 
 # --- claims ------------------------------------------------------------------------------
@@ -103,9 +106,29 @@ def test_claim_verdicts_on_synthetic_episodes():
     assert C.verdict(claims["6"]) == "refuted"           # tube has the most, not the fewest
     assert C.verdict(claims["4a"]) == "reproduced"       # nominal ~ stochastic within 10%
     assert C.verdict(claims["4b"]) == "not significant"  # same spread
+    shares = dict(zip(claims, C.stability(values_of(costs), list(claims.values()), resamples=40)))
+    assert shares["1"] == 1.0 and shares["3"] == 1.0  # clear effects: every resample agrees
+    assert "stable" in C.stable_verdict(claims["1"], shares["1"])
+    assert C.stable_verdict(claims["1"], 0.6) == "fragile (reproduced in 60% of resamples)"
     first = claims["1"].comparisons[0]
     assert (first.a, first.b, first.n) == ("risk-averse", "nominal", 30)
     assert first.ci_low <= first.effect <= first.ci_high < 0
+
+
+def test_comparable_is_decided_by_equivalence_not_by_a_significant_difference():
+    """4a: a difference that is significant but far inside the margin is "comparable";
+    one whose interval lies wholly beyond the margin refutes it."""
+    rng = np.random.default_rng(2)
+    base = rng.normal(1000, 50, 40)
+    small = {"nominal": base, "stochastic": base * 1.01 + rng.normal(0, 0.5, 40),
+             "risk-averse": base, "tube": base}
+    claims = {cl.key: cl for cl in C.check_claims(values_of(small))}
+    close = claims["4a"].comparisons[0]
+    assert close.p is not None and close.p < 1e-4 and close.equivalent  # 1 %: significant
+    assert C.verdict(claims["4a"]) == "reproduced"
+    far = dict(small, stochastic=base * 1.3)
+    claims = {cl.key: cl for cl in C.check_claims(values_of(far))}
+    assert claims["4a"].comparisons[0].beyond_margin and C.verdict(claims["4a"]) == "refuted"
 
 
 def test_claims_not_testable_without_an_agent_or_episodes():

@@ -52,10 +52,11 @@ _acc = jit(inline=True)(dynamics.accelerations)
 
 @jit(inline=True)
 def _acc_partials(u, s, c, qd, m, l, M, g):
-    """Accelerations and their partials w.r.t. ``(q, q_dot, u)``."""
+    """The partials of the accelerations ``(a, b)`` of
+    :func:`riskmpc.envs.dynamics.accelerations` (their one formula, compiled) w.r.t.
+    ``(q, q_dot, u)``; ``den`` is that formula's denominator."""
+    a, b = _acc(u, s, c, qd, m, l, M, g)
     den = M + m * s * s
-    a = (u + m * s * (l * qd * qd + g * c)) / den
-    b = (-u * c - m * l * qd * qd * c * s - (M + m) * g * s) / (l * den)
     dden = 2.0 * m * s * c
     a_q = (m * (c * l * qd * qd + g * (c * c - s * s)) - a * dden) / den
     a_qd = 2.0 * m * s * l * qd / den

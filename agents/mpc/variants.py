@@ -243,7 +243,7 @@ class RiskAverseMPC(MPCAgent):
 
 
 class OracleMPC(MPCAgent):
-    """MPC that knows theta (``params=(m, l)``): the reference for regret, never a baseline.
+    """MPC that knows theta (``params=(m, l)``): the reference of oracle_ratio, never a baseline.
 
     Its LQR terms are solved exactly for its theta (no table), so it also works outside
     the prior box.
@@ -347,7 +347,7 @@ class OracleMPC(MPCAgent):
             return self._delegate._act(observation)
         schedule = self.config.param_schedule
         if schedule is not None:
-            params = schedule.at(self._steps_taken * self.model.dt) or self.config.params
+            params = schedule.theta_at(self._steps_taken, self.model.dt, self.config.params)
             if self._theta[0].tolist() != [params.mass, params.length]:
                 self._know(params)
             self._steps_taken += 1
