@@ -12,7 +12,9 @@ alone, whatever it raises, ``SystemExit`` and any other ``BaseException`` too (s
 
 An unpackaged class is named by its import path instead, ``"my_module:MyAgent"`` (any
 name with a colon, see :func:`is_import_path`): its module must be importable from the
-working directory or ``PYTHONPATH``.
+working directory or ``PYTHONPATH``, and the object must be a class with the
+:class:`~riskmpc.agents.base.Agent` protocol's methods (``reset``, ``act``,
+``diagnostics``), checked before anything of it is called (``"os:system"`` is refused).
 """
 
 from __future__ import annotations
@@ -134,9 +136,28 @@ def load_agent_class(name: str) -> Any:
     if is_import_path(name):
         if os.getcwd() not in sys.path:  # a console script's path starts at its bin folder
             sys.path.append(os.getcwd())
-        return _import(name, f"agent {name!r} (from the working directory or PYTHONPATH)")
+        return _check_agent_class(
+            _import(name, f"agent {name!r} (from the working directory or PYTHONPATH)"), name)
     spec = get_agent_spec(name)
     return _import(spec.target, f"agent {name!r} ({spec.target} from {spec.distribution})")
+
+
+#: The methods of the Agent protocol a ``module:Class`` target must have.
+PROTOCOL_METHODS = ("reset", "act", "diagnostics")
+
+
+def _check_agent_class(obj: Any, name: str) -> Any:
+    """``obj`` if it is a class with the agent protocol's methods; else an
+    :class:`AgentLoadError` naming ``name`` (nothing of ``obj`` is called)."""
+    if not isinstance(obj, type):
+        raise AgentLoadError(f"agent {name!r} is a {type(obj).__name__}, not a class: a "
+                             "module:Class agent must be a class with the methods "
+                             f"{', '.join(PROTOCOL_METHODS)} (see riskmpc.agents.base.Agent)")
+    missing = [m for m in PROTOCOL_METHODS if not callable(getattr(obj, m, None))]
+    if missing:
+        raise AgentLoadError(f"agent {name!r} is a class without the agent protocol's "
+                             f"method(s) {', '.join(missing)} (see riskmpc.agents.base.Agent)")
+    return obj
 
 
 def _import(target: str, what: str) -> Any:

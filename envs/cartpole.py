@@ -326,7 +326,10 @@ def initial_state(x0: Any) -> tuple[float, float, float, float]:
     """The reset option ``initial_state`` checked, or the pole hanging down at rest."""
     if x0 is None:
         return (0.0, 0.0, 0.0, 0.0)
-    arr = np.asarray(x0, dtype=float)
+    try:
+        arr = np.asarray(x0, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.full(0, np.nan)  # refused below, naming the option
     if arr.shape != (4,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"options['initial_state'] must be 4 finite numbers, got {x0!r}")
     return tuple(float(v) for v in arr)  # type: ignore[return-value]

@@ -3,6 +3,7 @@ shared by the single env and the vector env; each raises ``ValueError`` naming t
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,11 @@ def as_seed(seed: Any) -> int | None:
 
 
 def reset_options(options: dict[str, Any] | None, allowed: tuple[str, ...]) -> dict[str, Any]:
-    """A copy of ``options`` (None: empty) whose keys are all in ``allowed``."""
+    """A copy of ``options`` (None: empty), a dict whose keys are all in ``allowed``."""
+    if options is not None and not isinstance(options, Mapping):
+        raise ValueError(f"reset options must be a dict with the keys "
+                         f"{', '.join(repr(a) for a in allowed)}, got {type(options).__name__} "
+                         f"{repr(options)[:200]}")
     options = dict(options or {})
     unknown = set(options) - set(allowed)
     if unknown:

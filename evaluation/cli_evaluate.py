@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import secrets
+import shlex
 import sys
 import time
 from collections.abc import Callable
@@ -79,7 +80,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         lambda: evaluate(config, out, backend=args.backend, workers=args.workers,
                          scheduler=args.scheduler, resume=args.resume,
                          progress=not args.no_progress, connect_timeout=args.connect_timeout,
-                         force=args.force),
+                         force=args.force, episode_timeout=args.episode_timeout,
+                         command=shlex.join(["riskmpc", *getattr(args, "argv", [])])),
         lambda: write_report(out, figures=not args.no_figures))
     if code is not None:
         return code
@@ -143,10 +145,12 @@ def _resumed_config(args: argparse.Namespace) -> tuple[RunConfig, list[str]]:
     """The config of the run in ``--out`` and the options' changes to it: none but a
     larger ``--episodes`` (an extended run); a contradiction is a :class:`PresetError`
     naming the option."""
+    from riskmpc.evaluation.folder_kind import refuse_other_kind
     from riskmpc.evaluation.runner import stored_config
 
     if args.out is None:
         raise PresetError("--resume needs --out DIR (the run to complete)")
+    refuse_other_kind(args.out, "run")
     if args.overrides and args.preset is None:
         raise PresetError("--set with --resume needs the PRESET too (or leave --set out to "
                           "resume with the run's own config)")
@@ -175,8 +179,9 @@ def _resumed_config(args: argparse.Namespace) -> tuple[RunConfig, list[str]]:
 
 
 def _one_line(exc: Exception) -> str:
+    from riskmpc.evaluation.bounded_text import shorten
     from riskmpc.evaluation.runner import os_error_message
 
     if isinstance(exc, OSError):
-        return os_error_message(exc, None)
-    return str(exc)
+        return shorten(os_error_message(exc, None), 1000)
+    return shorten(str(exc), 1000)  # each quoted value is cut to ~200 characters already

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from riskmpc.evaluation.backends import BACKENDS
 from riskmpc.evaluation.presets import preset_names
+from riskmpc.evaluation.time_limit import DEFAULT_TIMEOUT
 
 
 def agent_list(text: str) -> list[str]:
@@ -37,7 +38,8 @@ def add_preset_options(parser: argparse.ArgumentParser, episodes_help: str,
 
 
 def add_backend_options(parser: argparse.ArgumentParser) -> None:
-    """``--backend``, ``--workers``, ``--scheduler``."""
+    """``--backend``, ``--workers``, ``--scheduler``, ``--connect-timeout``,
+    ``--episode-timeout``."""
     parser.add_argument("--backend", choices=BACKENDS, default="process",
                         help="where episodes run (default: process, a local pool)")
     parser.add_argument("--workers", type=int, default=None,
@@ -48,6 +50,10 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                         help="seconds to wait for the Dask scheduler of --scheduler (default: "
                              "10); it is reached before the results folder is made")
+    parser.add_argument("--episode-timeout", type=float, default=DEFAULT_TIMEOUT, metavar="S",
+                        help=f"wall-time limit of one episode in seconds (default: "
+                             f"{DEFAULT_TIMEOUT:g}); an episode over it is recorded as failed "
+                             "('timed out after S s') and the run goes on")
 
 
 def add_output_flags(parser: argparse.ArgumentParser) -> None:

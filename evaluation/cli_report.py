@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 EXIT_CODES = ("exit codes: 0 report written; 2 DIR is no usable results folder (missing, "
-              "damaged config.json, a linked results.jsonl); 3 an OS error while reading or "
+              "damaged config.json, a linked results.jsonl, a run and a sweep mixed); 3 an OS error while reading or "
               "writing (a folder made read-only, a full disk), named in one line")
 
 
@@ -29,19 +29,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from riskmpc.evaluation.folder_kind import FolderKindError, check_single_kind
     from riskmpc.evaluation.report import write_report
     from riskmpc.evaluation.runner import os_error_message
     from riskmpc.evaluation.store import StoreError
     from riskmpc.evaluation.sweep_report import is_sweep, write_sweep_report
 
-    sweep = is_sweep(args.dir)
     try:
+        check_single_kind(args.dir)
+        sweep = is_sweep(args.dir)
         if sweep:
             table = write_sweep_report(args.dir, figures=not args.no_figures)
         else:
             table = write_report(args.dir, figures=not args.no_figures,
                                  warn=lambda note: print(f"warning: {note}", file=sys.stderr))
-    except (StoreError, OSError) as exc:
+    except (StoreError, FolderKindError, OSError) as exc:
         if args.debug:
             raise
         message = os_error_message(exc, args.dir) if isinstance(exc, OSError) else str(exc)

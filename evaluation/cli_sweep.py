@@ -12,6 +12,7 @@ from riskmpc.evaluation.cli_options import (add_backend_options, add_folder_opti
                                             add_output_flags, add_preset_options)
 from riskmpc.evaluation.logs import LOGGER
 from riskmpc.evaluation.presets import PresetError
+from riskmpc.evaluation.sweep import MAX_CELLS, MAX_VALUES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--values", action="append", default=[], metavar="KEY=A,B,...",
                    help="sweep KEY over the listed TOML values, e.g. "
                         "agent.risk-averse.level=0.8,0.9,0.99")
+    p.add_argument("--max-values", type=int, default=MAX_VALUES, metavar="N",
+                   help=f"most values a swept key may have (default: {MAX_VALUES})")
+    p.add_argument("--max-cells", type=int, default=MAX_CELLS, metavar="N",
+                   help=f"most cells a sweep may have (default: {MAX_CELLS}); both bounds are "
+                        "checked before anything is planned")
     add_preset_options(p, "episodes per agent and cell")
     p.add_argument("--reference", default="nominal", metavar="AGENT",
                    help="the agent the learners' difference maps are against (default: nominal)")
@@ -47,15 +53,22 @@ def run(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.presets import preset_table
-    from riskmpc.evaluation.sweep import parse_grid, parse_values, plan_sweep, run_sweep
+    from riskmpc.evaluation.sweep import (check_sweep_size, parse_grid, parse_values,
+                                          plan_sweep, run_sweep)
     from riskmpc.evaluation.sweep_report import write_sweep_report
 
-    axes = [parse_grid(g) for g in args.grid] + [parse_values(v) for v in args.values]
+    for option in ("max_values", "max_cells"):
+        if getattr(args, option) < 1:
+            raise PresetError(f"--{option.replace('_', '-')} must be >= 1, got "
+                              f"{getattr(args, option)}")
+    axes = ([parse_grid(g, args.max_values) for g in args.grid]
+            + [parse_values(v, args.max_values) for v in args.values])
     if not axes:
         raise PresetError("give the keys to sweep: --grid KEY=LO:HI:N or --values KEY=A,B,...")
+    check_sweep_size(axes, args.max_cells)
     name, raw = preset_table(args.preset, agents=args.agents, episodes=args.episodes,
                              seed=args.seed, overrides=args.overrides)
-    plan, warnings = plan_sweep(name, raw, axes, args.reference)
+    plan, warnings = plan_sweep(name, raw, axes, args.reference, args.max_cells)
     for warning in warnings:
         LOGGER.warning("warning: %s", warning)
     if args.resume and args.out is None:
@@ -68,7 +81,8 @@ def _sweep(args: argparse.Namespace) -> int:
         lambda: run_sweep(plan, out, backend=args.backend, workers=args.workers,
                           scheduler=args.scheduler, resume=args.resume,
                           progress=not args.no_progress, command=command,
-                          connect_timeout=args.connect_timeout),
+                          connect_timeout=args.connect_timeout,
+                          episode_timeout=args.episode_timeout),
         lambda: write_sweep_report(out, figures=not args.no_figures))
     if code is not None:
         return code

@@ -35,10 +35,12 @@ from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.registry import agent_traits, is_interrupt
 from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
 from riskmpc.evaluation.agent_builder import agent_class, build_agent
+from riskmpc.evaluation.bounded_text import cut, shorten
 from riskmpc.evaluation.metrics import episode_metrics
 from riskmpc.evaluation.presets import EnvSpec, RunConfig
 from riskmpc.evaluation.rollout import Step, run_episode
 from riskmpc.evaluation.seeding import EpisodeSeeds, draw_theta, episode_seeds
+from riskmpc.evaluation.time_limit import EpisodeTimeout, call_with_limit
 from riskmpc.evaluation.trajectory import Trajectory, TrajectoryRecorder
 
 
@@ -50,6 +52,9 @@ class Task:
     registered name or ``module:Class`` it is built from when that differs (a variant,
     ``[agent.NAME] agent = ...``). ``cell`` names the sweep cell the task belongs to
     (:mod:`riskmpc.evaluation.sweep`); when set it is copied into the record as ``cell``.
+    ``timeout`` is the episode's wall-time limit [s] (``--episode-timeout``; None: none):
+    an episode over it is recorded as failed, "timed out after N s"
+    (:mod:`riskmpc.evaluation.time_limit`).
     """
 
     agent: str
@@ -60,6 +65,7 @@ class Task:
     agent_config: dict[str, Any] = field(default_factory=dict)
     implementation: str | None = None
     cell: str | None = None
+    timeout: float | None = None
 
     @property
     def agent_class(self) -> str:
@@ -75,13 +81,14 @@ class Outcome:
     trajectory: Trajectory | None
 
 
-def iter_tasks(config: RunConfig, keys: Iterable[tuple[str, int]]) -> Iterator[Task]:
+def iter_tasks(config: RunConfig, keys: Iterable[tuple[str, int]],
+               timeout: float | None = None) -> Iterator[Task]:
     """Tasks of the ``(agent, episode)`` pairs ``keys`` of ``config``, made one at a time
-    (a long run never holds all of them)."""
+    (a long run never holds all of them), each limited to ``timeout`` seconds."""
     for a, e in keys:
         yield Task(agent=a, episode=e, seed=config.seed, max_steps=config.max_steps,
                    env=config.env, agent_config=dict(config.agent_configs.get(a, {})),
-                   implementation=config.variants.get(a))
+                   implementation=config.variants.get(a), timeout=timeout)
 
 
 def tasks_for(config: RunConfig, keys: Iterable[tuple[str, int]]) -> list[Task]:
@@ -142,16 +149,21 @@ def run_task(task: Task) -> Outcome:
     start = time.perf_counter()
     record, env, obs, theta_true = _start(task)
     model = cast(HiddenCartPoleEnv, env.unwrapped).model
-    try:
+
+    def episode() -> tuple[Trajectory, bool]:
         record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
         agent = build_task_agent(task, model, theta_true)
-        traj, record["ambiguity_set"] = _rollout(agent, env, obs, theta_true,
-                                                 record["seeds"]["agent"])
+        return _rollout(agent, env, obs, theta_true, record["seeds"]["agent"])
+
+    try:
+        traj, record["ambiguity_set"] = call_with_limit(episode, task.timeout)
+    except EpisodeTimeout as exc:
+        return _failed(record, str(exc), None, start)
     except BaseException as exc:  # the agent fails alone, even by SystemExit
         if is_interrupt(exc):
             raise  # Ctrl-C in the main process (serial backend) stops the run
-        return _failed(record, f"{type(exc).__name__}: {exc}",
-                       traceback.format_exc(limit=-8), start)
+        return _failed(record, shorten(f"{type(exc).__name__}: {exc}", 1000),
+                       cut(traceback.format_exc(limit=-8), 4000), start)
     record.update(status="ok", error=None, steps=len(traj.actions),
                   metrics=episode_metrics(traj, model.dt, model, task.max_steps),
                   wall_time=time.perf_counter() - start)

@@ -22,6 +22,8 @@ import re
 import sys
 from typing import Any
 
+from riskmpc.evaluation.bounded_text import NestingError, loads_toml, quote
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
@@ -37,21 +39,31 @@ class OverrideError(ValueError):
 
 
 def parse_value(text: str, key: str) -> Any:
-    """The TOML value ``text`` (a bare word that is no TOML value: that string)."""
+    """The one TOML value ``text`` (a bare word that is no TOML value: that string); text
+    after the value (a newline, another key or table) and nesting deeper than
+    :data:`~riskmpc.evaluation.bounded_text.MAX_DEPTH` are errors."""
+    if "\n" in text or "\r" in text:
+        raise OverrideError(f"{key}={quote(text)}: a value is one line; text after it (a "
+                            "newline) is not allowed")
     try:
-        return tomllib.loads(f"v = {text}")["v"]
+        parsed = loads_toml(f"v = {text}")
     except tomllib.TOMLDecodeError:
         if _BARE_WORD.fullmatch(text.strip()):
             return text.strip()
-        raise OverrideError(f"{key}={text}: {text!r} is not a TOML value (numbers, true/false, "
+        raise OverrideError(f"{key}={quote(text)} is not one TOML value (numbers, true/false, "
                             "\"strings\", [lists])") from None
+    except NestingError as exc:
+        raise OverrideError(f"{key}: the value is {exc}") from None
+    if set(parsed) != {"v"}:
+        raise OverrideError(f"{key}={quote(text)}: text after the value; give one value")
+    return parsed["v"]
 
 
 def split_assignment(text: str, option: str = "--set") -> tuple[str, str]:
     """``("KEY", "VALUE")`` of ``"KEY=VALUE"``."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip() or not value.strip():
-        raise OverrideError(f"{option} {text!r}: expected KEY=VALUE, e.g. env.noise_std=0.02")
+        raise OverrideError(f"{option} {quote(text)}: expected KEY=VALUE, e.g. env.noise_std=0.02")
     return key.strip(), value.strip()
 
 

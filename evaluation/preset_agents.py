@@ -25,12 +25,17 @@
   are errors; a table for an agent that is not installed (an absent plug-in) is only a
   warning. Values are checked when the agents are built
   (:func:`riskmpc.evaluation.agent_builder.check_agents`).
+- **Budget of one step.** An agent's ``horizon x n_scenarios`` (the plan's scenario steps)
+  and ``horizon x n_scenarios x n_particles`` are bounded (:data:`STEP_BUDGET`, a key the
+  agent lacks or ignores counts as 1), so one step fits in memory and time; each key alone
+  is bounded by the agent's own ``Config``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +45,9 @@ from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, agent_
                                      is_import_path, load_agent_class)
 
 VARIANT_KEY = "agent"
+#: Keys whose product bounds the work of one step -> its largest value.
+STEP_BUDGET = {("horizon", "n_scenarios"): 100_000,
+               ("horizon", "n_scenarios", "n_particles"): 1_000_000_000}
 
 
 @dataclass(frozen=True)
@@ -83,8 +91,33 @@ def select_agents(value: Any, tables: dict[str, dict[str, Any]], common: dict[st
         if unknown:
             raise error(f"[agents-common]: key(s) {unknown} fit no installed agent's config "
                         "(see `help(riskmpc.agents.mpc.agent.MPCAgent.Config)`)")
+    for name in names:
+        _check_step_budget(name, _class_or_none(variants.get(name, name)),
+                           configs.get(name, {}), error)
     return AgentSelection(tuple(names), {n: variants[n] for n in names if n in variants},
                           configs, tuple(warnings))
+
+
+def _check_step_budget(name: str, cls: Any, config: dict[str, Any],
+                       error: Callable[[str], Exception]) -> None:
+    """Refuse a config of agent ``name`` whose one step exceeds :data:`STEP_BUDGET`."""
+    config_cls: Any = getattr(cls, "Config", None)
+    if not isinstance(config_cls, type) or not dataclasses.is_dataclass(config_cls):
+        return
+    taken = config_keys(cls) or set()
+    try:  # a bad value alone: the agent's Config names it when the agent is built
+        settings = config_cls(**{k: v for k, v in config.items() if k in taken})
+    except Exception:  # noqa: BLE001 - any refusal of the Config's own checks
+        return
+    for keys, most in STEP_BUDGET.items():
+        values = [getattr(settings, k, 1) if k in taken else 1 for k in keys]
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+            continue
+        if math.prod(values) > most:
+            shown = " x ".join(f"{k} {v}" for k, v in zip(keys, values))
+            raise error(f"[agent.{name}]: {shown} = {math.prod(values):.3g} per step, more "
+                        f"than the {most:.3g} one step may take (memory and time); lower "
+                        f"{', '.join(keys)}")
 
 
 def config_keys(cls: Any) -> set[str] | None:

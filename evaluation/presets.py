@@ -48,6 +48,7 @@ from typing import Any, Literal, overload
 
 from riskmpc.agents.registry import list_agents
 from riskmpc.envs.model import CartPoleModel, ParamSchedule
+from riskmpc.evaluation.bounded_text import NestingError, loads_toml, quote
 from riskmpc.evaluation.overrides import OverrideError, apply_overrides
 from riskmpc.evaluation.preset_agents import select_agents
 
@@ -67,6 +68,12 @@ MAX_EPISODES, MAX_STEPS = 1_000_000, 100_000
 #: Largest theta / prior bound [kg, m], sigma_w and |x0| component a preset may give
 #: (every agent was run at these edges).
 PLANT_LIMITS = (10.0, 1.0, 10.0)
+#: Smallest pole mass [kg] and length [m] (true theta, prior bounds, schedule) and sigma_w:
+#: a pole shorter than 1 cm swings faster than RK4 at dt = 0.05 s can follow (the state
+#: overflows), and the filter's Gaussian density underflows at a far smaller sigma_w.
+PLANT_MINIMA = {"mass": 1e-6, "length": 0.01, "noise_std": 1e-6}
+#: Largest force_limit and track_limit [N, m]: beyond them the LQR tail does not converge.
+MAX_FORCE, MAX_TRACK = 1e4, 1e4
 
 
 class PresetError(ValueError):
@@ -178,9 +185,11 @@ def read_preset(source: str) -> tuple[str, dict[str, Any]]:
         raise PresetError(f"unknown preset {source!r}; give one of {preset_names()} or a path "
                           "to a .toml file")
     try:
-        return name, tomllib.loads(text)
+        return name, loads_toml(text)
     except tomllib.TOMLDecodeError as exc:
         raise PresetError(f"preset {source!r} is not valid TOML: {exc}") from None
+    except NestingError as exc:
+        raise PresetError(f"preset {source!r} is {exc}") from None
 
 
 def load_run_config(source: str = "default", *, agents: list[str] | None = None,
@@ -325,10 +334,27 @@ def _positive_number(table: dict[str, Any], key: str, default: float) -> float:
 def _check_plant(spec: EnvSpec) -> None:
     """Refuse a plant the agents cannot run (see :data:`PLANT_LIMITS`)."""
     theta_max, noise_max, state_max = PLANT_LIMITS
-    if not 0 < spec.noise_std <= noise_max:
-        raise PresetError(f"env.noise_std must lie in (0, {noise_max}], got {spec.noise_std!r}: "
-                          "the agents' particle filters weigh particles by the Gaussian noise "
-                          "density, which is no density at sigma_w = 0")
+    if not PLANT_MINIMA["noise_std"] <= spec.noise_std <= noise_max:
+        raise PresetError(f"env.noise_std must lie in [{PLANT_MINIMA['noise_std']:g}, "
+                          f"{noise_max}], got {quote(spec.noise_std)}: the agents' particle "
+                          "filters weigh particles by the Gaussian noise density, which is no "
+                          "density at sigma_w = 0")
+    for key, most in (("force_limit", MAX_FORCE), ("track_limit", MAX_TRACK)):
+        value = getattr(spec, key)
+        if value is not None and value > most:
+            raise PresetError(f"env.{key} must lie in (0, {most:g}], got {quote(value)}")
+    masses = [(k, v) for k, values in (("params", spec.params[:1] if spec.params else ()),
+                                       ("mass_bounds", spec.mass_bounds)) for v in values]
+    lengths = [(k, v) for k, values in (("params", spec.params[1:] if spec.params else ()),
+                                        ("length_bounds", spec.length_bounds)) for v in values]
+    for _, theta in spec.param_schedule or ():
+        masses.append(("param_schedule", theta[0]))
+        lengths.append(("param_schedule", theta[1]))
+    for what, pairs, unit in (("mass", masses, "kg"), ("length", lengths, "m")):
+        for key, v in pairs:
+            if v < PLANT_MINIMA[what]:
+                raise PresetError(f"env.{key}: a pole {what} must be >= {PLANT_MINIMA[what]:g} "
+                                  f"{unit}, got {quote(v)}")
     scheduled = [v for _, theta in spec.param_schedule or () for v in theta]
     for key, values in (("params", spec.params or ()), ("mass_bounds", spec.mass_bounds),
                         ("length_bounds", spec.length_bounds), ("param_schedule", scheduled)):

@@ -138,7 +138,7 @@ def read(root: Path) -> list[dict[str, Any]]:
     try:
         return list(json.loads((Path(root) / PROVENANCE).read_text(encoding="utf-8"))
                     ["sessions"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):  # deep nesting too
         return []
 
 

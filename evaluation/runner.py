@@ -14,8 +14,10 @@ from riskmpc.evaluation.agent_builder import check_agents
 from riskmpc.evaluation.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
                                          start_fork_server)
 from riskmpc.evaluation.episode import iter_tasks
+from riskmpc.evaluation.folder_kind import refuse_other_kind
 from riskmpc.evaluation.presets import PresetError, RunConfig, parse_run_config
-from riskmpc.evaluation.store import ResultsStore, StoreError, read_config
+from riskmpc.evaluation.store import ResultsStore, StoreError, append_command, read_config
+from riskmpc.evaluation.time_limit import DEFAULT_TIMEOUT, check_timeout
 from riskmpc.evaluation.trajectory import Trajectory
 
 
@@ -99,7 +101,8 @@ def check_same_code(out: Path) -> None:
 def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
              workers: int | None = None, scheduler: str | None = None, resume: bool = False,
              progress: bool = True, log: Callable[[str], None] | None = None,
-             connect_timeout: float = 10.0, force: bool = False) -> RunResult:
+             connect_timeout: float = 10.0, force: bool = False,
+             episode_timeout: float | None = DEFAULT_TIMEOUT, command: str = "") -> RunResult:
     """Run every (agent, episode) pair of ``config`` that ``out`` does not hold yet.
 
     Agent configs are checked first (an invalid one raises
@@ -108,9 +111,13 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     (within ``connect_timeout`` s) before ``out`` is made. With ``resume``, ``out`` must
     exist and hold a run of the same config (``config.episodes`` may be larger: the run
     is extended), written by the same riskmpc version and commit unless ``force``;
-    without it, ``out`` must not hold a run.
+    without it, ``out`` must not hold a run. An episode that runs longer than
+    ``episode_timeout`` seconds (None: no limit) is recorded as failed, "timed out after
+    N s", and the run goes on (:mod:`riskmpc.evaluation.time_limit`). ``command`` (the
+    command line) is appended to ``out/command.txt`` before the first episode.
 
     Raises:
+        FolderKindError: ``out`` is a sweep folder (a ``ValueError``).
         OSError: ``out`` cannot be made or opened (names a file, a read-only place);
             ``ConnectionError``: the Dask scheduler cannot be reached.
         RunAborted: an OS error while the run was writing (see there), or the Dask
@@ -120,8 +127,10 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     """
     log = log or logs.LOGGER.warning
     check_backend(backend, workers, scheduler)
+    episode_timeout = check_timeout(episode_timeout)
     if backend == "process":  # loads the agents in the background while the checks run
         start_fork_server([config.agent_class(a) for a in config.agents])
+    refuse_other_kind(out, "run")
     broken = check_agents(config)
     if resume and not force:
         check_same_code(out)
@@ -132,7 +141,9 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
         notes = store.notes + [f"agent {name!r} cannot run; its episodes fail: {msg}"
                                for name, msg in broken.items()]
         try:
-            return _run(config, store, notes, backend, workers, dask, progress, log)
+            append_command(store.root, command)  # before the first episode
+            return _run(config, store, notes, backend, workers, dask, progress, log,
+                        episode_timeout)
         except OSError as exc:
             raise RunAborted(f"{os_error_message(exc, store.root)}; the finished episodes "
                              f"are kept in {store.root}: fix that, then complete the run with "
@@ -146,7 +157,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
 
 def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
          workers: int | None, dask: DaskConnection | None, progress: bool,
-         log: Callable[[str], None]) -> RunResult:
+         log: Callable[[str], None], timeout: float | None) -> RunResult:
     for note in notes:
         log(note)
     done = store.done()
@@ -154,7 +165,7 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
     failed_agents: dict[str, int] = {}
     bar = progress_bar(sum(1 for _ in missing_pairs(config, done)), progress)
     try:
-        with closing(run_tasks(iter_tasks(config, missing_pairs(config, done)), backend,
+        with closing(run_tasks(iter_tasks(config, missing_pairs(config, done), timeout), backend,
                                workers=workers, dask=dask)) as outcomes:
             for outcome in outcomes:
                 ran += store_outcome(store, outcome.record, outcome.trajectory, failed_agents, bar)

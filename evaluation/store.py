@@ -5,6 +5,8 @@ Layout of ``DIR``::
     config.json              the resolved run config (compared on --resume)
     provenance.json          versions, commit, CPU, times, resolved agent configs per
                              writing session (riskmpc.evaluation.provenance)
+    command.txt              the command line of each writing session (``riskmpc evaluate``,
+                             then each --resume), written before its first episode
     results.jsonl            one strict-JSON line per finished (agent, episode), NaN -> null
     trajectories/<agent>/episode-00007.npz   its per-step arrays (riskmpc.evaluation.trajectory)
     summary.md, summary.csv, report.md, *.png   written by riskmpc.evaluation.report
@@ -37,6 +39,8 @@ import io
 import json
 import math
 import os
+import shlex
+import sys
 import tempfile
 import zipfile
 from collections.abc import Iterator
@@ -46,11 +50,14 @@ from typing import Any
 
 import numpy as np
 
+from riskmpc.evaluation.bounded_text import NestingError, loads_json, shorten
 from riskmpc.evaluation.provenance import SessionRecorder
 from riskmpc.evaluation.records import TRAJECTORIES, check_record, trajectory_path
 from riskmpc.evaluation.trajectory import VECTOR_DIAGNOSTICS, Trajectory
+from riskmpc.evaluation.trajectory_file import TrajectoryFileError, read_trajectory
 
 CONFIG = "config.json"
+COMMANDS = "command.txt"
 RESULTS = "results.jsonl"
 #: The ``.npz`` members every trajectory file has (older files lack vector diagnostics).
 _NEEDED_ARRAYS = frozenset(f"{f.name}.npy" for f in fields(Trajectory)
@@ -109,6 +116,17 @@ def write_atomic(path: Path, text: str) -> None:
         _finish_temporary(tmp, path)
 
 
+def append_command(root: Path, command: str) -> None:
+    """Append ``command`` (one line; nothing if empty) to ``root/command.txt``, fsynced:
+    the command of each writing session, written before its first episode."""
+    if not command:
+        return
+    with open(Path(root) / COMMANDS, "a", encoding="utf-8") as fh:
+        fh.write(command.replace("\n", " ") + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
 def read_config(root: Path) -> dict[str, Any]:
     """The stored run config of ``root`` (``config.json``), or :class:`StoreError` naming
     the file when it is missing, a symbolic link, not UTF-8 JSON or not a run config."""
@@ -120,8 +138,8 @@ def read_config(root: Path) -> dict[str, Any]:
         raise StoreError(f"{root} is not a riskmpc results folder (no {CONFIG}); run "
                          "`riskmpc evaluate --out DIR` first")
     try:
-        stored = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        stored = loads_json(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, NestingError) as exc:
         raise StoreError(f"{path} is damaged ({exc}); the run's config cannot be read: "
                          "restore the file or start a new run") from None
     needed = {"agents", "episodes", "seed", "env", "max_steps", "name"}
@@ -154,7 +172,7 @@ class ResultsStore:
             raise StoreError(f"{root} already holds a run; pass --resume to complete it or "
                              "choose another --out")
         root.mkdir(parents=True, exist_ok=True)
-        lock = _lock(root)
+        lock = lock_folder(root)
         write_atomic(root / CONFIG, json.dumps(config, indent=2, sort_keys=True) + "\n")
         os.close(_open_results(root, os.O_CREAT | os.O_WRONLY))
         return cls(root, config, set(), set(), [], lock)
@@ -176,7 +194,7 @@ class ResultsStore:
         stored = read_config(root)
         if config is not None and stored != config:
             _check_same_run(root, stored, config, extend=writer)
-        lock = _lock(root) if writer else None
+        lock = lock_folder(root) if writer else None
         try:
             if writer:
                 _refuse_links_out(root)
@@ -227,14 +245,13 @@ class ResultsStore:
 
     def trajectory(self, record: dict[str, Any]) -> Trajectory:
         """The trajectory of an ``ok`` record; :class:`TrajectoryError` (naming the file)
-        if it is missing, damaged or reached through a link out of the folder."""
+        if it is missing, damaged, not a trajectory of this run's shapes and sizes or
+        reached through a link out of the folder."""
         path = self._inside(record["trajectory"])
-        try:
-            with np.load(path, allow_pickle=False) as arrays:
-                return Trajectory.from_arrays(arrays)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
-            raise TrajectoryError(f"{path}: {type(exc).__name__}: {cause}") from None
+        try:  # checked before it takes memory (riskmpc.evaluation.trajectory_file)
+            return read_trajectory(path, int(self.config["max_steps"]))
+        except TrajectoryFileError as exc:
+            raise TrajectoryError(str(exc)) from None
 
     def check_trajectory(self, record: dict[str, Any]) -> None:
         """Check, cheaply, that the trajectory of an ``ok`` record opens: a zip inside the
@@ -307,9 +324,11 @@ def _open_results(root: Path, flags: int) -> int:
         raise
 
 
-def _lock(root: Path) -> Any:
-    """An exclusive lock on ``root/.lock``, or StoreError if another process holds it."""
-    fh = open(root / ".lock", "a+")
+def lock_folder(root: Path) -> Any:
+    """An exclusive lock on ``root/.lock`` (an open file: closing it releases the lock,
+    as does the process's end), holding this process's pid and command; a
+    :class:`StoreError` naming the other process if one holds it."""
+    fh = open(root / ".lock", "a+", encoding="utf-8")
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not on POSIX: no protection
@@ -317,10 +336,17 @@ def _lock(root: Path) -> Any:
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
+        fh.seek(0)
+        holder = shorten(fh.read(300).strip()) or "a process"
         fh.close()
-        raise StoreError(f"another riskmpc evaluate is writing to {root}; wait for it or "
-                         "choose another --out") from None
+        raise StoreError(f"{root} is being written by another process (pid {holder}); wait "
+                         "for it to finish or choose another --out") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}: {shlex.join(['riskmpc', *sys.argv[1:]])[:200]}\n")
+    fh.flush()
     return fh
+
 
 
 def _refuse_links_out(root: Path) -> None:
@@ -354,8 +380,8 @@ def _lines(path: Path, config: dict[str, Any]
             if not line.endswith(b"\n") or not line.strip():
                 continue
             try:
-                rec = json.loads(line)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                rec = loads_json(line)
+            except (UnicodeDecodeError, json.JSONDecodeError, NestingError) as exc:
                 yield number, None, f"not valid JSON ({exc})"
                 continue
             yield number, rec, check_record(rec, config)

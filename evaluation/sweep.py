@@ -14,7 +14,8 @@ Layout of the sweep folder ``DIR``::
 
     sweep.json         what was swept: preset, axes, cells (name, values, in prior);
                        compared on --resume
-    command.txt        the command line of each session (first run, then each --resume)
+    command.txt        the command line of each session (first run, then each --resume),
+                       written before its first episode
     provenance.json    versions, commit, CPU, start, end and wall time of the sweep's
                        sessions, with the first cell's resolved agent configs
     cells/<name>/      one results folder per cell (riskmpc.evaluation.store)
@@ -41,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from riskmpc.evaluation.bounded_text import loads_json, quote
 from riskmpc.evaluation.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
                                          start_fork_server)
 from riskmpc.evaluation.episode import Task, iter_tasks
@@ -51,12 +53,17 @@ from riskmpc.evaluation.presets import PresetError, RunConfig, parse_run_config
 from riskmpc.evaluation.provenance import SessionRecorder
 from riskmpc.evaluation.runner import (RunAborted, missing_pairs, os_error_message, progress_bar,
                                       store_outcome)
-from riskmpc.evaluation.store import ResultsStore, StoreError, write_atomic
+from riskmpc.evaluation.folder_kind import refuse_other_kind
+from riskmpc.evaluation.store import (ResultsStore, StoreError, append_command, lock_folder,
+                                      write_atomic)
+from riskmpc.evaluation.time_limit import DEFAULT_TIMEOUT, check_timeout
 
 INDEX = "sweep.json"
-COMMANDS = "command.txt"
 CELLS = "cells"
 MAX_AXES = 2  # a heatmap has two axes
+#: Default bounds of a sweep (``--max-values``, ``--max-cells`` raise them): values per
+#: swept key and cells in all, checked before a value is parsed or a cell planned.
+MAX_VALUES, MAX_CELLS = 1_000, 10_000
 
 
 @dataclass(frozen=True)
@@ -105,8 +112,9 @@ class SweepResult:
     failed_total: int
 
 
-def parse_grid(text: str) -> Axis:
-    """``KEY=LO:HI:N``: N evenly spaced values from LO to HI (both included)."""
+def parse_grid(text: str, max_values: int = MAX_VALUES) -> Axis:
+    """``KEY=LO:HI:N``: N evenly spaced values from LO to HI (both included), N at most
+    ``max_values``."""
     key, spec = _assignment(text, "--grid")
     parts = spec.split(":")
     try:
@@ -114,22 +122,40 @@ def parse_grid(text: str) -> Axis:
         if len(parts) != 3:
             raise ValueError
     except (ValueError, IndexError):
-        raise PresetError(f"--grid {text!r}: expected KEY=LO:HI:N, e.g. "
+        raise PresetError(f"--grid {quote(text)}: expected KEY=LO:HI:N, e.g. "
                           "env.params.m=0.05:0.5:6") from None
     if n < 1 or not (math.isfinite(lo) and math.isfinite(hi)) or (n > 1 and lo == hi):
-        raise PresetError(f"--grid {text!r}: N must be >= 1 and LO != HI finite numbers")
+        raise PresetError(f"--grid {quote(text)}: N must be >= 1 and LO != HI finite numbers")
+    _check_count(key, n, max_values)
     # 12 significant digits: 0.05 + 3 * 0.09 is 0.32, not 0.32000000000000006
     return Axis(key, tuple(float(f"{v:.12g}") for v in np.linspace(lo, hi, n)))
 
 
-def parse_values(text: str) -> Axis:
-    """``KEY=a,b,c``: the listed values (each a TOML value or a bare word)."""
+def parse_values(text: str, max_values: int = MAX_VALUES) -> Axis:
+    """``KEY=a,b,c``: the listed values (each one TOML value or a bare word), at most
+    ``max_values`` of them (counted before any is parsed)."""
     key, spec = _assignment(text, "--values")
+    _check_count(key, spec.count(",") + 1, max_values)
     try:
         values = tuple(parse_value(v.strip(), key) for v in spec.split(","))
     except OverrideError as exc:
         raise PresetError(str(exc)) from None
     return Axis(key, values)
+
+
+def _check_count(key: str, n: int, max_values: int) -> None:
+    if n > max_values:
+        raise PresetError(f"{key}: {n} values, more than the {max_values} a swept key may "
+                          "have (raise the bound with --max-values N)")
+
+
+def check_sweep_size(axes: list[Axis], max_cells: int = MAX_CELLS) -> None:
+    """Refuse (:class:`PresetError`) more than ``max_cells`` cells, before any is planned."""
+    cells = math.prod(len(a.values) for a in axes)
+    if cells > max_cells:
+        sizes = " x ".join(str(len(a.values)) for a in axes)
+        raise PresetError(f"the sweep has {sizes} = {cells} cells, more than the {max_cells} "
+                          "allowed (raise the bound with --max-cells N)")
 
 
 def _assignment(text: str, option: str) -> tuple[str, str]:
@@ -141,14 +167,15 @@ def _assignment(text: str, option: str) -> tuple[str, str]:
     return key, spec
 
 
-def plan_sweep(name: str, raw: dict[str, Any], axes: list[Axis], reference: str = "nominal"
-               ) -> tuple[SweepPlan, list[str]]:
+def plan_sweep(name: str, raw: dict[str, Any], axes: list[Axis], reference: str = "nominal",
+               max_cells: int = MAX_CELLS) -> tuple[SweepPlan, list[str]]:
     """Check every cell of the sweep of preset table ``raw`` over ``axes`` (before anything
-    runs); returns the plan and the warnings. Raises :class:`PresetError` naming the cell
-    at fault."""
+    runs; at most ``max_cells`` cells); returns the plan and the warnings. Raises
+    :class:`PresetError` naming the cell at fault."""
     if not 1 <= len(axes) <= MAX_AXES:
         raise PresetError(f"a sweep takes one or two swept keys (--grid/--values), got "
                           f"{len(axes)}")
+    check_sweep_size(axes, max_cells)
     keys = [a.key for a in axes]
     if len(set(keys)) != len(keys):
         raise PresetError(f"a key is swept twice: {keys}")
@@ -197,17 +224,21 @@ def _in_prior(config: RunConfig) -> bool:
 def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False,
               progress: bool = True, command: str = "", connect_timeout: float = 10.0,
-              log: Callable[[str], None] | None = None) -> SweepResult:
+              log: Callable[[str], None] | None = None,
+              episode_timeout: float | None = DEFAULT_TIMEOUT) -> SweepResult:
     """Run every (cell, agent, episode) of ``plan`` that ``out`` does not hold yet.
 
     Without ``resume``, ``out`` must not hold a sweep; with it, ``out`` must hold this
-    sweep (the same ``sweep.json``). A Dask scheduler is connected to (within
+    sweep (the same ``sweep.json``). An episode over ``episode_timeout`` seconds is
+    recorded as failed, as in :func:`~riskmpc.evaluation.runner.evaluate`. A Dask scheduler is connected to (within
     ``connect_timeout`` seconds) before ``out`` is made. Raises what
     :func:`riskmpc.evaluation.runner.evaluate` raises (``PresetError``, ``StoreError``,
     ``OSError``, ``RunAborted``, ``KeyboardInterrupt``), with the same meaning.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     check_backend(backend, workers, scheduler)
+    refuse_other_kind(Path(out), "sweep")
+    episode_timeout = check_timeout(episode_timeout)
     if backend == "process":
         start_fork_server(sorted({c.config.agent_class(a) for c in plan.cells
                                   for a in c.config.agents}))
@@ -217,6 +248,7 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
         if dask is not None:
             stack.callback(dask.close)
         _open_index(plan, Path(out), resume)
+        stack.callback(lock_folder(Path(out)).close)  # one writer of the sweep at a time
         stores = {}
         for cell in plan.cells:
             stores[cell.name] = _cell_store(Path(out) / CELLS / cell.name, cell.config, resume)
@@ -226,14 +258,13 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
         for note in [n for s in stores.values() for n in s.notes] + broken:
             log(note)
         try:
-            return _run(plan, Path(out), stores, backend, workers, dask, progress, log)
+            append_command(Path(out), command)  # before the first episode: a kill keeps it
+            return _run(plan, Path(out), stores, backend, workers, dask, progress, log,
+                        episode_timeout)
         except OSError as exc:
             raise RunAborted(f"{os_error_message(exc, Path(out))}; the finished episodes are "
                              f"kept in {out}: fix that, then complete the sweep with --resume"
                              ) from exc
-        finally:
-            with open(Path(out) / COMMANDS, "a", encoding="utf-8") as fh:
-                fh.write(command + "\n")
 
 
 def _check_cells(plan: SweepPlan) -> list[str]:
@@ -260,7 +291,11 @@ def _open_index(plan: SweepPlan, out: Path, resume: bool) -> None:
         if not path.is_file():
             raise StoreError(f"{out} holds no sweep (no {INDEX}); run `riskmpc sweep ... --out "
                              f"{out}` first")
-        stored = json.loads(path.read_text(encoding="utf-8"))
+        try:
+            stored = loads_json(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise StoreError(f"{path} is damaged ({exc}); restore it or choose another "
+                             "--out") from None
         if stored != json.loads(json.dumps(index)):
             diff = sorted(k for k in set(stored) | set(index) if stored.get(k) != index.get(k))
             raise StoreError(f"{out} holds another sweep (differs in {diff}); resume with the "
@@ -279,24 +314,25 @@ def _cell_store(root: Path, config: RunConfig, resume: bool) -> ResultsStore:
     return ResultsStore.create(root, config.to_json())
 
 
-def _cell_tasks(plan: SweepPlan, stores: dict[str, ResultsStore]) -> Iterator[Task]:
+def _cell_tasks(plan: SweepPlan, stores: dict[str, ResultsStore],
+                timeout: float | None) -> Iterator[Task]:
     """The missing tasks, cell by cell, each marked with its cell."""
     for cell in plan.cells:
         keys = missing_pairs(cell.config, stores[cell.name].done())
-        for task in iter_tasks(cell.config, keys):
+        for task in iter_tasks(cell.config, keys, timeout):
             yield dataclasses.replace(task, cell=cell.name)
 
 
 def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: str,
          workers: int | None, dask: DaskConnection | None, progress: bool,
-         log: Callable[[str], None]) -> SweepResult:
+         log: Callable[[str], None], timeout: float | None) -> SweepResult:
     skipped = sum(len(s.done()) for s in stores.values())
     total = sum(1 for c in plan.cells for _ in missing_pairs(c.config, stores[c.name].done()))
     ran = 0
     failed_agents: dict[str, int] = {}
     bar = progress_bar(total, progress)
     try:
-        with closing(run_tasks(_cell_tasks(plan, stores), backend, workers=workers,
+        with closing(run_tasks(_cell_tasks(plan, stores, timeout), backend, workers=workers,
                                dask=dask)) as outcomes:
             for outcome in outcomes:
                 record = dict(outcome.record)

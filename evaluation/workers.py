@@ -18,6 +18,10 @@ Failures, and what the pool does:
   fork server's "alive" pipe (so the fork server sees the parent go and exits) and runs a
   watchdog thread on a pipe whose only writer is the parent (every platform). Workers
   ignore Ctrl-C: the parent decides.
+- An episode runs past its wall-time limit (``Task.timeout``) and its worker does not
+  stop it (stuck in compiled code): at :func:`~riskmpc.evaluation.time_limit.kill_after`
+  the parent kills the worker and records the task as timed out (not rerun); the tasks
+  queued on it are sent elsewhere.
 - The parent stops early (Ctrl-C, SIGTERM, an error while storing): :meth:`WorkerPool.close`
   terminates the workers and waits at most a second for each before killing it.
 """
@@ -37,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 from riskmpc.evaluation.episode import Outcome, Task, failed_outcome, run_task
 from riskmpc.evaluation.lifeline import die_with_parent
+from riskmpc.evaluation.time_limit import kill_after, timeout_message
 
 if TYPE_CHECKING:
     from multiprocessing.context import ForkServerContext, SpawnContext
@@ -55,6 +60,7 @@ class _Worker:
     process: BaseProcess
     conn: Connection
     sent: deque[Task] = field(default_factory=deque)  # oldest first: the one running
+    since: float = 0.0  # time.monotonic() when the running task (sent[0]) started
 
 
 def describe_exit(exitcode: int | None) -> str:
@@ -93,7 +99,10 @@ class WorkerPool:
             if not any(w.sent for w in self._workers):  # nothing running, nothing left
                 return
             ready = set(wait([w.conn for w in self._workers]
-                             + [w.process.sentinel for w in self._workers]))
+                             + [w.process.sentinel for w in self._workers],
+                             timeout=self._next_deadline()))
+            for worker in self._overdue(ready):
+                yield self._kill_overdue(worker)
             for worker in list(self._workers):
                 if worker.conn in ready:
                     try:
@@ -102,6 +111,7 @@ class WorkerPool:
                         outcome = None
                     if outcome is not None:
                         worker.sent.popleft()
+                        worker.since = time.monotonic()
                         self._send_more(worker)
                         yield outcome
                         continue
@@ -130,6 +140,8 @@ class WorkerPool:
             task = self._take()
             if task is None:
                 return
+            if not worker.sent:
+                worker.since = time.monotonic()
             worker.sent.append(task)
             try:
                 worker.conn.send(task)
@@ -146,6 +158,36 @@ class WorkerPool:
         worker = _Worker(process, parent_conn)
         self._workers.append(worker)
         return worker
+
+    def _deadline(self, worker: _Worker) -> float | None:
+        """When the parent kills ``worker`` for its running task's time limit (None: never)."""
+        if not worker.sent or worker.sent[0].timeout is None:
+            return None
+        return worker.since + kill_after(worker.sent[0].timeout)
+
+    def _next_deadline(self) -> float | None:
+        """Seconds until the first worker's deadline (None: no limit)."""
+        deadlines = [d for d in map(self._deadline, self._workers) if d is not None]
+        return max(0.0, min(deadlines) - time.monotonic()) if deadlines else None
+
+    def _overdue(self, ready: set[Any]) -> list[_Worker]:
+        """Workers past their deadline that have not answered (nor died)."""
+        now = time.monotonic()
+        return [w for w in self._workers if w.conn not in ready
+                and w.process.sentinel not in ready
+                and (deadline := self._deadline(w)) is not None and deadline <= now]
+
+    def _kill_overdue(self, worker: _Worker) -> Outcome:
+        """Kill a worker stuck past its task's time limit: the task is recorded as timed
+        out, the ones queued on it go elsewhere."""
+        self._workers.remove(worker)
+        worker.conn.close()
+        worker.process.kill()
+        _stop(worker.process)
+        task = worker.sent.popleft()
+        self._again.extendleft(reversed(worker.sent))
+        return failed_outcome(task, f"{timeout_message(task.timeout or 0.0)}; it did not stop, so "
+                                    "its worker process was killed")
 
     def _bury(self, worker: _Worker) -> Outcome | None:
         """Remove a dead worker. The task it was running runs again, or, at its last

@@ -286,7 +286,7 @@ def test_truncated_last_line_is_dropped_reported_and_rerun(plugins, tmp_path):
 def test_one_writer_at_a_time(tmp_path):
     config = config_of(["random"], episodes=1)
     writer = ResultsStore.create(tmp_path, config.to_json())
-    with pytest.raises(StoreError, match="another riskmpc evaluate is writing"):
+    with pytest.raises(StoreError, match=r"is being written by another process \(pid \d+"):
         ResultsStore.open(tmp_path, config.to_json(), writer=True)
     outcome = run_task(tasks_for(config, [("random", 0)])[0])
     with pytest.raises(StoreError, match="opened for reading"):

@@ -144,7 +144,7 @@ def test_trajectory_paths_cannot_leave_the_folder(run, tmp_path, capsys):
     ('[agent.random]\n', [], None),
     ('agents = ["nominal"]\n[agent.nominal]\nn_particles = 200000000\n', [],
      "n_particles must be at most 1000000"),
-    ("[env]\nnoise_std = 0\n", [], "env.noise_std must lie in (0, 1.0], got 0.0"),
+    ("[env]\nnoise_std = 0\n", [], "env.noise_std must lie in [1e-06, 1.0], got 0.0"),
     ("[env]\nparams = [1e300, 0.5]\n", [], "env.params must stay within (0, 10.0]"),
 ])
 def test_absurd_sizes_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys, preset,

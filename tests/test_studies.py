@@ -145,7 +145,7 @@ def test_overrides_change_any_preset_key():
 @pytest.mark.parametrize("override, message", [
     ("env.nosie_std=0.02", "unknown key(s) ['nosie_std'] in [env]; allowed: "),
     ("env.noise_std=abc", "env.noise_std must be a number >= 0, got 'abc'"),
-    ("env.noise_std=[1, 2", "env.noise_std=[1, 2: '[1, 2' is not a TOML value"),
+    ("env.noise_std=[1, 2", "env.noise_std='[1, 2' is not one TOML value"),
     ("episodes=1.5", "'episodes' must be an integer >= 1, got 1.5"),
     ("agent.risk-averse.levl=0.9", "unknown config key(s) ['levl'] for agent 'risk-averse'"),
     ("agent.nominal=3", "an agent key is agent.NAME.KEY"),

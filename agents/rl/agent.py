@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from riskmpc.agents.base import BaseAgent
+from riskmpc.agents.base import BaseAgent, ConfigError
 from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.policy_archive import NumpyActor, read_policy_arrays
@@ -30,7 +30,11 @@ def shipped_policy_path() -> Path:
 def _load_actor(path: str, mtime_ns: int, size: int) -> NumpyActor:
     """The actor of the SB3 archive ``path``, read once per process and file version
     (an evaluation builds one agent per episode)."""
-    return NumpyActor(read_policy_arrays(path), n_actions=1, source=path)
+    arrays = read_policy_arrays(path)
+    bad = sorted(k for k, a in arrays.items() if a.dtype.kind == "f" and not np.isfinite(a).all())
+    if bad:
+        raise ValueError(f"{path}: weights {bad[:3]} are not finite (NaN or inf)")
+    return NumpyActor(arrays, n_actions=1, source=path)
 
 
 class SACAgent(BaseAgent):
@@ -61,11 +65,15 @@ class SACAgent(BaseAgent):
     def __init__(self, model: CartPoleModel, **config: Any) -> None:
         super().__init__(model, **config)
         self.policy_path = Path(self.config.path) if self.config.path is not None else shipped_policy_path()
-        if not self.policy_path.is_file():
-            raise ValueError(f"no policy file at {self.policy_path}; give path= an SB3 .zip "
-                             "written by `riskmpc train-rl`")
+        if not self.policy_path.is_file():  # a ConfigError: bad input, refused before a run
+            raise ConfigError(f"agent 'sac': path: no policy file at {self.policy_path}; give "
+                              "path= an SB3 .zip written by `riskmpc train-rl`")
         stat = self.policy_path.stat()
-        self._actor = _load_actor(str(self.policy_path.resolve()), stat.st_mtime_ns, stat.st_size)
+        try:
+            self._actor = _load_actor(str(self.policy_path.resolve()), stat.st_mtime_ns,
+                                      stat.st_size)
+        except ValueError as exc:
+            raise ConfigError(f"agent 'sac': path: {exc}") from None
         self._rng = np.random.default_rng()
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
