@@ -31,13 +31,16 @@ def shipped_policy_path() -> Path:
 @functools.lru_cache(maxsize=8)
 def _load_actor(path: str, mtime_ns: int, size: int, algo: str) -> NumpyActor:
     """The ``algo`` actor of the SB3 archive ``path``, read once per process and file
-    version (an evaluation builds one agent per episode)."""
+    version (an evaluation builds one agent per episode); non-finite weights are refused."""
     settings = read_policy_settings(path)
     if settings["use_sde"]:
         raise ValueError(f"{path}: gSDE policies are not supported; train with SB3's default "
                          "(use_sde=False), as `riskmpc train-rl` does")
-    return NumpyActor(read_policy_arrays(path), algo, n_actions=1,
-                      activation=settings["activation"], source=path)
+    arrays = read_policy_arrays(path)
+    bad = sorted(k for k, a in arrays.items() if a.dtype.kind == "f" and not np.isfinite(a).all())
+    if bad:
+        raise ValueError(f"{path}: weights {bad[:3]} are not finite (NaN or inf)")
+    return NumpyActor(arrays, algo, n_actions=1, activation=settings["activation"], source=path)
 
 
 class PolicyAgent(BaseAgent):
@@ -77,12 +80,15 @@ class PolicyAgent(BaseAgent):
             raise ConfigError(f"agent {self.name!r} needs path= the .zip of a policy trained "
                               f"by `riskmpc train-rl --algo {self.algo}` (OUT/best_model.zip)")
         self.policy_path = Path(self.config.path) if self.config.path is not None else shipped_policy_path()
-        if not self.policy_path.is_file():
-            raise ValueError(f"no policy file at {self.policy_path}; give path= an SB3 .zip "
-                             "written by `riskmpc train-rl`")
+        if not self.policy_path.is_file():  # a ConfigError: bad input, refused before a run
+            raise ConfigError(f"agent 'sac': path: no policy file at {self.policy_path}; give "
+                              "path= an SB3 .zip written by `riskmpc train-rl`")
         stat = self.policy_path.stat()
-        self._actor = _load_actor(str(self.policy_path.resolve()), stat.st_mtime_ns, stat.st_size,
-                                  self.algo)
+        try:
+            self._actor = _load_actor(str(self.policy_path.resolve()), stat.st_mtime_ns,
+                                      stat.st_size, self.algo)
+        except ValueError as exc:
+            raise ConfigError(f"agent {self.name!r}: path: {exc}") from None
         self._rng = np.random.default_rng()
 
     def _reset(self, observation: NDArray[np.float64], seed: int | None) -> None:
