@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-from riskmpc.evaluation.statistics import holm
+from riskmpc.evaluation.statistics import holm, mean_interval
 from riskmpc.evaluation.store import ResultsStore
 from riskmpc.evaluation.summary import common_episodes, metric_values, oracle_agent
 
@@ -85,6 +85,8 @@ def cell_rows(folder: Path) -> list[dict]:
                 for metric in ("safe", "success"):
                     a, b = arr(agent, metric), arr(other, metric)
                     row[f"{metric}_minus_{tag}"] = float(np.mean(a - b))
+                    ci = mean_interval(a - b, "continuous", -1.0, 1.0)
+                    row[f"{metric}_minus_{tag}_ci"] = f"[{ci.low:+.2f}, {ci.high:+.2f}]"
                     # learner better than the other (vs nominal) / the other better (vs oracle)
                     p, n = sign_test(a, b) if tag == "nominal" else sign_test(b, a)
                     row[f"p_{metric}_{tag}"], row[f"discordant_{metric}_{tag}"] = p, n
@@ -125,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                               ("p_holm_safe_oracle", "less safe than the oracle"),
                               ("p_holm_success_oracle", "succeeds less than the oracle")):
                 if key in r and r[key] < ALPHA:
-                    marks.append(f"{word} (p_holm = {r[key]:.3g})")
+                    metric, other = key.split("_")[2], key.split("_")[3]
+                    diff = f"{metric}_minus_{other}"
+                    marks.append(f"{word} by {r[diff]:+.2f} {r[diff + '_ci']} (p_holm = {r[key]:.3g})")
                 disc = r.get(key.replace("p_holm_", "discordant_"))
                 if disc is not None and disc < need and "nominal" in key and r["agent"] != "nominal":
                     marks.append(f"underpowered for {key.split('_')[2]} ({disc} discordant pairs)")
