@@ -453,7 +453,7 @@ def test_bad_agent_tables_are_rejected_when_read(plugins, agents, tables, messag
 
 def test_preset_sources(tmp_path):
     with pytest.raises(PresetError,
-                       match=r"unknown preset 'papr'; give one of \['default', 'outside', 'paper', 'payload', 'track'\]"):
+                       match=r"unknown preset 'papr'; give one of \['default', 'outside', 'paper', 'payload', 'safe', 'track'\]"):
         read_preset("papr")
     with pytest.raises(PresetError, match="does not exist"):
         read_preset(str(tmp_path / "none.toml"))
