@@ -59,7 +59,7 @@ class Region(Protocol):
 class Diagnostics(TypedDict, total=False):
     """What ``agent.diagnostics()`` may report after each ``act`` (every key optional).
 
-    Recorded per step in the trajectory (see ``riskmpc.evaluation.trajectory``):
+    Recorded per step in the trajectory (see ``riskmpc.evaluation.results.trajectory``):
     ``estimate``, ``estimate_low``, ``estimate_high``, ``ambiguity_low``,
     ``ambiguity_high``, ``radius``, ``solve_time``, ``iterations``, ``solver_failures``,
     ``ess``, ``degenerate``, ``misspecified``. Read once, after the last step:

@@ -2,7 +2,7 @@
 
 Both are measured in the same run, single process, through ``gym.make`` (with its
 wrappers) and unwrapped; each figure is the median of ``--repeats`` timed runs. A thin
-wrapper of :func:`riskmpc.evaluation.bench.env_throughput` (also ``riskmpc bench``).
+wrapper of :func:`riskmpc.evaluation.run.bench.env_throughput` (also ``riskmpc bench``).
 
     python benchmarks/bench_env.py [--steps 20000] [--repeats 7] [--json out.json]
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from riskmpc.evaluation.bench import env_table, env_throughput, machine
+from riskmpc.evaluation.run.bench import env_table, env_throughput, machine
 
 
 def main() -> None:

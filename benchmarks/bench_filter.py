@@ -29,7 +29,7 @@ import numpy as np
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import AmbiguitySet, ParticleFilter, credible_region
-from riskmpc.evaluation.rollout import PolicyAgent, Transitions, run_episode
+from riskmpc.evaluation.run.rollout import PolicyAgent, Transitions, run_episode
 
 HERE = Path(__file__).resolve().parent
 SIZES = (100, 300, 1000, 3000, 10_000, 30_000, 100_000)

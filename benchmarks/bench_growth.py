@@ -153,8 +153,8 @@ def step_breakdown(presets: list[str]) -> list[dict]:
     The times are the harness's ``act`` wall times and the agent-reported ``solve_time``;
     the first step (warm-up) is left out.
     """
-    from riskmpc.evaluation.episode import run_task, tasks_for
-    from riskmpc.evaluation.presets import load_run_config
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
+    from riskmpc.evaluation.config.presets import load_run_config
 
     rows = []
     for preset in presets:

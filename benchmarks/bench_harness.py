@@ -3,7 +3,7 @@
 For 1 and 2 worker processes (process backend) it runs a preset into a temporary folder
 and prints, as medians over ``--repeats``:
 
-- episodes/minute of the run (wall time of :func:`riskmpc.evaluation.runner.evaluate`,
+- episodes/minute of the run (wall time of :func:`riskmpc.evaluation.run.runner.evaluate`,
   each run in a fresh process, fork server and worker start-up included);
 - harness overhead = 1 - (sum over episodes of the time in ``agent.act`` and
   ``env.step``) / (workers * wall): everything else (agent construction, recording,
@@ -31,10 +31,10 @@ import threading
 import time
 from pathlib import Path
 
-from riskmpc.evaluation.presets import load_run_config
-from riskmpc.evaluation.report import write_report
-from riskmpc.evaluation.runner import evaluate
-from riskmpc.evaluation.store import ResultsStore
+from riskmpc.evaluation.config.presets import load_run_config
+from riskmpc.evaluation.report.report import write_report
+from riskmpc.evaluation.run.runner import evaluate
+from riskmpc.evaluation.results.store import ResultsStore
 
 
 class PeakMemory:

@@ -1,7 +1,7 @@
 """Wall time of one control step per MPC agent, and how it grows with N and scenarios.
 
 One control step = filter update + scenarios / ambiguity set + solve (what ``act`` does),
-timed in closed loop on the episodes of a preset (``riskmpc.evaluation.bench``: the
+timed in closed loop on the episodes of a preset (``riskmpc.evaluation.run.bench``: the
 preset's plant, seeds and agent configs, one untimed warm-up episode per agent), single
 process, single-threaded BLAS. Prints median / p95 / p99 / max [ms] and the thread CPU
 median per agent, then with ``--sweep`` the risk-averse step against the horizon N and
@@ -27,8 +27,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 import argparse
 
 from riskmpc.agents.mpc import lbfgsb
-from riskmpc.evaluation.bench import agent_table, bench_agents, step_stats, step_times
-from riskmpc.evaluation.presets import load_run_config
+from riskmpc.evaluation.run.bench import agent_table, bench_agents, step_stats, step_times
+from riskmpc.evaluation.config.presets import load_run_config
 
 SWEEPS = (("horizon", (5, 10, 15, 20, 30)), ("n_scenarios", (1, 4, 9, 16, 25)))
 

@@ -23,7 +23,7 @@ import riskmpc.envs
 from riskmpc.agents import make_agent
 from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.policy_archive import build_sac_policy, force_space, read_policy_state
-from riskmpc.evaluation.rollout import run_episode
+from riskmpc.evaluation.run.rollout import run_episode
 
 
 def per_call_ms(fn: Callable[[np.ndarray], object], states: np.ndarray, repeats: int) -> float:

@@ -35,7 +35,7 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents import make_agent
 from riskmpc.agents.estimation import AmbiguitySet, GridPosterior, ParticleFilter
 from riskmpc.envs.model import CartPoleModel
-from riskmpc.evaluation.rollout import PolicyAgent, Transitions, run_episode
+from riskmpc.evaluation.run.rollout import PolicyAgent, Transitions, run_episode
 
 HERE = Path(__file__).resolve().parent
 MODEL = CartPoleModel()

@@ -3,11 +3,11 @@
 Both controllers (the registered agents ``risk-averse`` and ``risk-averse-ipopt``) get the
 preset's ``risk-averse`` config and run through the harness's ``run_task``, so episode i
 has the same true theta, env seed (noise) and agent seed (estimator) for both
-(``riskmpc.evaluation.seeding``). The episodes alternate between the two controllers, so
+(``riskmpc.evaluation.config.seeding``). The episodes alternate between the two controllers, so
 machine load affects both alike; one untimed warm-up episode of each comes first (numba
 compilation, CasADi's NLP build). Prints the per-step wall time of ``act`` (median, p95)
 of each and their ratio, the harness's closed-loop metrics of both and the paired
-Wilcoxon signed-rank tests (``riskmpc.evaluation.summary``; differences are ours - peer);
+Wilcoxon signed-rank tests (``riskmpc.evaluation.analysis.summary``; differences are ours - peer);
 saves JSON after every episode (the harness's records, each with its
 per-step ``act_time`` [s]).
 
@@ -31,11 +31,11 @@ from typing import Any
 import numpy as np
 
 from riskmpc.agents.mpc.peer_casadi import HESSIANS, RiskAverseIpoptMPC
-from riskmpc.evaluation.bench import machine, step_stats
-from riskmpc.evaluation.episode import run_task, tasks_for
-from riskmpc.evaluation.presets import RunConfig, load_run_config
-from riskmpc.evaluation.report import format_table
-from riskmpc.evaluation.summary import metric_values, paired_tests, summarise
+from riskmpc.evaluation.run.bench import machine, step_stats
+from riskmpc.evaluation.run.episode import run_task, tasks_for
+from riskmpc.evaluation.config.presets import RunConfig, load_run_config
+from riskmpc.evaluation.report.report import format_table
+from riskmpc.evaluation.analysis.summary import metric_values, paired_tests, summarise
 
 AGENTS = ("risk-averse", "risk-averse-ipopt")
 METRICS = ("total_cost", "tracking_error", "violations", "success", "solver_failures")

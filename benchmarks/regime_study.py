@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-from riskmpc.evaluation.statistics import holm, mean_interval
-from riskmpc.evaluation.store import ResultsStore
-from riskmpc.evaluation.summary import common_episodes, metric_values, oracle_agent
+from riskmpc.evaluation.analysis.statistics import holm, mean_interval
+from riskmpc.evaluation.results.store import ResultsStore
+from riskmpc.evaluation.analysis.summary import common_episodes, metric_values, oracle_agent
 
 ALPHA = 0.05
 SEPARATES = (0.9, 0.8)  # the oracle safe in >= 90 %, nominal in < 80 %

@@ -55,9 +55,9 @@ from pathlib import Path
 import numpy as np
 import stress_inputs
 
-from riskmpc.evaluation.metrics import METRICS
-from riskmpc.evaluation.store import ResultsStore
-from riskmpc.evaluation.trajectory import Trajectory
+from riskmpc.evaluation.analysis.metrics import METRICS
+from riskmpc.evaluation.results.store import ResultsStore
+from riskmpc.evaluation.results.trajectory import Trajectory
 
 RUN = ["default", "--agents", "random,nominal,risk-averse", "--episodes", "4", "--workers",
        "2", "--no-figures", "--no-progress"]

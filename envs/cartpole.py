@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from riskmpc.envs.dynamics import rk4_step_scalar
 from riskmpc.envs.inputs import as_params, as_seed, reset_options
-from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, _positive
+from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, check_positive
 
 if TYPE_CHECKING:
     from riskmpc.envs.rendering import CartPoleRenderer
@@ -279,7 +279,7 @@ class TaskSettings:
               param_schedule: Any = None, model: CartPoleModel | None = None) -> TaskSettings:
         """The constructor's arguments checked (``ValueError`` naming the bad one)."""
         if force_limit is not None:
-            force_limit = _positive("force_limit", force_limit)
+            force_limit = check_positive("force_limit", force_limit)
         overrides: dict[str, Any]  # the model's keyword arguments that were given
         overrides = {k: v for k, v in (("mass_bounds", mass_bounds),
                                        ("length_bounds", length_bounds),

@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from riskmpc.envs import dynamics
 
 
-def _positive(name: str, value: float) -> float:
+def check_positive(name: str, value: float) -> float:
     if isinstance(value, bool):
         raise ValueError(f"{name} must be a finite positive number, got {value!r}")
     try:
@@ -49,8 +49,8 @@ class CartPoleParams:
     length: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "mass", _positive("mass", self.mass))
-        object.__setattr__(self, "length", _positive("length", self.length))
+        object.__setattr__(self, "mass", check_positive("mass", self.mass))
+        object.__setattr__(self, "length", check_positive("length", self.length))
 
     def as_array(self) -> NDArray[np.float64]:
         """``theta`` as an array of shape ``(2,)``: ``[m, l]``."""
@@ -154,9 +154,9 @@ class CartPoleModel:
 
     def __post_init__(self) -> None:
         for name in ("cart_mass", "gravity", "dt", "force_bound"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+            object.__setattr__(self, name, check_positive(name, getattr(self, name)))
         if self.track_limit is not None:
-            object.__setattr__(self, "track_limit", _positive("track_limit", self.track_limit))
+            object.__setattr__(self, "track_limit", check_positive("track_limit", self.track_limit))
         noise = float(self.noise_std)
         if not math.isfinite(noise) or noise < 0.0:
             raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std!r}")

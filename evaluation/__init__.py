@@ -5,14 +5,13 @@
     result = evaluate(config, Path("runs/paper-10"), backend="process")
     print(write_report(result.out))
 
-Modules: ``presets`` (run configs, TOML), ``seeding`` (common random numbers),
-``rollout`` (the one episode loop), ``agent_builder`` (how the harness builds agents),
-``episode`` (one (agent, episode) task), ``trajectory`` and ``metrics`` (what an episode
-records and scores), ``backends`` (serial / process / dask; ``workers`` and ``lifeline``:
-the process pool), ``store`` (the results folder), ``interrupts`` (SIGINT, SIGTERM),
-``runner`` (:func:`evaluate`), ``summary``, ``plots``, ``report`` and ``replay``, ``logs``
-(messages and progress) and the ``cli_*`` subcommands. Names below are imported on first
-use, so ``riskmpc agents`` stays quick to start.
+Sub-packages by role, their imports pointing one way (``tests/test_layering.py``):
+``config`` (presets, overrides, the agents a preset selects and how they are built,
+seeds) <- ``results`` (the results folder, trajectories, provenance) <- ``analysis``
+(metrics, summaries, statistics, claims) <- ``run`` (the episode loop, tasks, backends,
+workers, runner) and ``report`` (tables, figures, replay) <- ``studies`` (sweeps) <-
+``commands`` (the CLI's subcommands; ``cli`` is the entry). Names below are imported on
+first use, so ``riskmpc agents`` stays quick to start.
 """
 
 from __future__ import annotations
@@ -20,13 +19,15 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-_EXPORTS = {"evaluate": "runner", "RunResult": "runner",
-            "load_run_config": "presets", "parse_run_config": "presets",
-            "RunConfig": "presets", "EnvSpec": "presets", "PresetError": "presets",
-            "write_report": "report", "ResultsStore": "store", "StoreError": "store",
-            "episode_seeds": "seeding", "METRICS": "metrics", "episode_metrics": "metrics",
-            "Trajectory": "trajectory", "run_task": "episode", "Task": "episode",
-            "run_episode": "rollout", "Step": "rollout"}
+_EXPORTS = {"evaluate": "run.runner", "RunResult": "run.runner",
+            "load_run_config": "config.presets", "parse_run_config": "config.presets",
+            "RunConfig": "config.presets", "EnvSpec": "config.presets",
+            "PresetError": "config.presets", "write_report": "report.report",
+            "ResultsStore": "results.store", "StoreError": "results.store",
+            "episode_seeds": "config.seeding", "METRICS": "analysis.metrics",
+            "episode_metrics": "analysis.metrics", "Trajectory": "results.trajectory",
+            "run_task": "run.episode", "Task": "run.episode", "run_episode": "run.rollout",
+            "Step": "run.rollout"}
 
 __all__ = sorted(_EXPORTS)
 

@@ -11,16 +11,16 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from riskmpc.evaluation import logs
-from riskmpc.evaluation.interrupts import exit_code, handling_signals, signal_name
+from riskmpc.evaluation.run import logs
+from riskmpc.evaluation.run.interrupts import exit_code, handling_signals, signal_name
 
-SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.cli_agents",
-                                     "riskmpc.evaluation.cli_evaluate",
-                                     "riskmpc.evaluation.cli_sweep",
-                                     "riskmpc.evaluation.cli_report",
-                                     "riskmpc.evaluation.cli_train_rl",
-                                     "riskmpc.evaluation.cli_bench",
-                                     "riskmpc.evaluation.cli_replay")
+SUBCOMMAND_MODULES: tuple[str, ...] = ("riskmpc.evaluation.commands.agents",
+                                     "riskmpc.evaluation.commands.evaluate",
+                                     "riskmpc.evaluation.commands.sweep",
+                                     "riskmpc.evaluation.commands.report",
+                                     "riskmpc.evaluation.commands.train_rl",
+                                     "riskmpc.evaluation.commands.bench",
+                                     "riskmpc.evaluation.commands.replay")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``riskmpc`` console script; returns the exit code.
 
     SIGINT and SIGTERM stop any command with one line and exit code 130 or 143 (see
-    :mod:`riskmpc.evaluation.interrupts`), whenever they arrive, start-up included.
+    :mod:`riskmpc.evaluation.run.interrupts`), whenever they arrive, start-up included.
     """
     with handling_signals():
         try:

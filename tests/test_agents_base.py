@@ -145,7 +145,7 @@ def test_traits_are_read_in_one_place_and_checked():
 @pytest.mark.parametrize("name", ["nominal", "risk-averse", "oracle", "sac", "random"])
 def test_shipped_agents_report_only_keys_of_the_diagnostics_schema(name):
     from riskmpc.agents import Diagnostics
-    from riskmpc.evaluation.trajectory import SCALAR_DIAGNOSTICS, VECTOR_DIAGNOSTICS
+    from riskmpc.evaluation.results.trajectory import SCALAR_DIAGNOSTICS, VECTOR_DIAGNOSTICS
 
     schema = set(Diagnostics.__annotations__)
     assert set(VECTOR_DIAGNOSTICS) | set(SCALAR_DIAGNOSTICS) <= schema  # what the harness records

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from riskmpc.evaluation.bench import step_stats
+from riskmpc.evaluation.run.bench import step_stats
 from riskmpc.evaluation.cli import main
 
 

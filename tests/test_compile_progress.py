@@ -14,9 +14,9 @@ import uuid
 import numpy as np
 import pytest
 
-from riskmpc.evaluation import warmup
-from riskmpc.evaluation.episode import Task, run_task
-from riskmpc.evaluation.presets import EnvSpec
+from riskmpc.evaluation.run import warmup
+from riskmpc.evaluation.run.episode import Task, run_task
+from riskmpc.evaluation.config.presets import EnvSpec
 
 SOURCE = '''
 import numba
@@ -103,7 +103,7 @@ def test_a_plugin_is_not_warmed_up_its_compile_stays_out_of_act_time(plugin_task
 
 def test_the_printed_table_gives_durations_in_human_units(tmp_path, monkeypatch, capsys):
     from riskmpc.evaluation.cli import main
-    from riskmpc.evaluation.report_tables import fmt_seconds
+    from riskmpc.evaluation.report.tables import fmt_seconds
 
     assert [fmt_seconds(x) for x in (9.363e-05, 0.0123, 1.5, 1.48e-08, 0.0, float("nan"))] == [
         "0.0936 ms", "12.3 ms", "1.5 s", "0.0148 us", "0 ms", "n/a"]

@@ -126,7 +126,7 @@ def test_system_exit_at_import_fails_the_plugin_alone(site):
 
 def test_keyboard_interrupt_of_a_plugin_fails_it_only_in_a_worker(monkeypatch):
     from riskmpc.agents.registry import is_interrupt
-    from riskmpc.evaluation import workers
+    from riskmpc.evaluation.run import workers
 
     assert is_interrupt(KeyboardInterrupt()) and not is_interrupt(SystemExit(1))
     monkeypatch.setattr("multiprocessing.parent_process", lambda: object())  # as in a worker
@@ -137,10 +137,10 @@ def test_keyboard_interrupt_of_a_plugin_fails_it_only_in_a_worker(monkeypatch):
 
 # --- the pool ---------------------------------------------------------------------------
 def test_the_pool_takes_few_tasks_ahead():
-    from riskmpc.evaluation.backends import fork_context
-    from riskmpc.evaluation.episode import iter_tasks
-    from riskmpc.evaluation.presets import parse_run_config
-    from riskmpc.evaluation.workers import DEPTH, run_pool
+    from riskmpc.evaluation.run.backends import fork_context
+    from riskmpc.evaluation.run.episode import iter_tasks
+    from riskmpc.evaluation.config.presets import parse_run_config
+    from riskmpc.evaluation.run.workers import DEPTH, run_pool
 
     config, _ = parse_run_config("t", {"episodes": 40, "max_steps": 5, "agents": ["random"]})
     taken = []
@@ -211,7 +211,7 @@ def test_ctrl_c_during_start_up_is_one_line(site, delay):
 
 
 def test_lifeline_exits_a_process_whose_parent_is_already_gone():
-    code = ("from riskmpc.evaluation.lifeline import die_with_parent; die_with_parent(1); "
+    code = ("from riskmpc.evaluation.run.lifeline import die_with_parent; die_with_parent(1); "
             "print('alive')")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 1 and res.stdout == ""
@@ -252,7 +252,7 @@ def test_out_naming_a_file_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys)
 
 def test_a_full_disk_during_the_run_exits_3_and_resume_completes(tmp_path, monkeypatch,
                                                                  capsys):
-    from riskmpc.evaluation.store import ResultsStore
+    from riskmpc.evaluation.results.store import ResultsStore
 
     monkeypatch.chdir(tmp_path)
     original = ResultsStore.add

@@ -208,8 +208,8 @@ def test_fisher_information_of_a_whole_trajectory_at_once_equals_step_by_step():
 def test_episode_metrics_report_the_crlb_of_the_least_informed_direction():
     """The harness's identifiability metrics: inf (null in results.jsonl) for a pole that
     hangs at rest (no information), the CRLB of the episode's data otherwise."""
-    from riskmpc.evaluation.metrics import episode_metrics
-    from riskmpc.evaluation.trajectory import TrajectoryRecorder
+    from riskmpc.evaluation.analysis.metrics import episode_metrics
+    from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
 
     model, xs, us = record(9, TRUTH, 40)
     rest = TrajectoryRecorder(np.zeros(4), np.asarray(TRUTH))

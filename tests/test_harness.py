@@ -19,17 +19,17 @@ import pytest
 from scipy import stats
 
 from riskmpc.envs.model import CartPoleModel
-from riskmpc.evaluation import metrics as M
-from riskmpc.evaluation.episode import run_task, tasks_for
-from riskmpc.evaluation.agent_builder import check_agents
-from riskmpc.evaluation.presets import (PresetError, load_run_config, parse_run_config,
+from riskmpc.evaluation.analysis import metrics as M
+from riskmpc.evaluation.run.episode import run_task, tasks_for
+from riskmpc.evaluation.config.agent_builder import check_agents
+from riskmpc.evaluation.config.presets import (PresetError, load_run_config, parse_run_config,
                                         read_preset)
-from riskmpc.evaluation.report import write_report
-from riskmpc.evaluation.runner import evaluate
-from riskmpc.evaluation.seeding import episode_seeds
-from riskmpc.evaluation.store import ResultsStore, StoreError, strict_json
-from riskmpc.evaluation.summary import describe, metric_values, paired_tests, summarise
-from riskmpc.evaluation.trajectory import Trajectory, TrajectoryRecorder
+from riskmpc.evaluation.report.report import write_report
+from riskmpc.evaluation.run.runner import evaluate
+from riskmpc.evaluation.config.seeding import episode_seeds
+from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_json
+from riskmpc.evaluation.analysis.summary import describe, metric_values, paired_tests, summarise
+from riskmpc.evaluation.results.trajectory import Trajectory, TrajectoryRecorder
 
 TESTS = Path(__file__).parent
 
@@ -369,7 +369,7 @@ def test_dask_local_cluster_is_bit_identical(plugins, tmp_path):
 
 
 def test_backend_arguments_are_checked():
-    from riskmpc.evaluation.backends import run_tasks
+    from riskmpc.evaluation.run.backends import run_tasks
 
     with pytest.raises(ValueError, match="choose one of"):
         run_tasks([], "threads")
@@ -469,7 +469,7 @@ def test_preset_sources(tmp_path):
 
 
 def test_shipped_presets():
-    from riskmpc.evaluation.provenance import resolved_agent_config
+    from riskmpc.evaluation.results.provenance import resolved_agent_config
 
     config, _ = load_run_config("default")
     assert config.episodes == 50 and config.max_steps == 100
@@ -567,7 +567,7 @@ def test_report_writes_tables_and_figures(plugins, tmp_path):
 
 def test_package_exports_the_harness_lazily():
     import riskmpc.evaluation as evaluation
-    from riskmpc.evaluation import runner
+    from riskmpc.evaluation.run import runner
 
     assert evaluation.evaluate is runner.evaluate and "write_report" in evaluation.__all__
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
@@ -577,7 +577,8 @@ def test_package_exports_the_harness_lazily():
 def test_fork_server_preload_loads_agents_and_ignores_failures(monkeypatch):
     import importlib
 
-    from riskmpc.evaluation import agent_builder, warmup
+    from riskmpc.evaluation.config import agent_builder
+    from riskmpc.evaluation.run import warmup
 
     agent_builder.agent_class.cache_clear()
     monkeypatch.setenv(warmup.VARIABLE, "random,no-such-agent,,")

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from riskmpc.evaluation.cli import main
-from riskmpc.evaluation.presets import PresetError, parse_run_config
-from riskmpc.evaluation.store import ResultsStore, TrajectoryError, lock_folder
-from riskmpc.evaluation.time_limit import EpisodeTimeout, call_with_limit
+from riskmpc.evaluation.config.presets import PresetError, parse_run_config
+from riskmpc.evaluation.results.store import ResultsStore, TrajectoryError, lock_folder
+from riskmpc.evaluation.run.time_limit import EpisodeTimeout, call_with_limit
 
 TESTS = Path(__file__).parent
 TINY = 'episodes = 2\nmax_steps = 5\nagents = ["random"]\n'
@@ -369,7 +369,8 @@ def test_env_reset_options_of_the_wrong_type_name_the_option(options, message):
 # --- item 7: the command is recorded before the first episode --------------------------------
 @pytest.mark.parametrize("command", ["evaluate", "sweep"])
 def test_command_txt_is_written_before_the_first_episode(folder, monkeypatch, capsys, command):
-    from riskmpc.evaluation import runner, sweep
+    from riskmpc.evaluation.run import runner
+    from riskmpc.evaluation.studies import sweep
 
     seen = []
 

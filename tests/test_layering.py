@@ -54,10 +54,10 @@ def _is_within(name: str, package: str) -> bool:
 
 def test_the_scanner_sees_lazy_relative_and_dynamic_imports():
     source = ("def f():\n    from riskmpc.evaluation import metrics\n"
-              "import importlib\nimportlib.import_module('riskmpc.evaluation.store')\n"
+              "import importlib\nimportlib.import_module('riskmpc.evaluation.results.store')\n"
               "from ..evaluation import trajectory\n")
     names = [n for _, n in imported_modules(source, "riskmpc.agents.x")]
-    assert "riskmpc.evaluation" in names and "riskmpc.evaluation.store" in names
+    assert "riskmpc.evaluation" in names and "riskmpc.evaluation.results.store" in names
     assert "riskmpc.evaluation.trajectory" in names
     assert [n for _, n in imported_modules("from . import y\n", "riskmpc.agents",
                                            is_package=True)][0] == "riskmpc.agents"

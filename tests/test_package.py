@@ -39,7 +39,7 @@ def test_wheel_holds_only_the_riskmpc_namespace(tmp_path):
     assert tops == {"riskmpc", next(t for t in tops if t.endswith(".dist-info"))}
     assert "riskmpc/envs/cartpole.py" in names and "riskmpc/agents/registry.py" in names
     # the data a non-editable install needs: presets and the shipped SAC policy
-    assert {"riskmpc/evaluation/presets/default.toml", "riskmpc/evaluation/presets/paper.toml",
+    assert {"riskmpc/evaluation/config/presets/default.toml", "riskmpc/evaluation/config/presets/paper.toml",
             "riskmpc/agents/rl/policies/sac_hidden_cartpole.zip"} <= set(names)
     assert not any(n.startswith("riskmpc/tests") for n in names)
 

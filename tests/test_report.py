@@ -14,18 +14,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from riskmpc.evaluation import claims as C
-from riskmpc.evaluation import metrics as M
-from riskmpc.evaluation import provenance, style
+from riskmpc.evaluation.analysis import claims as C
+from riskmpc.evaluation.analysis import metrics as M
+from riskmpc.evaluation.report import style
+from riskmpc.evaluation.results import provenance
 from riskmpc.evaluation.cli import main
-from riskmpc.evaluation.metrics import METRICS
-from riskmpc.evaluation.presets import parse_run_config
-from riskmpc.evaluation.statistics import (holm, median_interval,
+from riskmpc.evaluation.analysis.metrics import METRICS
+from riskmpc.evaluation.config.presets import parse_run_config
+from riskmpc.evaluation.analysis.statistics import (holm, median_interval,
                                            spread_greater_paired)
-from riskmpc.evaluation.seeding import episode_seeds
-from riskmpc.evaluation.store import ResultsStore, write_atomic
-from riskmpc.evaluation.summary import describe
-from riskmpc.evaluation.trajectory import TrajectoryRecorder
+from riskmpc.evaluation.config.seeding import episode_seeds
+from riskmpc.evaluation.results.store import ResultsStore, write_atomic
+from riskmpc.evaluation.analysis.summary import describe
+from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
 
 
 # --- intervals ---------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from riskmpc.agents import Agent, ConfigError, make_agent
 from riskmpc.agents.rl.agent import shipped_policy_path
 from riskmpc.agents.rl.features import PolicyFeatures, TrainingCost, policy_features
 from riskmpc.agents.rl.training import make_training_env
-from riskmpc.evaluation.policy_episodes import evaluate_episodes
+from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
 from riskmpc.envs import CartPoleModel
 from riskmpc.evaluation.cli import main
 

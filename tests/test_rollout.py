@@ -1,4 +1,4 @@
-"""The one episode loop (:mod:`riskmpc.evaluation.rollout`): what observers see, and that
+"""The one episode loop (:mod:`riskmpc.evaluation.run.rollout`): what observers see, and that
 the harness, ``riskmpc bench``, the policy evaluation and the benchmark scripts all run
 their episodes through it."""
 
@@ -12,11 +12,11 @@ import numpy as np
 
 import riskmpc.envs
 from riskmpc.agents import make_agent
-from riskmpc.evaluation.bench import timed_episode
-from riskmpc.evaluation.episode import build_task_agent, run_task, start_episode, tasks_for
-from riskmpc.evaluation.policy_episodes import evaluate_episodes
-from riskmpc.evaluation.presets import load_run_config
-from riskmpc.evaluation.rollout import PolicyAgent, Transitions, run_episode
+from riskmpc.evaluation.run.bench import timed_episode
+from riskmpc.evaluation.run.episode import build_task_agent, run_task, start_episode, tasks_for
+from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
+from riskmpc.evaluation.config.presets import load_run_config
+from riskmpc.evaluation.run.rollout import PolicyAgent, Transitions, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from riskmpc.evaluation.cli import main
-from riskmpc.evaluation.cli_evaluate import default_out
+from riskmpc.evaluation.commands.evaluate import default_out
 
 TINY = 'episodes = 3\nmax_steps = 5\nagents = ["random"]\n'
 EVALUATE = ["evaluate", "--backend", "serial", "--no-progress", "--no-figures"]

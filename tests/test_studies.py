@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from riskmpc.evaluation.cli import main
-from riskmpc.evaluation.presets import PresetError, load_run_config, parse_run_config
-from riskmpc.evaluation.store import ResultsStore
+from riskmpc.evaluation.config.presets import PresetError, load_run_config, parse_run_config
+from riskmpc.evaluation.results.store import ResultsStore
 
 TESTS = Path(__file__).parent
 PUSH = '''

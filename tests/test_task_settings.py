@@ -15,7 +15,7 @@ from riskmpc.agents import make_agent
 from riskmpc.agents.estimation import MisspecificationTest
 from riskmpc.agents.estimation.misspecification import threshold
 from riskmpc.envs import ENV_ID, CartPoleModel
-from riskmpc.evaluation.presets import PresetError, parse_run_config
+from riskmpc.evaluation.config.presets import PresetError, parse_run_config
 
 
 def make(**kwargs) -> gym.Env:
@@ -147,9 +147,9 @@ def test_presets_take_the_task_settings_and_check_them():
 
 
 def test_a_recorded_episode_follows_the_schedule_and_so_do_its_errors(tmp_path):
-    from riskmpc.evaluation.episode import run_task, tasks_for
-    from riskmpc.evaluation.metrics import estimation_errors
-    from riskmpc.evaluation.trajectory import Trajectory
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
+    from riskmpc.evaluation.analysis.metrics import estimation_errors
+    from riskmpc.evaluation.results.trajectory import Trajectory
 
     raw = {"agents": ["nominal"], "episodes": 1, "max_steps": 20,
            "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.6]]]}}
@@ -172,8 +172,8 @@ def test_coverage_and_the_crlb_of_a_scheduled_episode_use_each_step_s_theta():
     """ambiguity_coverage asks for the theta in force at each step; the Fisher information
     takes each transition at the theta it was simulated with."""
     from riskmpc.agents.estimation import FisherInformation
-    from riskmpc.evaluation.episode import run_task, tasks_for
-    from riskmpc.evaluation.metrics import episode_metrics
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
+    from riskmpc.evaluation.analysis.metrics import episode_metrics
 
     raw = {"agents": ["nominal"], "episodes": 1, "max_steps": 20,
            "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.6]]]}}
@@ -299,7 +299,7 @@ def test_after_a_pickup_the_risk_averse_set_holds_the_new_theta_to_the_end(episo
     """The payload preset's pickup (0.2 -> 0.4 kg at 0.5 s, mid swing-up): A_k holds the
     theta in force at every step but the first one or two after the change (before the
     test can tell), then to the end of the episode."""
-    from riskmpc.evaluation.episode import run_task, tasks_for
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
 
     raw = {"agents": ["risk-averse"], "episodes": 2, "max_steps": 60,
            "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.5]]]}}
@@ -313,7 +313,7 @@ def test_after_a_pickup_the_risk_averse_set_holds_the_new_theta_to_the_end(episo
 @pytest.mark.parametrize("name", ["nominal", "risk-averse",
                                   *(pytest.param(n, marks=pytest.mark.slow) for n in ("stochastic", "cvar"))])
 def test_a_learner_recovers_outside_the_prior_and_balances(name):
-    from riskmpc.evaluation.seeding import episode_seeds
+    from riskmpc.evaluation.config.seeding import episode_seeds
 
     settled = 0
     for episode in (0, 1, 2):  # the outside preset's first episodes (8 s, as the preset)

@@ -351,7 +351,7 @@ def test_render_rgb_array_gives_one_frame_per_env():
 
 
 def test_bench_vector_section_on_a_tiny_budget():
-    from riskmpc.evaluation.bench import vector_table, vector_throughput
+    from riskmpc.evaluation.run.bench import vector_table, vector_throughput
 
     figures = vector_throughput(steps=128, repeats=2, sizes=(8, 16))
     labels = ["riskmpc vector N=8", "riskmpc vector N=16", "riskmpc 8 single envs, loop",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from riskmpc.evaluation import provenance
+from riskmpc.evaluation.results import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))

@@ -9,7 +9,7 @@ reward per episode, as rl-zoo writes them).
 
 This module does not know the evaluation harness: the caller passes the function that
 scores the policy (an :data:`EvaluateFn`, e.g.
-:func:`riskmpc.evaluation.policy_episodes.evaluate_episodes`).
+:func:`riskmpc.evaluation.run.policy_episodes.evaluate_episodes`).
 """
 
 from __future__ import annotations

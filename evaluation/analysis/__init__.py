@@ -1,0 +1,1 @@
+"""What the results mean: per-episode metrics, summaries, the statistics and the paper's claims. Imports results and config."""

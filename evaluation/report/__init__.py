@@ -1,0 +1,1 @@
+"""The report of a run: tables, figures, replays. Imports analysis, results and config (never run)."""

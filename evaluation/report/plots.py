@@ -1,0 +1,268 @@
+"""The report's figures (PNG, matplotlib from the ``report`` extra).
+
+Each function takes ready data and a path and writes one figure; nothing here reads the
+results folder. ``trajectories`` arguments map an agent name to its episodes'
+:class:`~riskmpc.evaluation.results.trajectory.Trajectory` objects, in episode order. Agents keep
+one colour and order in every figure (:mod:`riskmpc.evaluation.report.style`); the floor agent
+(``random``) is drawn but does not set the scale; an axis is logarithmic when its values
+span more than :data:`LOG_SPAN` (a factor of 100).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from riskmpc.evaluation.analysis.metrics import METRICS, estimation_errors
+from riskmpc.evaluation.report.style import FLOOR_AGENTS, color, ordered
+from riskmpc.evaluation.analysis.summary import Stat
+from riskmpc.evaluation.results.trajectory import Trajectory
+
+PANELS = ("total_cost", "tracking_error", "estimation_error", "violations")
+OUTCOMES = ("success", "upright")
+LOG_SPAN = 100.0
+
+
+def figure(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
+    """A matplotlib ``Figure`` (constrained layout) and its ``subplots`` method; an
+    ImportError naming the ``report`` extra without matplotlib."""
+    try:
+        from matplotlib.figure import Figure
+    except ImportError as exc:
+        raise ImportError("figures need the 'report' extra: pip install 'riskmpc[report]'") from exc
+    fig = Figure(*args, **kwargs, layout="constrained")
+    return fig, fig.subplots
+
+
+def save(fig: Any, path: Path) -> None:
+    """Write ``fig`` to the PNG ``path`` atomically (a temporary file, then a rename)."""
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    os.replace(tmp, path)
+
+
+def _wants_log(values: np.ndarray) -> bool:
+    """Whether the finite positive ``values`` span more than :data:`LOG_SPAN`."""
+    v = values[np.isfinite(values) & (values > 0)]
+    return v.size > 1 and float(v.max()) > LOG_SPAN * float(v.min())
+
+
+def _scale_values(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The values that set an axis: those of the non-floor agents (all, if only floors)."""
+    kept = [v for a, v in data.items() if a not in FLOOR_AGENTS and np.isfinite(v).any()]
+    kept = kept or [v for v in data.values() if np.isfinite(v).any()]
+    return np.concatenate(kept) if kept else np.array([])
+
+
+def _distribution_panel(ax: Any, data: dict[str, np.ndarray], metric: str) -> None:
+    """Box (quartiles, whiskers to 1.5 IQR) and every episode as a dot, per agent."""
+    agents = list(data)
+    rng = np.random.default_rng(0)  # jitter only: the same picture every time
+    scale = _scale_values(data)
+    log = _wants_log(scale)
+    for i, agent in enumerate(agents):
+        v = data[agent][np.isfinite(data[agent])]
+        if log and v.size and not np.any(v > 0):
+            v = v[:0]
+            note = "all 0"  # e.g. the oracle's estimation error: no place on a log axis
+        else:
+            v, note = (v[v > 0] if log else v), "n/a"
+        if not v.size:
+            ax.text(i, 0.5, note, ha="center", va="center", fontsize=8, rotation=90,
+                    transform=ax.get_xaxis_transform())
+            continue
+        ax.boxplot([v], positions=[i], widths=0.55, showfliers=False, patch_artist=True,
+                   boxprops={"facecolor": color(agent), "alpha": 0.3},
+                   medianprops={"color": "k"})
+        ax.scatter(i + rng.uniform(-0.18, 0.18, v.size), v, s=9, color=color(agent),
+                   alpha=0.75, zorder=3, linewidths=0)
+    if log:
+        ax.set_yscale("log")
+    finite = scale[np.isfinite(scale) & ((scale > 0) if log else True)]
+    if finite.size:
+        lo, hi = float(finite.min()), float(finite.max())
+        if log:
+            ax.set_ylim(lo / 1.5, hi * 1.5)
+        else:
+            pad = 0.08 * (hi - lo) or 0.5 * abs(hi) or 1.0
+            ax.set_ylim(max(lo - pad, METRICS[metric].low), hi + pad)
+        _mark_off_scale(ax, data, lo, hi)
+    info = METRICS[metric]
+    ax.set_title(info.label + (" (log)" if log else ""), fontsize=10)
+    if info.unit:
+        ax.set_ylabel(info.unit)
+    counts = {int(np.isfinite(data[a]).sum()) for a in agents}
+    names = agents if len(counts) == 1 else [f"{a} ({np.isfinite(data[a]).sum()})" for a in agents]
+    ax.set_xticks(range(len(agents)), names, rotation=40, ha="right", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def _mark_off_scale(ax: Any, data: dict[str, np.ndarray], bottom: float, top: float) -> None:
+    """Name the median of each floor agent whose median lies outside [bottom, top]."""
+    for i, agent in enumerate(data):
+        v = data[agent][np.isfinite(data[agent])]
+        if agent in FLOOR_AGENTS and v.size and not bottom <= float(np.median(v)) <= top:
+            ax.annotate(f"{agent}\noff scale\nmedian\n{float(np.median(v)):.4g}", (i, 0.5),
+                        xycoords=ax.get_xaxis_transform(), ha="center", va="center", fontsize=7,
+                        color=color(agent),
+                        bbox={"boxstyle": "round", "fc": "white", "ec": color(agent)})
+
+
+def plot_distributions(values: dict[str, dict[str, dict[int, float]]], path: Path,
+                       episodes: set[int], metrics: tuple[str, ...] = PANELS) -> None:
+    """The paper's four metrics per episode: box and strip plot per agent over the
+    ``episodes`` (the common set), one panel per metric; ``values`` as
+    :func:`~riskmpc.evaluation.analysis.summary.metric_values`."""
+    agents = ordered(list(values))
+    fig, subplots = figure(figsize=(3.4 * len(metrics), 4.0))
+    axes = subplots(1, len(metrics), squeeze=False)[0]
+    for ax, metric in zip(axes, metrics):
+        data = {a: np.array([x for e, x in values[a][metric].items() if e in episodes], dtype=float)
+                for a in agents}
+        _distribution_panel(ax, data, metric)
+    floors = sorted(FLOOR_AGENTS & set(agents))
+    fig.suptitle(f"per-episode values over {len(episodes)} common episodes (box: quartiles, "
+                 "dots: episodes; in brackets: episodes with a value, where fewer)"
+                 + (f"; {', '.join(floors)} does not set the scale" if floors else ""),
+                 fontsize=10)
+    save(fig, path)
+
+
+def plot_outcomes(summary: dict[str, dict[str, Stat]], path: Path,
+                  metrics: tuple[str, ...] = OUTCOMES) -> None:
+    """Fraction of episodes per outcome (success, upright) per agent with its 95% Wilson
+    interval, labelled k/n."""
+    agents = ordered(list(summary))
+    fig, subplots = figure(figsize=(max(6.0, 0.9 * len(agents) + 2), 3.8))
+    ax = subplots()
+    markers, offsets = ("o", "s", "^"), np.linspace(-0.15, 0.15, len(metrics))
+    for j, metric in enumerate(metrics):
+        for i, agent in enumerate(agents):
+            s = summary[agent][metric]
+            if not s.n:
+                continue
+            x = i + offsets[j]
+            err = [[s.mean - s.ci_low], [s.ci_high - s.mean]]
+            ax.errorbar(x, s.mean, yerr=err, fmt=markers[j], color=color(agent), capsize=3,
+                        markersize=6, label=METRICS[metric].label if i == 0 else None,
+                        mfc="white" if j else color(agent))
+            ax.annotate(f"{round(s.mean * s.n)}/{s.n}", (x, s.ci_low), xytext=(0, -4),
+                        textcoords="offset points", ha="center", va="top", fontsize=6.5)
+    ax.set_ylim(-0.12, 1.05)
+    ax.set_xticks(range(len(agents)), agents, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("fraction of episodes")
+    ax.set_title("outcomes with 95% Wilson intervals (label: episodes k/n)", fontsize=10)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.grid(axis="y", alpha=0.3)
+    save(fig, path)
+
+
+def _band(series: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median and 10/90% quantiles over axis 0 of ``series (episodes, T)``, NaN-aware."""
+    with np.errstate(all="ignore"):
+        return (np.nanmedian(series, axis=0), np.nanpercentile(series, 10, axis=0),
+                np.nanpercentile(series, 90, axis=0))
+
+
+def _stack(trajs: list[Trajectory], values: Any) -> np.ndarray:
+    length = min(len(values(t)) for t in trajs)
+    return np.array([values(t)[:length] for t in trajs], dtype=float)
+
+
+def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float) -> None:
+    """q(t) per agent: median and 10-90% band over episodes, upright (pi) and the
+    constraint |q| = pi dashed."""
+    agents = ordered(list(trajectories))
+    cols = min(3, len(agents))
+    rows = math.ceil(len(agents) / cols)
+    fig, subplots = figure(figsize=(4.2 * cols, 3.0 * rows))
+    axes = subplots(rows, cols, sharey=True, squeeze=False).ravel()
+    for ax, agent in zip(axes, agents):
+        q = _stack(trajectories[agent], lambda t: t.states[:, 2])
+        med, lo, hi = _band(q)
+        t = dt * np.arange(q.shape[1])
+        ax.fill_between(t, lo, hi, color=color(agent), alpha=0.25, label="10-90%")
+        ax.plot(t, med, color=color(agent), label="median")
+        ax.axhline(math.pi, color="k", ls="--", lw=0.8, label="pi (upright)")
+        ax.axhline(-math.pi, color="k", ls=":", lw=0.8)
+        ax.set_title(f"{agent} (n = {q.shape[0]})")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("q [rad]")
+        ax.grid(alpha=0.3)
+    for ax in axes[len(agents):]:
+        ax.set_visible(False)
+    axes[0].legend(loc="lower right", fontsize=8)
+    save(fig, path)
+
+
+def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
+                   episode: int) -> None:
+    """Estimates of m and l over time with the credible box, against the truth, for one
+    episode: one row per agent that reports an estimate, columns m and l."""
+    agents = [a for a in ordered(list(trajectories))
+              if np.isfinite(trajectories[a].estimate).any()]
+    rows = max(1, len(agents))
+    fig, subplots = figure(figsize=(9, 1.9 * rows + 0.8))
+    axes = subplots(rows, 2, sharex=True, squeeze=False)
+    if not agents:
+        axes[0, 0].text(0.5, 0.5, "no agent reports an estimate", ha="center",
+                        transform=axes[0, 0].transAxes)
+    for i, agent in enumerate(agents):
+        traj = trajectories[agent]
+        t = dt * np.arange(1, len(traj.estimate) + 1)
+        for col, (name, unit) in enumerate((("m", "kg"), ("l", "m"))):
+            ax = axes[i, col]
+            if np.isfinite(traj.estimate_low[:, col]).any():
+                ax.fill_between(t, traj.estimate_low[:, col], traj.estimate_high[:, col],
+                                color=color(agent), alpha=0.25, label="credible box")
+            ax.plot(t, traj.estimate[:, col], color=color(agent), label="estimate")
+            ax.plot(t, traj.theta_path[:, col], color="k", ls="--", lw=1.0, label="true",
+                    drawstyle="steps-pre")  # theta_path[k] holds during step k
+            ax.set_ylabel(f"{agent}\n{name} [{unit}]")
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    axes[0, 0].set_title("pole mass m")
+    axes[0, 1].set_title("pole length l")
+    if agents:
+        axes[0, 1].legend(fontsize=8, loc="upper right")
+    fig.suptitle(f"parameter estimates and credible box, episode {episode}")
+    save(fig, path)
+
+
+def plot_over_time(trajectories: dict[str, list[Trajectory]], path: Path, dt: float,
+                   quantity: str) -> None:
+    """Median and 10-90% band over episodes of ``quantity`` per agent that reports it:
+    ``"radius"`` (ambiguity radius eps_k) or ``"estimation_error"`` (||theta_hat - theta*||)."""
+    getters = {"radius": (lambda t: t.radius, "ambiguity radius eps_k"),
+               "estimation_error": (estimation_errors, "estimation error ||theta_hat - theta*||")}
+    values, label = getters[quantity]
+    fig, subplots = figure(figsize=(8, 4.2))
+    ax = subplots()
+    drawn = []
+    for agent in ordered(list(trajectories)):
+        series = _stack(trajectories[agent], values)
+        if not np.isfinite(series).any() or not np.nanmax(series) > 0:
+            continue  # nothing to draw (an oracle's zero error has no place on a log axis)
+        med, lo, hi = _band(series)
+        drawn.append(med)
+        t = dt * np.arange(1, series.shape[1] + 1)
+        ax.fill_between(t, lo, hi, color=color(agent), alpha=0.2)
+        ax.plot(t, med, color=color(agent), label=agent)
+    if drawn:
+        ax.legend(fontsize=8)
+        if _wants_log(np.concatenate(drawn)):
+            ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, f"no agent reports {quantity}" if quantity != "radius" else
+                "no agent in this run plans over an ambiguity set", transform=ax.transAxes,
+                ha="center")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(label)
+    ax.set_title(f"{label}: median and 10-90% band over episodes")
+    ax.grid(alpha=0.3)
+    save(fig, path)

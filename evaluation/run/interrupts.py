@@ -1,0 +1,57 @@
+"""SIGINT and SIGTERM on the command line: either stops a run cleanly, once.
+
+:func:`handling_signals` makes both raise :class:`Interrupted`, a ``KeyboardInterrupt``,
+so SIGTERM (what ``timeout``, Slurm, systemd and ``docker stop`` send) runs the same
+clean-up as Ctrl-C: the workers are stopped, the finished episodes stay, and the exit
+code is 128 + the signal number (130, 143). The first signal makes the process ignore
+both from then on, to its exit, so a second Ctrl-C can break neither the clean-up, which
+is bounded (:data:`riskmpc.evaluation.run.workers.GRACE`), nor the exit.
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import FrameType
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived; :attr:`signum` says which."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def exit_code(exc: KeyboardInterrupt) -> int:
+    """The shell's code for a process stopped by the signal behind ``exc`` (130 for
+    SIGINT, also for a plain ``KeyboardInterrupt``; 143 for SIGTERM)."""
+    return 128 + getattr(exc, "signum", signal.SIGINT)
+
+
+def signal_name(exc: KeyboardInterrupt) -> str:
+    """``SIGINT`` or ``SIGTERM``."""
+    return signal.Signals(getattr(exc, "signum", signal.SIGINT)).name
+
+
+@contextmanager
+def handling_signals() -> Iterator[None]:
+    """Within the block, SIGINT and SIGTERM raise :class:`Interrupted` (see the module
+    docstring). At its end the previous handlers are restored, unless a signal came:
+    then both stay ignored (the process is on its way out)."""
+    previous = {sig: signal.signal(sig, _interrupt) for sig in SIGNALS}
+    try:
+        yield
+    finally:
+        if signal.getsignal(signal.SIGINT) is _interrupt:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    for sig in SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)  # one clean-up, not interrupted again
+    raise Interrupted(signum)

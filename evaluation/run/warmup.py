@@ -1,0 +1,129 @@
+"""Compiling the numba kernels before the timed episodes, and saying so.
+
+The kernels are compiled once per install (numba's disk cache), on the first run: about a
+minute or two of one core. That run prints one line on stderr with its time, ``riskmpc:
+compiling kernels (first run only)... done in 93.1 s``, and keeps the compile out of
+every recorded ``act_time``, two ways:
+
+- :func:`warm_up` runs each of riskmpc's own agents of the run (its config, the run's env) for
+  :data:`WARMUP_STEPS` untimed, discarded steps before the first episode, or for a whole
+  episode when they compile: in the process backend's fork server (so every worker
+  forked from it inherits the compiled kernels, and they are compiled once, not once per
+  worker) and in this process for the serial backend
+  (:func:`riskmpc.evaluation.run.runner.evaluate`).
+- :class:`~riskmpc.evaluation.run.episode.CompileClock` measures numba's compiles: an episode subtracts what an ``act``
+  spent compiling from that step's ``act_time`` (a kernel the warm-up did not reach, or a
+  Dask worker, which is not warmed up) and records the episode's total as the record's
+  ``compile_time`` [s] (:mod:`riskmpc.evaluation.run.episode`).
+
+The fork server imports this module at its start. If :data:`VARIABLE` is set, it names
+the agents of the run (comma-separated); their classes are loaded here (importing their
+modules once, not in every worker), the tasks of :data:`TASKS_VARIABLE` are warmed up,
+and every worker forked afterwards inherits them. An agent that fails to load or to act is skipped: it fails in its own
+episodes, with its error recorded.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import os
+import pickle
+import sys
+import time
+from collections.abc import Iterator
+
+from riskmpc.evaluation.config.agent_builder import agent_class
+from riskmpc.evaluation.run.episode import (CompileClock, Task, build_task_agent, compile_clock,
+                                        start_episode)
+from riskmpc.evaluation.run.rollout import Step, run_episode
+
+VARIABLE = "RISKMPC_PRELOAD_AGENTS"
+#: the tasks to warm up (:func:`encode_tasks`), one per agent of the run
+TASKS_VARIABLE = "RISKMPC_WARMUP_TASKS"
+#: set (to anything) to warm up without the stderr line (``riskmpc -q``, ``--no-progress``)
+QUIET_VARIABLE = "RISKMPC_WARMUP_QUIET"
+#: untimed steps per agent before the first episode when they compile nothing (the kernels
+#: are in numba's cache: the first ``act`` plans, the second updates the estimator, the
+#: third shrinks its set); when they compile, the whole episode runs, so that the kernels of
+#: later phases (the catch near upright, resampling) compile here too
+WARMUP_STEPS = 3
+NOTICE = "riskmpc: compiling kernels (first run only)..."
+
+
+@contextlib.contextmanager
+def compile_notice(quiet: bool = False) -> Iterator[CompileClock]:
+    """:func:`compile_clock` that writes :data:`NOTICE` on stderr at the first compile and
+    ``" done in X s"`` (the wall time from there) at the end of the block: one line, and
+    none when nothing compiled or ``quiet``."""
+    started: list[float] = []
+
+    def announce() -> None:
+        started.append(time.perf_counter())
+        if not quiet:
+            sys.stderr.write(NOTICE)
+            sys.stderr.flush()
+
+    with compile_clock(announce) as clock:
+        try:
+            yield clock
+        finally:
+            if started and not quiet:
+                sys.stderr.write(f" done in {time.perf_counter() - started[0]:.1f} s\n")
+                sys.stderr.flush()
+
+
+class _Enough(Exception):
+    """Ends a warm-up episode once its steps compile nothing more."""
+
+
+def warm_up(tasks: list[Task], quiet: bool = False) -> None:
+    """Run the agent of each task (the run's config and env, its episode's start) in the
+    episode loop for :data:`WARMUP_STEPS` steps, or a whole episode when they compile,
+    untimed and discarded, inside :func:`compile_notice`. Only riskmpc's own agent classes
+    are warmed up: a plug-in's code runs only in the workers, where a plug-in that ends its
+    process fails alone. An agent that fails is skipped (it fails in its own episodes)."""
+    with compile_notice(quiet) as clock:
+        for task in tasks:
+            try:
+                if not agent_class(task.agent_class).__module__.startswith("riskmpc."):
+                    continue
+                env, obs, theta, _ = start_episode(task)
+                agent = build_task_agent(task, env.unwrapped.model, theta)  # type: ignore[attr-defined]
+                before = clock.compiles
+
+                def enough(step: Step) -> None:
+                    agent.diagnostics()  # as the recorder reads them (credible regions, ...)
+                    if step.index + 1 >= WARMUP_STEPS and clock.compiles == before:
+                        raise _Enough
+
+                run_episode(env, agent, obs, seed=0, observers=[enough])
+            except BaseException:  # _Enough, an agent's failure, even SystemExit: go on
+                continue
+
+
+def encode_tasks(tasks: list[Task]) -> str:
+    """``tasks`` as the value of :data:`TASKS_VARIABLE` (pickled: this process's own data,
+    handed to the fork server it starts)."""
+    return base64.b64encode(pickle.dumps(tasks)).decode()
+
+
+def preload(names: list[str]) -> None:
+    """Load the agent classes ``names`` and warm up the tasks of :data:`TASKS_VARIABLE`,
+    ignoring every failure."""
+    for name in names:
+        try:
+            agent_class(name)  # cached for the episodes of every worker forked later
+        except BaseException:  # even SystemExit or KeyboardInterrupt: the server must live
+            pass
+    encoded = os.environ.pop(TASKS_VARIABLE, None)
+    quiet = os.environ.pop(QUIET_VARIABLE, None) is not None
+    try:
+        tasks = [] if encoded is None else pickle.loads(base64.b64decode(encoded))
+    except Exception:
+        tasks = []
+    warm_up(tasks, quiet)
+
+
+if VARIABLE in os.environ:  # imported by the fork server as a preload module
+    preload([n for n in os.environ.pop(VARIABLE).split(",") if n])
