@@ -36,7 +36,9 @@ Every p-value enters one family with the report's other tests and is Holm-adjust
 
 **Stability** (:func:`stability`): the verdict is recomputed on :data:`RESAMPLES` bootstrap
 resamples of the common episodes (paired: one draw of episode indices for every agent;
-Holm over the claims' own p-values in each resample, with the seed :data:`STABILITY_SEED`).
+Holm over the claims' own p-values in each resample, with the seed :data:`STABILITY_SEED`;
+the resamples use the signed-rank test's normal approximation: a resample repeats
+episodes, and its ties would send SciPy to a slow permutation).
 A claim whose verdict is "reproduced" or "refuted" but holds in fewer than
 :data:`STABLE_SHARE` of the resamples is reported as **fragile**, with the share: a verdict
 that the last bits of a run (another CPU, another BLAS) can flip.
@@ -131,7 +133,7 @@ CLAIMS: tuple[Claim, ...] = (
 )
 
 
-def check_comparison(values: Values, c: Comparison) -> Comparison:
+def check_comparison(values: Values, c: Comparison, method: str = "auto") -> Comparison:
     """``c`` with its n, effect, interval and raw p-values on ``values``' common episodes
     (an agent missing from ``values`` gives n = 0 and a note)."""
     missing = [x for x in (c.a, c.b) if x not in values or not values[x]["total_cost"]]
@@ -140,7 +142,11 @@ def check_comparison(values: Values, c: Comparison) -> Comparison:
     xa, xb = paired(values, c.a, c.b, c.metric)
     n = int(xa.size)
     if c.kind == "spread":
-        forward, backward = spread_greater_paired(xa, xb), spread_greater_paired(xb, xa)
+        if n >= MIN_PAIRS and np.array_equal(xa, xb):  # the same episodes: the same spread
+            return replace(c, n=n, effect=0.0, p=1.0, p_opposite=1.0,
+                           note="identical on every episode")
+        forward, backward = (spread_greater_paired(xa, xb, method),
+                             spread_greater_paired(xb, xa, method))
         effect = float(np.std(xa, ddof=1) - np.std(xb, ddof=1)) if n > 1 else math.nan
         return replace(c, n=n, effect=effect, p=forward.p_value,
                        p_opposite=backward.p_value, note=forward.note)
@@ -149,7 +155,7 @@ def check_comparison(values: Values, c: Comparison) -> Comparison:
     effect = float(np.median(d)) if n else math.nan
     identical = n >= MIN_PAIRS and bool(np.all(d == 0))  # no difference in either direction
     if c.kind == "comparable":
-        res = TestResult(None, 1.0) if identical else signed_rank(d)
+        res = TestResult(None, 1.0) if identical else signed_rank(d, method=method)
         scale = EQUIVALENCE_MARGIN * float(np.median(np.r_[xa, xb])) if n else math.nan
         finite = math.isfinite(ci.low) and math.isfinite(ci.high)
         equivalent = bool(finite and -scale <= ci.low and ci.high <= scale)
@@ -159,14 +165,16 @@ def check_comparison(values: Values, c: Comparison) -> Comparison:
     if identical:
         return replace(c, n=n, effect=effect, ci_low=ci.low, ci_high=ci.high, p=1.0,
                        p_opposite=1.0, note="identical on every episode")
-    forward, backward = signed_rank(d, c.kind), signed_rank(d, OPPOSITE[c.kind])
+    forward, backward = signed_rank(d, c.kind, method), signed_rank(d, OPPOSITE[c.kind], method)
     return replace(c, n=n, effect=effect, ci_low=ci.low, ci_high=ci.high, p=forward.p_value,
                    p_opposite=backward.p_value, note=forward.note)
 
 
-def check_claims(values: Values) -> list[Claim]:
-    """Every claim of :data:`CLAIMS` with its comparisons tested (raw p-values)."""
-    return [replace(cl, comparisons=tuple(check_comparison(values, c) for c in cl.comparisons))
+def check_claims(values: Values, method: str = "auto") -> list[Claim]:
+    """Every claim of :data:`CLAIMS` with its comparisons tested (raw p-values; ``method``:
+    the signed-rank test's, see :func:`~riskmpc.evaluation.analysis.statistics.signed_rank`)."""
+    return [replace(cl, comparisons=tuple(check_comparison(values, c, method)
+                                          for c in cl.comparisons))
             for cl in CLAIMS]
 
 
@@ -228,7 +236,8 @@ def stability(values: Values, claims: list[Claim], resamples: int = RESAMPLES,
     same = np.zeros(len(claims))
     sub = {a: values[a] for a in present}
     for _ in range(resamples):
-        checked = check_claims(resample(sub, episodes, rng.integers(0, len(episodes), len(episodes))))
+        draw = rng.integers(0, len(episodes), len(episodes))
+        checked = check_claims(resample(sub, episodes, draw), method="approx")
         checked = with_holm(checked, holm(p_values(checked)))
         same += [verdict(cl) == v for cl, v in zip(checked, verdicts)]
     return [None if v == "not testable" else float(k / resamples) for k, v in zip(same, verdicts)]

@@ -123,9 +123,11 @@ class TestResult:
     note: str = ""
 
 
-def signed_rank(d: ArrayLike, alternative: str = "two-sided") -> TestResult:
+def signed_rank(d: ArrayLike, alternative: str = "two-sided", method: str = "auto") -> TestResult:
     """Wilcoxon signed-rank test of the paired differences ``d`` (median 0 under H0);
-    ``alternative`` ``"less"``: d tends to be negative, ``"greater"``: positive."""
+    ``alternative`` ``"less"``: d tends to be negative, ``"greater"``: positive; ``method``
+    is SciPy's (``"auto"``: exact for small samples; ``"approx"``: the normal
+    approximation, fast also for the tied samples of a bootstrap)."""
     d = np.asarray(d, dtype=float)
     if d.size < MIN_PAIRS:
         return TestResult(None, None, f"not run: {d.size} paired episodes, need >= {MIN_PAIRS}")
@@ -135,11 +137,11 @@ def signed_rank(d: ArrayLike, alternative: str = "two-sided") -> TestResult:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # ties and zeros: scipy falls back to the normal approx.
-        res = stats.wilcoxon(d, alternative=alternative)
+        res = stats.wilcoxon(d, alternative=alternative, method=method)
     return TestResult(float(res.statistic), float(res.pvalue))
 
 
-def spread_greater_paired(x: ArrayLike, y: ArrayLike) -> TestResult:
+def spread_greater_paired(x: ArrayLike, y: ArrayLike, method: str = "auto") -> TestResult:
     """One-sided paired test that ``x`` is more spread out than ``y`` on the same episodes:
     the Wilcoxon signed-rank test (:func:`signed_rank`, ``"greater"``) of the paired
     differences of the absolute deviations from each sample's median,
@@ -148,7 +150,7 @@ def spread_greater_paired(x: ArrayLike, y: ArrayLike) -> TestResult:
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     if x.shape != y.shape:
         raise ValueError(f"paired samples must have one shape, got {x.shape} and {y.shape}")
-    return signed_rank(np.abs(x - np.median(x)) - np.abs(y - np.median(y)), "greater") \
+    return signed_rank(np.abs(x - np.median(x)) - np.abs(y - np.median(y)), "greater", method) \
         if x.size else TestResult(None, None, "not run: no paired episodes")
 
 
