@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from riskmpc.evaluation.cli import main
@@ -348,3 +349,23 @@ def test_report_of_a_sweep_without_its_cells_keeps_the_csv(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "nothing to rebuild" in capsys.readouterr().err
     assert (tmp_path / "sweep.csv").read_text() == "the committed numbers\n"
+
+
+def test_difference_map_labels_mark_underpowered_and_significant_cells():
+    """A cell whose pairs differ in fewer than 6 episodes is labelled underpowered and
+    counted (the map's caption says how many); a significant one carries a star."""
+    from riskmpc.evaluation.studies.rows import Row
+    from riskmpc.evaluation.studies.sweep_plots import difference_labels
+
+    base = dict(cell="c", values={}, in_prior=True, kind="difference", agent="a",
+                metric="safe", n=50, ci_low=0.0, ci_high=0.0)
+    found = {(0, 0): Row(**base, mean=0.04, nonzero=2, p=0.5, p_holm=0.9),
+             (0, 1): Row(**base, mean=0.26, nonzero=17, p=0.001, p_holm=0.002),
+             (1, 0): Row(**base, mean=0.0, nonzero=6, p=1.0, p_holm=1.0)}
+    shown = np.array([[0.04, 0.26], [0.0, np.nan]])
+    texts, weak = difference_labels(shown, found, fraction=True)
+    assert weak == 1
+    assert texts[0, 0] == "+0.04\nunderpowered" and texts[0, 1] == "+0.26*"
+    assert texts[1, 0] == "+0.00" and texts[1, 1] == ""
+    texts, _ = difference_labels(shown * 100, found, fraction=False)
+    assert texts[0, 1] == "+26.0%*"

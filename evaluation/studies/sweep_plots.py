@@ -182,15 +182,7 @@ def _difference_map(path: Path, axes: list[dict[str, Any]], agent: str, referenc
     bound = max(significant) if significant else (float(finite.max()) if finite.size else 1.0)
     bound = bound if bound > 0 else 1.0
     norm = TwoSlopeNorm(vcenter=0.0, vmin=-bound, vmax=bound)
-    texts = np.full(values.shape, "", dtype=object)
-    weak = 0
-    for (iy, ix), r in found.items():
-        if math.isfinite(shown[iy, ix]):
-            text = f"{shown[iy, ix]:+.2f}" if fraction else f"{shown[iy, ix]:+.1f}%"
-            texts[iy, ix] = text + ("*" if r.significant else "")
-        if r.underpowered:
-            weak += 1
-            texts[iy, ix] += "\nunderpowered"
+    texts, weak = difference_labels(shown, found, fraction)
     fig, subplots = figure(figsize=(7.6, 6.2))
     ax = subplots()
     # blue: better for the agent (a lower cost, a higher rate)
@@ -208,6 +200,24 @@ def _difference_map(path: Path, axes: list[dict[str, Any]], agent: str, referenc
                  f"(< {MIN_PAIRS} differing pairs); up to {n} paired episodes per cell"
                  + (f"\n{OUT_OF_PRIOR}" if outside.any() else ""), fontsize=8)
     save(fig, path)
+
+
+def difference_labels(shown: np.ndarray, found: dict[tuple[int, int], Row], fraction: bool
+                      ) -> tuple[np.ndarray, int]:
+    """The label of each cell of a difference map and how many cells are underpowered:
+    the difference (``+0.24`` for a rate, ``+1.5%`` otherwise), ``*`` when significant, and
+    a line "underpowered" for a cell whose paired episodes differ in fewer than
+    ``MIN_PAIRS`` pairs."""
+    texts = np.full(shown.shape, "", dtype=object)
+    weak = 0
+    for (iy, ix), r in found.items():
+        if math.isfinite(shown[iy, ix]):
+            text = f"{shown[iy, ix]:+.2f}" if fraction else f"{shown[iy, ix]:+.1f}%"
+            texts[iy, ix] = text + ("*" if r.significant else "")
+        if r.underpowered:
+            weak += 1
+            texts[iy, ix] += "\nunderpowered"
+    return texts, weak
 
 
 def _line_values(axis: dict[str, Any], rows: list[Row], kind: str, agent: str, metric: str
