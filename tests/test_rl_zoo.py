@@ -43,7 +43,7 @@ def _write(tmp_path: Path, text: str, name: str = "hp.yml") -> Path:
 
 
 def test_policy_kwargs_are_parsed_without_running_code(tmp_path):
-    pytest.importorskip("torch")
+    pytest.importorskip("torch", reason='needs the rl extra: pip install "riskmpc[rl]"')
     import torch
 
     got = parse_policy_kwargs("dict(activation_fn=nn.Tanh, net_arch=dict(pi=[64, 64], vf=[8]),"
@@ -59,7 +59,7 @@ def test_policy_kwargs_are_parsed_without_running_code(tmp_path):
 
 
 def test_rl_zoo_files_are_read_by_env_id_and_checked(tmp_path):
-    pytest.importorskip("yaml")
+    pytest.importorskip("yaml", reason='needs the rl extra: pip install "riskmpc[rl]"')
     hp = read_hyperparams(_write(tmp_path, PPO_ZOO), ENV_ID)
     assert hp["n_timesteps"] == 2e4 and hp["n_steps"] == 64
     kwargs = algorithm_kwargs(hp, n_actions=1)

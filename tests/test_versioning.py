@@ -58,7 +58,7 @@ def test_resume_refuses_a_run_written_by_another_build(run, monkeypatch, capsys)
 def test_a_wheel_built_from_a_clone_names_its_commit(tmp_path):
     if shutil.which("git") is None or not (ROOT / ".git").exists():
         pytest.skip("needs a git checkout of riskmpc")
-    pytest.importorskip("setuptools_scm")
+    pytest.importorskip("setuptools_scm", reason='needs the test extra: pip install -e ".[test]"')
     clone = tmp_path / "clone"
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
     head = subprocess.run(["git", "-C", str(clone), "rev-parse", "HEAD"], check=True,

@@ -239,21 +239,9 @@ def rollout(x0, u, theta, weights):
 @jit
 def max_cart_positions(x0, u, thetas, weights):
     """``max_{i<=N} |p_i|`` [m] of plan ``u (N,)`` from ``x0 (4,)`` for each ``thetas (S, 2)``
-    (w = 0): how far each scenario's predicted cart goes, shape ``(S,)``."""
+    (w = 0, :func:`rollout`): how far each scenario's predicted cart goes, shape ``(S,)``."""
     out = np.empty(thetas.shape[0])
-    x = np.empty(4)
-    nxt = np.empty(4)
-    stages = np.empty((4, 6))
-    k = np.empty((4, 4))
     for s in range(thetas.shape[0]):
-        for n in range(4):
-            x[n] = x0[n]
-        far = abs(x0[0])
-        for i in range(u.shape[0]):
-            _rk4_forward(x, u[i], thetas[s, 0], thetas[s, 1], weights[W_CART], weights[W_GRAV],
-                         weights[W_DT], stages, k, nxt)
-            for n in range(4):
-                x[n] = nxt[n]
-            far = max(far, abs(x[0]))
-        out[s] = far
+        xs = rollout(x0, u, thetas[s], weights)
+        out[s] = np.max(np.abs(xs[:, 0]))
     return out

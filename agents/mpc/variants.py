@@ -235,8 +235,11 @@ class RiskAverseMPC(MPCAgent):
                 aggregator = Aggregator("max", np.full(len(thetas), 1.0 / len(thetas)),
                                         smoothing=c.smoothing)
             return thetas, aggregator, None, track_start, n_base
+        mean = estimator.mean()[None, :]
+        if not (on_track or c.limit_weight > 0.0):  # no soft constraint: every penalty is 0,
+            return mean, Aggregator("mean", _ONE), None, None, 1  # so plan the mean's cost only
         # the posterior mean first: its cost (and penalty); then every scenario's penalty
-        thetas = np.vstack([estimator.mean()[None, :], thetas])
+        thetas = np.vstack([mean, thetas])
         scales = np.ones((len(thetas), 2))
         scales[1:, 0] = 0.0
         return thetas, Aggregator("mean", np.ones(len(thetas))), scales, track_start, 1
