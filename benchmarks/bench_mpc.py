@@ -6,15 +6,13 @@ preset's plant, seeds and agent configs, one untimed warm-up episode per agent),
 process, single-threaded BLAS. Prints median / p95 / p99 / max [ms] and the thread CPU
 median per agent, then with ``--sweep`` the risk-averse step against the horizon N and
 the scenario count S (with the CPU-time ratio to the smallest setting, measured in the
-same run), and with ``--lbfgsb`` the risk-averse step with SciPy's L-BFGS-B driven
-directly (:mod:`riskmpc.agents.mpc.lbfgsb`, the default) against the same solves through
-``scipy.optimize.minimize`` (identical iterates, so the difference is the wrapper).
+same run). ``benchmarks/step_cost.py`` compares the step with another install's;
+``benchmarks/solver_quality.py`` the compiled L-BFGS-B with SciPy's.
 ``riskmpc bench`` prints the per-agent table for several presets at once.
 
     python benchmarks/bench_mpc.py                      # default preset, its agents
     python benchmarks/bench_mpc.py --preset paper
     python benchmarks/bench_mpc.py --episodes 3 --sweep
-    python benchmarks/bench_mpc.py --preset paper --lbfgsb
 """
 
 from __future__ import annotations
@@ -26,7 +24,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 
 import argparse
 
-from riskmpc.agents.mpc import lbfgsb
 from riskmpc.evaluation.run.bench import agent_table, bench_agents, step_stats, step_times
 from riskmpc.evaluation.config.presets import load_run_config
 
@@ -39,11 +36,7 @@ def main() -> None:
     parser.add_argument("--agents", nargs="+", default=None, help="default: the preset's agents")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--sweep", action="store_true", help="also sweep N and S (risk-averse)")
-    parser.add_argument("--lbfgsb", action="store_true",
-                        help="also time the risk-averse step with solves through minimize")
     args = parser.parse_args()
-    if args.lbfgsb:
-        compare_drivers(args.preset, args.episodes)
     rows, skipped = bench_agents([args.preset], args.agents, args.episodes)
     print(f"preset {args.preset}; {args.episodes} episodes per agent after a warm-up")
     print(agent_table(rows))
@@ -63,28 +56,6 @@ def main() -> None:
             print(f"  {key}={value:3d}  wall median {s['wall_ms_median']:7.2f} ms  p99 "
                   f"{s['wall_ms_p99']:7.2f} ms  cpu median {s['cpu_ms_median']:6.2f} ms  "
                   f"x{s['cpu_ms_median'] / base:5.2f}")
-
-
-def compare_drivers(preset: str, episodes: int) -> None:
-    """Risk-averse step with the direct L-BFGS-B driver and through ``minimize``."""
-    config, _ = load_run_config(preset, agents=["risk-averse"])
-    dt = config.env.model().dt
-    direct = lbfgsb.DIRECT
-    stats = {}
-    try:
-        for name, flag in (("minimize", False), ("direct", direct)):
-            lbfgsb.DIRECT = flag
-            times = step_times(config, "risk-averse", episodes)
-            stats[name] = step_stats(times[:, 0], dt, times[:, 1])
-    finally:
-        lbfgsb.DIRECT = direct
-    print(f"risk-averse step, preset {preset}: L-BFGS-B through scipy.optimize.minimize vs "
-          f"driven directly{'' if direct else ' (not available with this SciPy)'}")
-    for name, s in stats.items():
-        print(f"  {name:8s}  wall median {s['wall_ms_median']:7.3f} ms  p99 {s['wall_ms_p99']:7.3f} ms"
-              f"  cpu median {s['cpu_ms_median']:7.3f} ms")
-    print(f"  minimize / direct (cpu median): "
-          f"{stats['minimize']['cpu_ms_median'] / stats['direct']['cpu_ms_median']:.2f}x")
 
 
 if __name__ == "__main__":

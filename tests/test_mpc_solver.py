@@ -97,7 +97,7 @@ def test_time_budget_stops_early_and_keeps_the_best_point():
     guesses = (np.full(40, 10.0), np.full(40, -10.0))
     result = solver.solve(np.zeros(4), THETA, Aggregator("mean", np.ones(1)), np.full(40, 3.0),
                           np.zeros((1, 4, 4)), guesses)
-    assert result.evaluations == 3 and result.iterations == 0 and not result.failed
+    assert result.evaluations == 4 and result.iterations == 0 and not result.failed
     assert result.value <= result.warm_value
 
 

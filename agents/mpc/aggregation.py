@@ -64,15 +64,32 @@ class Aggregator:
             raise ValueError(f"CVaR alpha must lie in (0, 1], got {self.alpha!r}")
 
     def calibrated(self, costs: NDArray[np.float64]) -> Aggregator:
-        """This aggregator with ``tau`` fixed from the warm start's costs ``(S,)``."""
-        scale = float(np.mean(np.abs(costs))) if np.all(np.isfinite(costs)) else 1.0
-        return replace(self, tau=self.smoothing * max(scale, 1e-9))
+        """This aggregator with ``tau`` fixed from the warm start's costs ``(S,)``
+        (:func:`temperature`)."""
+        return replace(self, tau=temperature(np.asarray(costs, dtype=np.float64), self.smoothing))
 
     def __call__(self, costs: NDArray[np.float64],
                  grads: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
         """Objective and its gradient ``(N,)`` w.r.t. the plan, from the scenario costs
         ``costs (S,)`` and their gradients ``grads (S, N)``."""
-        return _aggregate(_KINDS[self.kind], costs, grads, self.weights, self.tau, self.alpha)
+        return aggregate(self.code, costs, grads, self.weights, self.tau, self.alpha)
+
+    @property
+    def code(self) -> int:
+        """The compiled code of ``kind`` (:func:`aggregate`'s first argument)."""
+        return _KINDS[self.kind]
+
+
+@jit
+def temperature(costs, smoothing):
+    """``tau = smoothing * max(mean_s |J_s|, 1e-9)`` [cost units] from the warm start's
+    costs ``(S,)`` (summed in order); ``smoothing`` alone if a cost is not finite."""
+    total = 0.0
+    for s in range(costs.shape[0]):
+        if not math.isfinite(costs[s]):
+            return smoothing
+        total += abs(costs[s])
+    return smoothing * max(total / costs.shape[0], 1e-9)
 
 
 @jit
@@ -102,8 +119,9 @@ def cvar_threshold(costs, weights, tau, alpha):
 
 
 @jit
-def _aggregate(kind, costs, grads, weights, tau, alpha):
-    """Compiled :meth:`Aggregator.__call__`: value and gradient ``(N,)``."""
+def aggregate(kind, costs, grads, weights, tau, alpha):
+    """Compiled :meth:`Aggregator.__call__` (``kind``: :attr:`Aggregator.code`): value and
+    gradient ``(N,)``."""
     n_scen, n = grads.shape
     grad = np.zeros(n)
     coef = np.empty(n_scen)

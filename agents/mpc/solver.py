@@ -21,12 +21,14 @@ from numpy.typing import NDArray
 
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
-from riskmpc.agents.mpc.lbfgsb import minimize_lbfgsb
+from riskmpc.agents.mpc import lbfgsb
 from riskmpc.envs.model import CartPoleModel
 
 POLICIES = ("optimal", "suboptimal")
 OPTIMAL_TOLERANCE = {"ftol": 1e-12, "gtol": 1e-8}
 SUBOPTIMAL_TOLERANCE = {"ftol": 1e-8, "gtol": 1e-6}  # stop early when the warm start is ~optimal
+MEMORY = 10  # L-BFGS-B correction pairs (SciPy's maxcor default)
+MAX_LINE_SEARCH = 20  # evaluations per line search (SciPy's maxls default)
 
 
 @dataclass(frozen=True)
@@ -119,10 +121,6 @@ class Planner(Protocol):
         ...
 
 
-class _Budget(Exception):
-    """The anytime budget ran out inside the objective."""
-
-
 class PlanSolver:
     """L-BFGS-B over the force plan for one planning cost, horizon and policy.
 
@@ -201,55 +199,27 @@ class PlanSolver:
             if np.shape(plan) != (n,):
                 raise ValueError(f"{name} start must have shape ({n},) (the horizon), "
                                  f"got {np.shape(plan)}")
-        grads = np.empty((len(thetas), n))
-        best: list = [math.inf, None]
-        evaluations = 0
-
-        def record(value: float, z: NDArray[np.float64]) -> None:
-            if math.isfinite(value) and value < best[0]:
-                best[0], best[1] = value, z.copy()
-
-        def objective(z: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-            nonlocal evaluations
-            if self.time_budget is not None and time.perf_counter() - start > self.time_budget:
-                raise _Budget
-            evaluations += 1
-            costs = kernels.plan_costs(x0, z, thetas, weights, terminal_p, grads, scales)
-            value, grad = aggregator(costs, grads)
-            record(value, z)
-            return value, grad
-
-        # the starts are always evaluated (cost only), whatever the budget
-        candidates = [np.clip(warm, -bound, bound)] + [np.clip(g, -bound, bound) for g in guesses]
-        starts: list[tuple[float, NDArray[np.float64]]] = []
-        for plan in candidates:
-            costs = self.scenario_costs(x0, plan, thetas, terminal_p, scales, weights)
-            if not starts:
-                aggregator = aggregator.calibrated(costs)
-            value = aggregator(costs, np.zeros((len(thetas), n)))[0]
-            evaluations += 1
-            record(value, plan)
-            starts.append((value if math.isfinite(value) else math.inf, plan))
-        warm_value = starts[0][0]
-        z0 = min(starts, key=lambda item: item[0])[1]
-        iterations, failed = [0], not math.isfinite(warm_value)
-
-        def count() -> None:
-            iterations[0] += 1
-
-        try:
-            tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
-            minimize_lbfgsb(objective, z0, self._low, self._high, maxiter=self.max_iterations,
-                            maxfun=4 * self.max_iterations + 10, callback=count,
-                            ftol=tolerance["ftol"], gtol=tolerance["gtol"])
-        except _Budget:
-            pass
-        except (ValueError, FloatingPointError, ArithmeticError):
+        tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
+        limits = (self.max_iterations, 4 * self.max_iterations + 10, tolerance["ftol"],
+                  tolerance["gtol"], MAX_LINE_SEARCH)
+        budget = self.time_budget
+        candidates = np.array([warm, *guesses], dtype=np.float64)
+        problem, state, values = lbfgsb.solve_plan(
+            np.asarray(x0, dtype=np.float64), candidates, thetas, weights, terminal_p,
+            np.asarray(scales, dtype=np.float64), aggregator.code, aggregator.weights,
+            aggregator.smoothing, aggregator.alpha, bound, MEMORY,
+            self.max_iterations if budget is None else 0, *limits)
+        status = state.ints[lbfgsb.I_STATUS]
+        while budget is not None and status == lbfgsb.RUNNING and \
+                time.perf_counter() - start <= budget:  # anytime: an iteration at a time
+            status = lbfgsb.iterate(state, problem, 1, *limits)
+        warm_value = float(values[0])
+        plan, value = state.best.copy(), float(state.floats[lbfgsb.F_BEST])
+        failed = not math.isfinite(warm_value) or status == lbfgsb.NOT_FINITE
+        if not math.isfinite(value):
             failed = True
-        if best[1] is None:
-            failed = True
-            best = [warm_value, starts[0][1]]
-        return PlanResult(plan=best[1].copy(), value=float(best[0]),
-                          warm_value=float(warm_value), iterations=iterations[0],
-                          evaluations=evaluations, failed=failed,
-                          solve_time=time.perf_counter() - start)
+            plan, value = np.clip(warm, -bound, bound), warm_value
+        return PlanResult(plan=plan, value=value, warm_value=warm_value,
+                          iterations=int(state.ints[lbfgsb.I_ITER]),
+                          evaluations=len(candidates) + int(state.ints[lbfgsb.I_NFEV]),
+                          failed=failed, solve_time=time.perf_counter() - start)
