@@ -6,6 +6,7 @@ schema) are in :mod:`riskmpc.agents.diagnostics`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 from collections.abc import Iterable
@@ -86,6 +87,9 @@ class BaseAgent:
 
     name: ClassVar[str] = "base"
     traits: ClassVar[AgentTraits] = AgentTraits()
+    #: whether ``act`` does BLAS work (then it runs with BLAS limited to one thread); the MPC
+    #: agents' compiled kernels use none
+    uses_blas: ClassVar[bool] = True
 
     @dataclasses.dataclass(frozen=True)
     class Config:
@@ -120,11 +124,13 @@ class BaseAgent:
     def act(self, observation: ArrayLike) -> NDArray[np.float32]:
         """Force [N] for ``observation (4,)``, shape ``(1,)``, clipped to the force bound.
 
-        Runs with BLAS limited to one thread (see :func:`_blas_controller`).
+        Runs with BLAS limited to one thread if the agent :attr:`uses_blas` (see
+        :func:`_blas_controller`).
         """
         if not self._started:
             raise RuntimeError(f"{self.name}: act() called before reset(observation)")
-        with _blas_controller().limit(limits=1, user_api="blas"):
+        with (_blas_controller().limit(limits=1, user_api="blas") if self.uses_blas
+              else contextlib.nullcontext()):
             u = float(self._act(_as_observation(observation)))
         bound = self.model.force_bound
         if not np.isfinite(u):

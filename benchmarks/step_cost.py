@@ -1,12 +1,12 @@
 """CPU time per control step of each MPC agent, against another install in the same run.
 
 Each agent runs ``--episodes`` closed-loop episodes of the registered environment with its
-own defaults (theta* = (0.2, 0.5), seeds 0, 1, ...), after one untimed warm-up episode;
-``act()`` is timed with the thread's CPU clock. With ``--baseline PYTHON`` (the interpreter
+own defaults (theta* = (0.2, 0.5), seeds 0, 1, ...), after one untimed warm-up episode,
+through the harness's episode loop; ``act()`` is timed with the thread's CPU clock. With ``--baseline PYTHON`` (the interpreter
 of another riskmpc install, e.g. an older commit's venv) the same measurement runs in that
 interpreter too, the two alternating ``--rounds`` times, and the table gives the median CPU
 time per step of both and their ratio (baseline / this). Only the public API is used
-(``gym.make``, ``make_agent``, ``act``), so any riskmpc version can be the baseline.
+(``gym.make``, ``make_agent``, ``run_episode``), so any riskmpc version can be the baseline.
 
     python benchmarks/step_cost.py
     python benchmarks/step_cost.py --baseline ../old/venv/bin/python --rounds 3
@@ -24,7 +24,6 @@ import json
 import statistics
 import subprocess
 import sys
-import time
 
 AGENTS = ("risk-averse", "nominal", "stochastic", "cvar", "tube", "oracle")
 THETA = (0.2, 0.5)  # the hidden (m, l) [kg, m]
@@ -37,6 +36,10 @@ def measure(agents: list[str], episodes: int) -> dict[str, dict[str, float]]:
 
     import riskmpc.envs  # noqa: F401  (registers the environment)
     from riskmpc.agents import make_agent
+    try:
+        from riskmpc.evaluation.run.rollout import run_episode
+    except ImportError:  # an install from before evaluation/ had sub-packages
+        from riskmpc.evaluation.rollout import run_episode  # type: ignore[no-redef]
 
     out = {}
     for name in agents:
@@ -48,17 +51,11 @@ def measure(agents: list[str], episodes: int) -> dict[str, dict[str, float]]:
             seed = 1000 if episode < 0 else episode
             obs, _ = env.reset(seed=seed, options={"params": THETA})
             agent = make_agent(name, model, **({"params": THETA} if name == "oracle" else {}))
-            agent.reset(obs, seed=seed)
-            done = False
-            while not done:
-                start = time.thread_time()
-                action = agent.act(obs)
-                if episode >= 0:
-                    times.append(time.thread_time() - start)
-                obs, _, terminated, truncated, _ = env.step(action)
-                done = terminated or truncated
+            steps: list = []
+            run_episode(env, agent, obs, seed=seed, observers=[steps.append], cpu_time=True)
             if episode >= 0:
-                upright += int(abs(float(obs[2]) - np.pi) < 0.2)
+                times += [step.act_cpu_time for step in steps]
+                upright += int(abs(float(steps[-1].next_observation[2]) - np.pi) < 0.2)
         out[name] = {"cpu_per_step": statistics.median(times), "upright": upright,
                      "steps": len(times)}
     return out

@@ -12,7 +12,6 @@ import pytest
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import ParticleFilter
 from riskmpc.agents.estimation import kernels
-from riskmpc.jit import jit
 from riskmpc.envs.model import CartPoleModel
 
 MODEL = CartPoleModel()
@@ -228,23 +227,6 @@ def test_reset_draws_a_fresh_prior_cloud():
     fresh = ParticleFilter(MODEL, 300, rng=np.random.default_rng(8))
     assert np.array_equal(pf.particles, fresh.particles)
     assert pf.diagnostics()["n_updates"] == 0
-
-
-def test_kernel_sin_cos_are_accurate_and_not_finite_for_non_finite_input():
-    @jit  # compiled as the residual kernel is
-    def sin_cos(a, out):
-        for i in range(a.shape[0]):
-            out[i, 0] = kernels._sin(a[i])
-            out[i, 1] = kernels._cos(a[i])
-
-    a = np.concatenate([np.random.default_rng(0).uniform(-1e4, 1e4, 100_000),
-                        np.arange(-8, 9) * np.pi / 4, [0.0, -0.0, 1e-300]])
-    out = np.empty((a.size, 2))
-    sin_cos(a, out)
-    error = np.abs(out - np.stack([np.sin(a), np.cos(a)], axis=-1))
-    assert np.all(error <= 4e-16 + 4e-17 * np.abs(a)[:, None])
-    sin_cos(np.array([np.nan, np.inf, -np.inf]), out[:3])
-    assert not np.isfinite(out[:3]).any()
 
 
 def test_degeneracy_threshold_is_the_chi2_4_quantile():

@@ -204,7 +204,7 @@ class GridPosterior:
             scale = max(float(np.max(np.abs(np.diag(hess)))), 1e-12)
             moved = False
             for _ in range(8):  # raise the damping until the step goes uphill
-                step = np.linalg.solve(-hess + (damping + 1e-9) * scale * np.eye(2), grad)
+                step = _solve2(-hess + (damping + 1e-9) * scale * np.eye(2), grad)
                 trial = np.clip(z + step, 0.0, 1.0)
                 new = float(self._loglik_at(self._low + trial * width)[0])
                 if new > value:
@@ -331,15 +331,20 @@ class GridPosterior:
 
     def mean(self) -> NDArray[np.float64]:
         """Posterior mean ``(2,)`` [kg, m]."""
-        return self.weights @ self.nodes
+        return kernels.weighted_moments(self.nodes, self.weights)[0]
 
     def covariance(self) -> NDArray[np.float64]:
         """Posterior covariance ``(2, 2)``."""
-        w, centred = self.weights, self.nodes - self.mean()
-        return (centred * w[:, None]).T @ centred
+        return kernels.weighted_moments(self.nodes, self.weights)[1]
 
     def mass(self, low: ArrayLike, high: ArrayLike) -> float:
         """Posterior mass of the closed box ``[low, high]`` (nodes inside it)."""
         nodes = self.nodes
         inside = np.all((nodes >= np.asarray(low)) & (nodes <= np.asarray(high)), axis=1)
         return float(self.weights[inside].sum())
+
+
+def _solve2(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a^-1 b`` for ``a (2, 2)`` by Cramer's rule (no LAPACK: the same on every CPU)."""
+    det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    return np.array([a[1, 1] * b[0] - a[0, 1] * b[1], a[0, 0] * b[1] - a[1, 0] * b[0]]) / det

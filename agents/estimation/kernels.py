@@ -4,8 +4,8 @@
   the prior box, then ``d2_i = ||x_k - f(x_{k-1}, u_{k-1}, theta_i)||^2 / sigma_w^2``.
   ``f`` is the very source of :func:`riskmpc.envs.dynamics.rk4_components` compiled by
   numba (given the compiled :func:`riskmpc.envs.dynamics.accelerations` and the
-  polynomial sin / cos below): no second copy of the dynamics; tests
-  check it equals ``model.step``. Its sin / cos are polynomials that vectorise (below).
+  polynomial sin / cos of :mod:`riskmpc.trig`): no second copy of the dynamics; tests
+  check it equals ``model.step``.
 - :func:`normalise`: tempered log-weights, their log-sum-exp normalisation and the ESS.
 - :func:`gather`: the resampled cloud and which of its particles are copies.
 - :func:`cloud_mass`: validation of a weighted cloud in one pass.
@@ -24,6 +24,7 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from riskmpc import trig
 from riskmpc.jit import jit
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
@@ -43,45 +44,6 @@ def readonly(a: NDArray[_Scalar]) -> NDArray[_Scalar]:
     view = a.view()
     view.flags.writeable = False
     return view
-
-
-# sin / cos of the residual loop: libm's are opaque calls that keep the loop scalar; these
-# polynomials (Cody-Waite reduction by pi/2, Cephes minimax on [-pi/4, pi/4]) vectorise, and
-# the loop runs 2.4x faster. Absolute error <= 4e-16 + 4e-17 |a| (measured to |a| = 1e12,
-# i.e. below one ulp of the argument itself), non-finite for non-finite a.
-_TWO_OVER_PI = 2.0 / math.pi
-_PIO2 = (1.5707963267341256, 6.077100506506192e-11, 2.0222662487959506e-21)
-_SIN = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
-        -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
-_COS = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
-        2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
-
-
-@jit(inline=True)
-def _quadrant(a: float) -> tuple[float, float, float]:
-    """``(k, sin r, cos r)`` with ``a = r + n pi / 2``, ``|r| <= pi / 4``, ``k = n mod 4``."""
-    n = math.floor(a * _TWO_OVER_PI + 0.5)
-    r = ((a - n * _PIO2[0]) - n * _PIO2[1]) - n * _PIO2[2]
-    z = r * r
-    s, c = _SIN, _COS
-    sin_r = r + r * z * (((((s[0] * z + s[1]) * z + s[2]) * z + s[3]) * z + s[4]) * z + s[5])
-    cos_r = 1.0 - 0.5 * z + z * z * (((((c[0] * z + c[1]) * z + c[2]) * z + c[3]) * z
-                                      + c[4]) * z + c[5])
-    return n - 4.0 * math.floor(0.25 * n), sin_r, cos_r
-
-
-@jit(inline=True)
-def _sin(a: float) -> float:
-    k, sin_r, cos_r = _quadrant(a)
-    v = cos_r if (k == 1.0 or k == 3.0) else sin_r
-    return -v if k >= 2.0 else v
-
-
-@jit(inline=True)
-def _cos(a: float) -> float:
-    k, sin_r, cos_r = _quadrant(a)
-    v = sin_r if (k == 1.0 or k == 3.0) else cos_r
-    return -v if (k == 1.0 or k == 2.0) else v
 
 
 @jit
@@ -134,7 +96,7 @@ def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
         l_[i] = moved[i, 1] = _reflect(l, lo1, hi1)
     for i in range(n):
         p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m_[i], l_[i], dt, cart_mass,
-                                       gravity, _sin, _cos, _accelerations)
+                                       gravity, trig.sin, trig.cos, _accelerations)
         r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
         d2[i] = r if r <= D2_CAP else D2_CAP  # also catches NaN
     d2_min = d2[0]
@@ -196,7 +158,7 @@ def accumulate_loglik(params, m, l, transitions, log_z, log_lik, slack):
         lz = log_z[j]
         for i in range(m.shape[0]):
             p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m[i], l[i], dt, cart_mass,
-                                           gravity, _sin, _cos, _accelerations)
+                                           gravity, trig.sin, trig.cos, _accelerations)
             r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
             log_lik[i] -= 0.5 * (r if r <= D2_CAP else D2_CAP)
             slack[i] = min(slack[i], log_lik[i] - lz)
@@ -481,3 +443,21 @@ def cloud_mass(particles, weights):
             return -1.0
         total += weights[i]
     return total
+
+
+@jit
+def weighted_moments(points, weights):
+    """Mean ``(2,)`` and covariance ``(2, 2)`` of the weighted points ``(N, 2)`` (weights
+    ``(N,)`` summing to 1), summed in index order (no BLAS: the same on every CPU)."""
+    mean = np.zeros(2)
+    for i in range(points.shape[0]):
+        mean[0] += weights[i] * points[i, 0]
+        mean[1] += weights[i] * points[i, 1]
+    cov = np.zeros((2, 2))
+    for i in range(points.shape[0]):
+        c0, c1 = points[i, 0] - mean[0], points[i, 1] - mean[1]
+        cov[0, 0] += weights[i] * c0 * c0
+        cov[0, 1] += weights[i] * c0 * c1
+        cov[1, 1] += weights[i] * c1 * c1
+    cov[1, 0] = cov[0, 1]
+    return mean, cov

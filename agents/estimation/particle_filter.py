@@ -301,12 +301,11 @@ class ParticleFilter:
     # --- posterior summaries -----------------------------------------------------------
     def mean(self) -> NDArray[np.float64]:
         """Posterior mean ``(2,)`` [kg, m]."""
-        return self._weights @ self._particles
+        return kernels.weighted_moments(self._particles, self._weights)[0]
 
     def covariance(self) -> NDArray[np.float64]:
         """Posterior covariance ``(2, 2)`` [kg^2, kg m; kg m, m^2] of the weighted cloud."""
-        centred = self._particles - self.mean()
-        return (centred * self._weights[:, None]).T @ centred
+        return kernels.weighted_moments(self._particles, self._weights)[1]
 
     def quantile(self, q: ArrayLike) -> NDArray[np.float64]:
         """Per-axis weighted quantiles: ``q`` of shape ``(...)`` gives ``(..., 2)`` [kg, m]."""

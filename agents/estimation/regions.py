@@ -26,7 +26,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskmpc.agents.estimation.kernels import cloud_mass, eti_box, readonly
+from riskmpc.agents.estimation.kernels import cloud_mass, eti_box, readonly, weighted_moments
+from riskmpc.jit import jit
 
 REGION_KINDS = ("eti", "hpd")
 _BAD_CLOUD = "particles must be finite and weights finite, >= 0, with a positive sum"
@@ -100,20 +101,44 @@ class CredibleRegion(abc.ABC):
         return 0.5 * self.diameter
 
 
-def _box_grid(low: NDArray[np.float64], high: NDArray[np.float64], n: int) -> NDArray[np.float64]:
-    """Points of the box ``[low, high]``: a ``k x k`` grid with its corners, plus the centre."""
-    centre = 0.5 * (low + high)
+@jit
+def _box_grid(low, high, n):
+    """Points ``(S, 2)`` of the box ``[low, high]``: a ``k x k`` grid (``k = floor(sqrt n)``)
+    with its corners, plus the centre when ``k`` is even and ``n > k^2``; the centre alone
+    for ``n < 4``. Distinct and sorted by ``(m, l)``; every grid axis ends on the box's
+    bounds exactly, so the corners are inside."""
     if n < 4:
-        return centre[None, :]
-    k = int(np.floor(np.sqrt(n)))
-    a = np.linspace(low[0], high[0], k)  # linspace hits both ends exactly: corners are inside
-    b = np.linspace(low[1], high[1], k)
-    points = np.column_stack([np.repeat(a, k), np.tile(b, k)])  # sorted by (m, l)
-    if k % 2 == 0 and n > k * k:
-        points = np.vstack([points, centre])
-    elif np.all(a[1:] > a[:-1]) and np.all(b[1:] > b[:-1]):
-        return points  # already distinct and sorted: what np.unique would return
-    return np.unique(points, axis=0)
+        out = np.empty((1, 2))
+        out[0, 0] = 0.5 * (low[0] + high[0])
+        out[0, 1] = 0.5 * (low[1] + high[1])
+        return out
+    k = int(math.floor(math.sqrt(n)))
+    while (k + 1) * (k + 1) <= n:  # sqrt rounding at perfect squares
+        k += 1
+    while k * k > n:
+        k -= 1
+    extra = 1 if k % 2 == 0 and n > k * k else 0
+    points = np.empty((k * k + extra, 2))
+    for i in range(k):
+        for j in range(k):
+            points[i * k + j, 0] = low[0] + i * (high[0] - low[0]) / (k - 1) if i < k - 1 else high[0]
+            points[i * k + j, 1] = low[1] + j * (high[1] - low[1]) / (k - 1) if j < k - 1 else high[1]
+    if extra:
+        points[k * k, 0] = 0.5 * (low[0] + high[0])
+        points[k * k, 1] = 0.5 * (low[1] + high[1])
+    for i in range(1, points.shape[0]):  # insertion sort by (m, l): few points, nearly sorted
+        m, l = points[i, 0], points[i, 1]
+        j = i - 1
+        while j >= 0 and (points[j, 0] > m or (points[j, 0] == m and points[j, 1] > l)):
+            points[j + 1, 0], points[j + 1, 1] = points[j, 0], points[j, 1]
+            j -= 1
+        points[j + 1, 0], points[j + 1, 1] = m, l
+    kept = 1
+    for i in range(1, points.shape[0]):  # drop repeats (a box flat along an axis)
+        if points[i, 0] != points[kept - 1, 0] or points[i, 1] != points[kept - 1, 1]:
+            points[kept, 0], points[kept, 1] = points[i, 0], points[i, 1]
+            kept += 1
+    return points[:kept].copy()
 
 
 class BoxRegion(CredibleRegion):
@@ -291,7 +316,8 @@ class HPDRegion(CredibleRegion):
             scaled = (corners - 0.5 * (low + high)) / np.maximum(high - low, 1e-300)
             angles = 2.0 * np.pi * np.arange(n - 1) / (n - 1)
             dirs = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
-            points += list(corners[np.argmax(scaled @ dirs.T, axis=0)])
+            along = scaled[:, 0, None] * dirs[:, 0] + scaled[:, 1, None] * dirs[:, 1]  # no BLAS
+            points += list(corners[np.argmax(along, axis=0)])
         distinct = np.array(points)
         _, first = np.unique(distinct, axis=0, return_index=True)
         return distinct[np.sort(first)]
@@ -312,8 +338,8 @@ def _hpd_region(particles: NDArray[np.float64], weights: NDArray[np.float64], le
     live = weights > 0
     pts, w = particles[live], weights[live]
     n_eff = 1.0 / np.sum(w * w)
-    mean = w @ pts
-    std = np.sqrt(w @ (pts - mean) ** 2)
+    mean, cov = weighted_moments(pts, w)
+    std = np.sqrt(np.diag(cov))
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     scale = np.maximum(np.maximum(hi - lo, std), 1e-6 * np.maximum(np.abs(mean), 1.0))
     bandwidth = np.maximum(std, 0.1 * scale) * n_eff ** (-1.0 / 6.0)

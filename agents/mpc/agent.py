@@ -151,6 +151,7 @@ class MPCAgent(BaseAgent):
     None for an agent without one)."""
 
     name = "mpc"
+    uses_blas = False
     #: whether the agent plans with what its filter learned (then its estimator runs the
     #: misspecification test); the tube does not
     learns: ClassVar[bool] = True
@@ -268,15 +269,10 @@ class MPCAgent(BaseAgent):
         """Paper eq. 19: ``{v_1, ..., v_{N-1}, v_f}``; ``v_f`` is the LQR law at the
         predicted terminal state (mean scenario) when planning with the LQR terminal cost,
         else 0."""
-        v_f = 0.0
-        if gains is not None:
-            theta = thetas.mean(axis=0)
-            x_n = kernels.rollout(x, plan, theta, solver.weights)[-1]
-            ref = solver.weights[kernels.W_REF:kernels.W_REF + 4]
-            v_f = float(-gains.mean(axis=0) @ (x_n - ref))
-            bound = self.model.force_bound
-            v_f = min(max(v_f, -bound), bound) if math.isfinite(v_f) else 0.0
-        return np.append(plan[1:], v_f)
+        if gains is None:
+            return np.append(plan[1:], 0.0)
+        return kernels.shifted_plan(np.asarray(x, dtype=np.float64), plan, thetas, solver.weights,
+                                    gains, self.model.force_bound)
 
     def diagnostics(self) -> Diagnostics:
         """After each ``act`` (keys of :class:`~riskmpc.agents.diagnostics.Diagnostics`):

@@ -30,8 +30,9 @@ import math
 
 import numpy as np
 
-from riskmpc.jit import jit
+from riskmpc import trig
 from riskmpc.envs import dynamics
+from riskmpc.jit import jit
 
 W_Q = 0          # 4 entries: diagonal of Q
 W_R = 4          # R
@@ -51,11 +52,11 @@ _acc = jit(inline=True)(dynamics.accelerations)
 
 
 @jit(inline=True)
-def _acc_partials(u, s, c, qd, m, l, M, g):
+def _acc_partials(a, b, u, s, c, qd, m, l, M, g):
     """The partials of the accelerations ``(a, b)`` of
-    :func:`riskmpc.envs.dynamics.accelerations` (their one formula, compiled) w.r.t.
-    ``(q, q_dot, u)``; ``den`` is that formula's denominator."""
-    a, b = _acc(u, s, c, qd, m, l, M, g)
+    :func:`riskmpc.envs.dynamics.accelerations` (their one formula, compiled, evaluated at
+    ``(u, sin q = s, cos q = c, q_dot)``) w.r.t. ``(q, q_dot, u)``; ``den`` is that
+    formula's denominator."""
     den = M + m * s * s
     dden = 2.0 * m * s * c
     a_q = (m * (c * l * qd * qd + g * (c * c - s * s)) - a * dden) / den
@@ -70,8 +71,9 @@ def _acc_partials(u, s, c, qd, m, l, M, g):
 
 @jit
 def _rk4_forward(x, u, m, l, M, g, dt, stages, k, out):
-    """One RK4 step from ``x (4,)``; keeps the four stage states in ``stages (4, 6)``
-    (columns 4, 5: sin q, cos q of the stage, reused by the adjoint).
+    """One RK4 step from ``x (4,)``; keeps the four stage states in ``stages (4, 8)``
+    (columns 4-7: sin q, cos q and the two accelerations of the stage, reused by the
+    adjoint).
 
     ``k (4, 4)`` is scratch for the stage rates; the next state goes to ``out (4,)``.
     """
@@ -84,12 +86,14 @@ def _rk4_forward(x, u, m, l, M, g, dt, stages, k, out):
             step = dt if j == 3 else h
             for n in range(4):
                 stages[j, n] = x[n] + step * k[j - 1, n]
-        sq = math.sin(stages[j, 2])
-        cq = math.cos(stages[j, 2])
+        sq = trig.sin(stages[j, 2])
+        cq = trig.cos(stages[j, 2])
         stages[j, 4] = sq
         stages[j, 5] = cq
         qd = stages[j, 3]
         pdd, qdd = _acc(u, sq, cq, qd, m, l, M, g)
+        stages[j, 6] = pdd
+        stages[j, 7] = qdd
         k[j, 0] = stages[j, 1]
         k[j, 1] = pdd
         k[j, 2] = qd
@@ -111,7 +115,8 @@ def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
             kbar[j, n] = coef[j] * xbar[n]
     ubar = 0.0
     for j in range(3, -1, -1):
-        a_q, a_qd, a_u, b_q, b_qd, b_u = _acc_partials(u, stages[j, 4], stages[j, 5],
+        a_q, a_qd, a_u, b_q, b_qd, b_u = _acc_partials(stages[j, 6], stages[j, 7], u,
+                                                       stages[j, 4], stages[j, 5],
                                                        stages[j, 3], m, l, M, g)
         v0, v1, v2, v3 = kbar[j, 0], kbar[j, 1], kbar[j, 2], kbar[j, 3]
         ybar1 = v0
@@ -172,7 +177,7 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad, scales):
     M, g, dt = weights[W_CART], weights[W_GRAV], weights[W_DT]
     costs = np.empty(n_scen)
     xs = np.empty((n_steps + 1, 4))
-    stages = np.empty((n_steps, 4, 6))
+    stages = np.empty((n_steps, 4, 8))
     xbar = np.zeros(4)
     scratch = np.zeros(4)
     k = np.empty((4, 4))
@@ -193,9 +198,9 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad, scales):
         total += _state_cost(xn, weights, xbar, W_QF, a, b)
         w_e = a * weights[W_ENERGY]
         if w_e > 0.0:
-            e = l * xn[3] * xn[3] / (2.0 * g) - math.cos(xn[2])
+            e = l * xn[3] * xn[3] / (2.0 * g) - trig.cos(xn[2])
             total += w_e * (e - 1.0) ** 2
-            xbar[2] += 2.0 * w_e * (e - 1.0) * math.sin(xn[2])
+            xbar[2] += 2.0 * w_e * (e - 1.0) * trig.sin(xn[2])
             xbar[3] += 2.0 * w_e * (e - 1.0) * l * xn[3] / g
         for r in range(4):
             dr = xn[r] - weights[W_REF + r]
@@ -226,7 +231,7 @@ def rollout(x0, u, theta, weights):
         raise ValueError("rollout: x0 must have 4 entries")
     n_steps = u.shape[0]
     xs = np.empty((n_steps + 1, 4))
-    stages = np.empty((4, 6))
+    stages = np.empty((4, 8))
     k = np.empty((4, 4))
     for n in range(4):
         xs[0, n] = x0[n]
@@ -244,4 +249,32 @@ def max_cart_positions(x0, u, thetas, weights):
     for s in range(thetas.shape[0]):
         xs = rollout(x0, u, thetas[s], weights)
         out[s] = np.max(np.abs(xs[:, 0]))
+    return out
+
+
+@jit
+def shifted_plan(x0, plan, thetas, weights, gains, bound):
+    """Paper eq. 19's warm start ``(N,)``: ``plan (N,)`` shifted by one step, ending with the
+    LQR law ``-K (x_N - x_ref)`` [N] of the mean scenario of ``thetas (S, 2)`` and the mean
+    gain of ``gains (S, 4)`` at its predicted terminal state (:func:`rollout` from
+    ``x0 (4,)``), clipped to ``[-bound, bound]`` (0 if not finite). Sums run in order."""
+    n = plan.shape[0]
+    out = np.empty(n)
+    for i in range(n - 1):
+        out[i] = plan[i + 1]
+    n_scen = thetas.shape[0]
+    theta = np.zeros(2)
+    gain = np.zeros(4)
+    for s in range(n_scen):
+        theta[0] += thetas[s, 0]
+        theta[1] += thetas[s, 1]
+        for j in range(4):
+            gain[j] += gains[s, j]
+    theta /= n_scen
+    gain /= n_scen
+    x_n = rollout(x0, plan, theta, weights)[n]
+    v_f = 0.0
+    for j in range(4):
+        v_f -= gain[j] * (x_n[j] - weights[W_REF + j])
+    out[n - 1] = min(max(v_f, -bound), bound) if math.isfinite(v_f) else 0.0
     return out

@@ -303,4 +303,8 @@ class LazyLqrTable:
         nodes = [self._nodes[c] for c in corners]
         p = np.array([n[0] for n in nodes]).reshape(len(base), 4, 4, 4)
         k = np.array([n[1] for n in nodes]).reshape(len(base), 4, 4)
-        return np.einsum("sn,snij->sij", w, p), np.einsum("sn,sni->si", w, k)
+        p_out, k_out = w[:, 0, None, None] * p[:, 0], w[:, 0, None] * k[:, 0]
+        for c in range(1, 4):  # the corners in order, elementwise: no BLAS, the same on any CPU
+            p_out += w[:, c, None, None] * p[:, c]
+            k_out += w[:, c, None] * k[:, c]
+        return p_out, k_out

@@ -237,6 +237,8 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
     """:class:`RiskAverseMPC` whose plan is solved by IPOPT (the exact max) instead of
     L-BFGS-B: filter, ambiguity set, scenarios, terminal cost and warm start unchanged."""
 
+    uses_blas = True  # IPOPT and its linear solvers
+
     name = "risk-averse-ipopt"
     traits = AgentTraits(benchmark_peer=True)  # not in a preset's "all": ~14x slower, needs CasADi
 
