@@ -1,4 +1,5 @@
-"""Session set-up: one numba cache for the whole test session, compiled cold once.
+"""Session set-up: one numba cache for the whole test session, compiled cold once; and the
+fixtures several modules share.
 
 ``NUMBA_CACHE_DIR`` is set, before any test imports numba, to a fresh folder of this
 session (its subprocesses inherit it); under pytest-xdist (``-n 2`` in pyproject's
@@ -23,6 +24,8 @@ import tempfile
 from pathlib import Path
 
 import pytest
+
+from .helpers import EVALUATE, TINY_RUN
 
 #: Test modules that run numba kernels in the test process (found by refusing every
 #: kernel compile in a run without the reproducibility test).
@@ -66,3 +69,14 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The reproducibility test first, the modules of :data:`KERNEL_MODULES` last."""
     rank = {"test_reproducibility": 0}
     items.sort(key=lambda i: rank.get(_module(i), 2 if _module(i) in KERNEL_MODULES else 1))
+
+
+@pytest.fixture()
+def run(tmp_path, monkeypatch):
+    """A finished 3-episode ``random`` run in ``tmp_path/run`` (the working folder)."""
+    from riskmpc.evaluation.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "tiny.toml").write_text(TINY_RUN)
+    assert main(EVALUATE + ["tiny.toml", "--out", "run"]) == 0
+    return tmp_path / "run"

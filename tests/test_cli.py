@@ -12,6 +12,8 @@ import pytest
 
 from riskmpc.evaluation.cli import main
 
+from .helpers import TEST_AGENTS, TESTS, install_distribution
+
 TINY = 'episodes = 2\nmax_steps = 20\nagents = ["random"]\n'
 
 
@@ -82,12 +84,8 @@ def test_unknown_option_is_a_usage_error(tmp_path, monkeypatch, capsys):
 
 def test_failed_episodes_exit_1(tmp_path, monkeypatch, capsys):
     """In this process, on 2 worker processes, with the failing agent as a plug-in."""
-    tests = Path(__file__).parent
-    monkeypatch.syspath_prepend(str(tests))
-    import test_harness_agents as helper
-
-    helper.install_distribution(tmp_path, "cli-test-agents",
-                                {"failing": helper.TEST_AGENTS["failing"]})
+    monkeypatch.syspath_prepend(str(TESTS))  # the failing agent's module, as a user's plug-in
+    install_distribution(tmp_path, "cli-test-agents", {"failing": TEST_AGENTS["failing"]})
     monkeypatch.syspath_prepend(str(tmp_path))  # the plug-in, here and in the workers
     monkeypatch.chdir(tmp_path)
     (tmp_path / "tiny.toml").write_text(TINY.replace('["random"]', '["random", "failing"]'))

@@ -5,22 +5,13 @@ declares an extra that is not installed) and a ``--resume`` that contradicts the
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import pytest
 
 from riskmpc.agents.registry import list_agents, missing_extras
 from riskmpc.evaluation.cli import main
 
-TESTS = Path(__file__).parent
-sys.path.insert(0, str(TESTS))
-try:
-    from test_harness_agents import install_distribution
-    from test_plugins import GOOD
-    from test_run_folder import EVALUATE, run  # noqa: F401  (run: a finished tiny run)
-finally:
-    sys.path.remove(str(TESTS))
-
+from .helpers import EVALUATE, GOOD, install_distribution
 
 
 def test_dask_backend_without_the_cluster_extra_is_one_line_and_exit_2(tmp_path, monkeypatch,

@@ -20,12 +20,7 @@ import pytest
 
 from riskmpc.evaluation.cli import main
 
-TESTS = Path(__file__).parent
-sys.path.insert(0, str(TESTS))
-try:
-    from test_harness_agents import CRASHING_AGENTS, TEST_AGENTS, install_distribution
-finally:
-    sys.path.remove(str(TESTS))
+from .helpers import CRASHING_AGENTS, TEST_AGENTS, TESTS, install_distribution
 
 TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
 

@@ -29,9 +29,10 @@ from riskmpc.evaluation.run.runner import evaluate
 from riskmpc.evaluation.config.seeding import episode_seeds
 from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_json
 from riskmpc.evaluation.analysis.summary import describe, metric_values, paired_tests, summarise
-from riskmpc.evaluation.results.trajectory import Trajectory, TrajectoryRecorder
+from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
 
-TESTS = Path(__file__).parent
+from .helpers import TEST_AGENTS, TESTS, assert_identical, comparable, install_distribution
+
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +45,7 @@ def plugins(tmp_path_factory):
     mp.setenv("PYTHONPATH", path)
     mp.syspath_prepend(str(TESTS))
     mp.syspath_prepend(str(root))
-    helper = importlib.import_module("test_harness_agents")
-    helper.install_distribution(root, "harness-test-agents", helper.TEST_AGENTS)
+    install_distribution(root, "harness-test-agents", TEST_AGENTS)
     importlib.invalidate_caches()
     yield root
     mp.undo()
@@ -56,29 +56,6 @@ def config_of(agents, episodes=3, params=(0.2, 0.5), **extra):
            "env": {"params": "prior" if params is None else list(params)}, **extra}
     config, _ = parse_run_config("test", raw)
     return config
-
-
-def comparable(store):
-    """Records and trajectories without wall-clock fields: what must be bit-identical."""
-    out = {}
-    for rec in store.records():
-        rec = {k: v for k, v in rec.items() if k not in ("wall_time", "traceback")}
-        if rec["metrics"]:
-            rec["metrics"] = {k: v for k, v in rec["metrics"].items() if not M.METRICS[k].timing}
-        arrays = {}
-        if rec["status"] == "ok":
-            arrays = {k: v for k, v in store.trajectory(rec).to_arrays().items()
-                      if k not in Trajectory.TIMING}
-        out[(rec["agent"], rec["episode"])] = (rec, arrays)
-    return out
-
-
-def assert_identical(a, b):
-    assert a.keys() == b.keys()
-    for key in a:
-        assert a[key][0] == b[key][0], key
-        for name, arr in a[key][1].items():
-            np.testing.assert_array_equal(arr, b[key][1][name], err_msg=f"{key} {name}")
 
 
 # --- seeds -------------------------------------------------------------------------------

@@ -1,9 +1,10 @@
-"""Test-only agents for the harness tests, and a writer of throw-away distributions.
+"""Test-only agents for the harness tests.
 
-Not a test module: ``test_harness*.py`` and ``test_plugins.py`` put this folder on the
-path and install the agents below as a plug-in (a ``*.dist-info`` folder with an
-``entry_points.txt``), so the harness finds them through the ``riskmpc.agents``
-entry-point group in this process and in its worker processes alike.
+Not a test module: the tests put this folder on the path (``PYTHONPATH`` of a run's
+processes, ``monkeypatch.syspath_prepend`` in the test process) and install the agents
+below as a plug-in (:func:`tests.helpers.install_distribution`), so the harness finds them
+through the ``riskmpc.agents`` entry-point group in this process and in its worker
+processes alike. It imports nothing from the test package: the runs load it on its own.
 """
 
 from __future__ import annotations
@@ -19,28 +20,6 @@ import numpy as np
 
 from riskmpc.agents.base import BaseAgent, ConfigError
 from riskmpc.agents.diagnostics import AgentTraits
-
-TEST_AGENTS = {"swingup": "test_harness_agents:SwingUpAgent",
-               "failing": "test_harness_agents:FailingAgent",
-               "truth": "test_harness_agents:TruthAgent"}
-#: Agents that end their process or raise SystemExit (``test_crash``).
-CRASHING_AGENTS = {"zero": "test_harness_agents:ZeroForce", "exits": "test_harness_agents:Exits",
-                   "system-exits": "test_harness_agents:SystemExits",
-                   "killed-once": "test_harness_agents:KilledOnce"}
-
-
-def install_distribution(root: Path, name: str, entry_points: dict[str, str],
-                         modules: dict[str, str] | None = None) -> Path:
-    """Write distribution ``name`` 0.0 into folder ``root`` (to be put on the path), with
-    ``entry_points`` (agent name -> ``module:attr``) and optional module sources."""
-    info = Path(root) / f"{name.replace('-', '_')}-0.0.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.0\n")
-    lines = ["[riskmpc.agents]"] + [f"{k} = {v}" for k, v in entry_points.items()]
-    (info / "entry_points.txt").write_text("\n".join(lines) + "\n")
-    for module, source in (modules or {}).items():
-        (Path(root) / f"{module}.py").write_text(source)
-    return info
 
 
 class Box:

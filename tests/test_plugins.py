@@ -8,29 +8,11 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-TESTS = Path(__file__).parent
-sys.path.insert(0, str(TESTS))
-try:
-    from test_harness_agents import install_distribution
-finally:
-    sys.path.remove(str(TESTS))
+from .helpers import GOOD, install_distribution
 
-GOOD = '''
-from riskmpc.agents.base import BaseAgent
-
-class ZeroForce(BaseAgent):
-    name = "zero-force"
-
-    def _reset(self, observation, seed):
-        pass
-
-    def _act(self, observation):
-        return 0.0
-'''
 BROKEN = "raise ImportError('this plug-in needs a package that is not installed')\n"
 TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
 

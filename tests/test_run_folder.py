@@ -15,17 +15,7 @@ import pytest
 from riskmpc.evaluation.cli import main
 from riskmpc.evaluation.commands.evaluate import default_out
 
-TINY = 'episodes = 3\nmax_steps = 5\nagents = ["random"]\n'
-EVALUATE = ["evaluate", "--backend", "serial", "--no-progress", "--no-figures"]
-
-
-@pytest.fixture()
-def run(tmp_path, monkeypatch):
-    """A finished 3-episode ``random`` run in ``tmp_path/run`` (the working folder)."""
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "tiny.toml").write_text(TINY)
-    assert main(EVALUATE + ["tiny.toml", "--out", "run"]) == 0
-    return tmp_path / "run"
+from .helpers import EVALUATE, TINY_RUN as TINY
 
 
 def lines(out: Path) -> list[bytes]:

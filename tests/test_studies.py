@@ -19,7 +19,8 @@ from riskmpc.evaluation.cli import main
 from riskmpc.evaluation.config.presets import PresetError, load_run_config, parse_run_config
 from riskmpc.evaluation.results.store import ResultsStore
 
-TESTS = Path(__file__).parent
+from .helpers import TESTS, assert_identical, comparable
+
 PUSH = '''
 import dataclasses
 from riskmpc.agents.base import BaseAgent
@@ -39,15 +40,6 @@ class Push(BaseAgent):
         return self.config.force
 '''
 SWING = "test_harness_agents:SwingUpAgent"  # importable through PYTHONPATH
-
-
-def harness_helpers():
-    sys.path.insert(0, str(TESTS))
-    try:
-        import test_harness
-    finally:
-        sys.path.remove(str(TESTS))
-    return test_harness
 
 
 def riskmpc(*args, cwd, timeout=300, **popen):
@@ -206,9 +198,7 @@ def test_a_tiny_sweep_writes_the_csv_and_the_maps(tmp_path, monkeypatch, capsys)
     monkeypatch.syspath_prepend(str(TESTS))
     assert main(["evaluate", "tiny.toml", "--set", "env.params=[0.1, 1.5]", "--backend",
                  "serial", "--no-figures", "--no-progress", "--out", "one"]) == 0
-    h = harness_helpers()
-    h.assert_identical(h.comparable(ResultsStore.open(tmp_path / "one")),
-                       h.comparable(stores[1]))
+    assert_identical(comparable(ResultsStore.open(tmp_path / "one")), comparable(stores[1]))
     (sw / "sweep.csv").unlink()
     assert main(["report", "sw", "--no-figures"]) == 0
     assert (sw / "sweep.csv").read_text().count("\n") == len(rows) + 1
@@ -256,15 +246,13 @@ def _serial_reference(tmp_path: Path) -> dict:
 
 
 def _sweep_records(folder: Path) -> dict:
-    h = harness_helpers()
-    return {c.name: h.comparable(ResultsStore.open(c)) for c in (folder / "cells").iterdir()}
+    return {c.name: comparable(ResultsStore.open(c)) for c in (folder / "cells").iterdir()}
 
 
 def _assert_same_sweep(a: dict, b: dict) -> None:
-    h = harness_helpers()
     assert a.keys() == b.keys()
     for cell in a:
-        h.assert_identical(a[cell], b[cell])
+        assert_identical(a[cell], b[cell])
 
 
 @pytest.mark.slow

@@ -16,11 +16,8 @@ import pytest
 from riskmpc.evaluation.results import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).parent))
-try:
-    from test_run_folder import EVALUATE, run  # noqa: F401  (run: a finished tiny run)
-finally:
-    sys.path.pop(0)
+
+from .helpers import EVALUATE
 
 
 @pytest.mark.parametrize("version, state", [

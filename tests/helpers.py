@@ -1,0 +1,83 @@
+"""What several test modules share: the test agents' entry points, a writer of throw-away
+distributions, the serial ``evaluate`` command line, a plug-in's source, and the comparison
+of two runs' records bit for bit. Fixtures are in ``conftest.py``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from riskmpc.evaluation.analysis import metrics as M
+from riskmpc.evaluation.results.trajectory import Trajectory
+
+#: this folder: on a run's ``PYTHONPATH``, it makes ``test_harness_agents`` and
+#: ``hostile_agents`` importable by ``module:Class``
+TESTS = Path(__file__).parent
+
+#: The agents of ``test_harness_agents`` by their entry-point names.
+TEST_AGENTS = {"swingup": "test_harness_agents:SwingUpAgent",
+               "failing": "test_harness_agents:FailingAgent",
+               "truth": "test_harness_agents:TruthAgent"}
+#: Agents that end their process or raise SystemExit (``test_crash``).
+CRASHING_AGENTS = {"zero": "test_harness_agents:ZeroForce", "exits": "test_harness_agents:Exits",
+                   "system-exits": "test_harness_agents:SystemExits",
+                   "killed-once": "test_harness_agents:KilledOnce"}
+
+
+def install_distribution(root: Path, name: str, entry_points: dict[str, str],
+                         modules: dict[str, str] | None = None) -> Path:
+    """Write distribution ``name`` 0.0 into folder ``root`` (to be put on the path), with
+    ``entry_points`` (agent name -> ``module:attr``) and optional module sources."""
+    info = Path(root) / f"{name.replace('-', '_')}-0.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.0\n")
+    lines = ["[riskmpc.agents]"] + [f"{k} = {v}" for k, v in entry_points.items()]
+    (info / "entry_points.txt").write_text("\n".join(lines) + "\n")
+    for module, source in (modules or {}).items():
+        (Path(root) / f"{module}.py").write_text(source)
+    return info
+
+
+#: ``riskmpc evaluate`` on the serial backend, without progress bars or figures
+EVALUATE = ["evaluate", "--backend", "serial", "--no-progress", "--no-figures"]
+#: the preset of the ``run`` fixture (``conftest.py``): 3 episodes of ``random``, 5 steps
+TINY_RUN = 'episodes = 3\nmax_steps = 5\nagents = ["random"]\n'
+
+#: a plug-in module's source: the agent ``ZeroForce`` (``zero-force``), pushing with 0 N
+GOOD = '''
+from riskmpc.agents.base import BaseAgent
+
+class ZeroForce(BaseAgent):
+    name = "zero-force"
+
+    def _reset(self, observation, seed):
+        pass
+
+    def _act(self, observation):
+        return 0.0
+'''
+
+
+def comparable(store):
+    """Records and trajectories without wall-clock fields: what must be bit-identical."""
+    out = {}
+    for rec in store.records():
+        rec = {k: v for k, v in rec.items() if k not in ("wall_time", "traceback")}
+        if rec["metrics"]:
+            rec["metrics"] = {k: v for k, v in rec["metrics"].items() if not M.METRICS[k].timing}
+        arrays = {}
+        if rec["status"] == "ok":
+            arrays = {k: v for k, v in store.trajectory(rec).to_arrays().items()
+                      if k not in Trajectory.TIMING}
+        out[(rec["agent"], rec["episode"])] = (rec, arrays)
+    return out
+
+
+def assert_identical(a, b):
+    """Two :func:`comparable` runs hold the same records and arrays, bit for bit."""
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key][0] == b[key][0], key
+        for name, arr in a[key][1].items():
+            np.testing.assert_array_equal(arr, b[key][1][name], err_msg=f"{key} {name}")
