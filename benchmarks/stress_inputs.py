@@ -5,7 +5,8 @@ Run through ``benchmarks/stress_processes.py --inputs --archives`` (or alone:
 user would, and is checked for its documented exit code, one line on stderr and no
 traceback. The full-disk and read-only cases mount a small tmpfs (root only; skipped
 otherwise), the lost-scheduler case starts ``dask scheduler`` and ``dask worker`` and
-kills the scheduler with SIGKILL mid-run. Each archive of :mod:`archive_bombs` (at the
+kills the scheduler with SIGKILL mid-run. Each archive of
+:mod:`riskmpc.agents.rl.archive_bombs` (at the
 issue's sizes, 1 GiB) is read in a fresh process whose peak RSS is reported.
 """
 
@@ -22,7 +23,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import archive_bombs
+from riskmpc.agents.rl import archive_bombs
 
 TINY = 'episodes = 3\nmax_steps = 5\nagents = ["random"]\n'
 LINE = "{case:44s} exit {code:>3} (want {want:>3}), {lines} line(s){tb}: {last}"
@@ -240,33 +241,14 @@ def _lost_scheduler(work: Path) -> list[str]:
 
 
 def archive_cases(work: Path, size: int = 2**30) -> list[str]:
-    """Each hostile archive read in a fresh process: its message and peak RSS [MB].
-
-    The peak is the process's own ``VmHWM`` (``/proc/self/status``), which starts anew at
-    exec; ``ru_maxrss`` would also count the RSS of the parent it was forked from (a
-    500 MB test session made every refusal look like 500 MB)."""
+    """Each hostile archive read in a fresh process: its message and peak RSS [MB]
+    (:func:`riskmpc.agents.rl.archive_bombs.read_archives`); the failed ones."""
     failures: list[str] = []
-    code = ("import resource, sys\n"
-            "from riskmpc.agents.rl.policy_archive import read_policy_arrays\n"
-            "try:\n    read_policy_arrays(sys.argv[1]); print('ACCEPTED')\n"
-            "except ValueError as exc:\n    print(str(exc)[:160])\n"
-            "try:\n"
-            "    peak = next(int(line.split()[1]) for line in open('/proc/self/status')\n"
-            "                if line.startswith('VmHWM:'))\n"
-            "except (OSError, StopIteration):\n"
-            "    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-            "print(peak / 1024)\n")
-    shipped = Path(__file__).parents[1] / "agents/rl/policies/sac_hidden_cartpole.zip"
-    for kind in ("shipped", *archive_bombs.KINDS):
-        path = shipped if kind == "shipped" else archive_bombs.build(kind, work, size)
-        res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True,
-                             text=True, timeout=300, check=False)
-        message, peak = (res.stdout.strip().splitlines() + ["?", "nan"])[:2]
-        print(f"archive {kind:10s} {path.stat().st_size:>9d} bytes: peak RSS {float(peak):6.1f}"
-              f" MB; {message}", flush=True)
-        refused = message != "ACCEPTED"
-        if float(peak) >= 200 or refused != (kind != "shipped") or res.returncode:
-            failures.append(f"archive {kind}")
+    for reading in archive_bombs.read_archives(work, size):
+        print(f"archive {reading.kind:10s} {reading.path.stat().st_size:>9d} bytes: peak RSS "
+              f"{reading.peak_mb:6.1f} MB; {reading.message}", flush=True)
+        if reading.failed:
+            failures.append(f"archive {reading.kind}")
     return failures
 
 

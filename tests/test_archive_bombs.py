@@ -1,23 +1,14 @@
-"""Hostile SB3 archives (built small here by ``benchmarks/archive_bombs.py``) are refused
+"""Hostile SB3 archives (built small here by :mod:`riskmpc.agents.rl.archive_bombs`) are refused
 with a ValueError that says why, before they can take memory: the default suite at 64 MiB,
 the slow one at the issue's 1 GiB with each refusal's peak RSS measured in a fresh process.
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
+from riskmpc.agents.rl import archive_bombs
 from riskmpc.agents.rl.policy_archive import MAX_WEIGHTS_BYTES, read_policy_arrays
-
-BENCHMARKS = Path(__file__).parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCHMARKS))
-try:
-    import archive_bombs
-finally:
-    sys.path.remove(str(BENCHMARKS))
 
 WHY = {"inflate": "policy.pth declares 67108864 bytes, more than the 33554432",
        "storage": "storage '0' declares 16777216 elements, more than its entry holds",
@@ -38,10 +29,8 @@ def test_hostile_archives_are_refused(tmp_path, kind):
 
 
 @pytest.mark.slow
-def test_each_refusal_peaks_under_200_mb(tmp_path, capsys):
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        import stress_inputs
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    assert stress_inputs.archive_cases(tmp_path, size=2**30) == []  # the shipped one loads
+def test_each_refusal_peaks_under_200_mb(tmp_path):
+    assert archive_bombs.PEAK_LIMIT_MB == 200
+    readings = archive_bombs.read_archives(tmp_path, size=2**30)
+    assert [r.kind for r in readings] == ["shipped", *archive_bombs.KINDS]  # the shipped loads
+    assert [r for r in readings if r.failed] == []

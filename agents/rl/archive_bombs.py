@@ -1,10 +1,11 @@
-"""Hostile SB3 archives for :func:`riskmpc.agents.rl.policy_archive.read_policy_arrays`.
+"""Hostile SB3 archives for :func:`riskmpc.agents.rl.policy_archive.read_policy_arrays`, and
+the peak memory of reading each in a fresh process.
 
 Each is built small on disk (at most ~1 MB for ``size`` = 1 GiB) without torch: the
 ``policy.pth`` inside is a ``torch.save`` zip whose ``data.pkl`` is written with stand-ins
-for torch's tensor rebuild function and storage type. Used by ``tests/test_rl.py`` (small
-sizes) and ``benchmarks/stress_processes.py --archives`` (the issue's sizes, with the peak
-RSS of each refusal).
+for torch's tensor rebuild function and storage type. Used by ``tests/test_archive_bombs.py``
+(small sizes; the slow test at 1 GiB with :func:`read_archives`) and
+``benchmarks/stress_inputs.py`` / ``stress_processes.py --archives`` (the same, printed).
 """
 
 from __future__ import annotations
@@ -12,10 +13,15 @@ from __future__ import annotations
 import collections
 import io
 import pickle
+import subprocess
 import sys
 import types
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from riskmpc.agents.rl.agent import shipped_policy_path
 
 #: name -> what the archive does
 KINDS = {"inflate": "policy.pth deflates to `size` bytes of zeros (a zip bomb)",
@@ -25,6 +31,8 @@ KINDS = {"inflate": "policy.pth deflates to `size` bytes of zeros (a zip bomb)",
          "encrypted": "policy.pth flagged as encrypted",
          "truncated": "policy.pth's compressed stream ends halfway (a cut download)"}
 _CHUNK = 2**22
+#: [MB] the peak RSS a refusal must stay under (:func:`read_archives`)
+PEAK_LIMIT_MB = 200.0
 
 
 class _StorageRef:
@@ -35,7 +43,7 @@ class _StorageRef:
 def _fake_torch() -> tuple[types.ModuleType, types.ModuleType]:
     torch, utils = types.ModuleType("torch"), types.ModuleType("torch._utils")
 
-    def _rebuild_tensor_v2(*args):  # pragma: no cover - only pickled, never called
+    def _rebuild_tensor_v2(*args: Any) -> Any:  # pragma: no cover - only pickled, never called
         raise AssertionError
 
     class FloatStorage:
@@ -131,3 +139,51 @@ def _patch_central_entry(path: Path, name: str, kind: str) -> None:
         size = int.from_bytes(data[at + 20:at + 24], "little")
         data[at + 20:at + 24] = (size // 2).to_bytes(4, "little")
     path.write_bytes(bytes(data))
+
+
+#: what :func:`read_archives` runs in a fresh process: the reader's message, then its peak
+#: RSS [kB] (its own ``VmHWM``, which starts anew at exec; ``ru_maxrss`` would also count
+#: the RSS of the parent it was forked from: a 500 MB test session made every refusal look
+#: like 500 MB)
+_READ = ("import resource, sys\n"
+         "from riskmpc.agents.rl.policy_archive import read_policy_arrays\n"
+         "try:\n    read_policy_arrays(sys.argv[1]); print('ACCEPTED')\n"
+         "except ValueError as exc:\n    print(str(exc)[:160])\n"
+         "try:\n"
+         "    peak = next(int(line.split()[1]) for line in open('/proc/self/status')\n"
+         "                if line.startswith('VmHWM:'))\n"
+         "except (OSError, StopIteration):\n"
+         "    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+         "print(peak / 1024)\n")
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One archive read in a fresh process."""
+
+    kind: str  #: ``"shipped"`` or one of :data:`KINDS`
+    path: Path
+    message: str  #: ``"ACCEPTED"``, or the start of the ValueError's message
+    peak_mb: float  #: the process's peak RSS [MB] (NaN: not reported)
+    returncode: int
+
+    @property
+    def failed(self) -> bool:
+        """Over :data:`PEAK_LIMIT_MB`, a hostile archive accepted or the shipped one refused,
+        or the process failed."""
+        refused = self.message != "ACCEPTED"
+        return (not self.peak_mb < PEAK_LIMIT_MB or refused != (self.kind != "shipped")
+                or self.returncode != 0)
+
+
+def read_archives(folder: Path, size: int = 2**30) -> list[Reading]:
+    """The shipped policy and each archive of :data:`KINDS` (built into ``folder`` at
+    ``size``), each read in a fresh process."""
+    readings = []
+    for kind in ("shipped", *KINDS):
+        path = shipped_policy_path() if kind == "shipped" else build(kind, folder, size)
+        res = subprocess.run([sys.executable, "-c", _READ, str(path)], capture_output=True,
+                             text=True, timeout=300, check=False)
+        message, peak = (res.stdout.strip().splitlines() + ["?", "nan"])[:2]
+        readings.append(Reading(kind, path, message, float(peak), res.returncode))
+    return readings
