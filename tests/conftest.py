@@ -1,40 +1,33 @@
-"""Session set-up: one numba cache for the whole test session, compiled cold once; and the
+"""Session set-up: one numba cache for the whole test session, compiled once, and the
 fixtures several modules share.
 
 ``NUMBA_CACHE_DIR`` is set, before any test imports numba, to a fresh folder of this
 session (its subprocesses inherit it); under pytest-xdist (``-n 2`` in pyproject's
 addopts) every worker of the run uses the same folder, which the pytest process that
-started them removes at the end. The cold-versus-warm
-reproducibility test runs first: its first ``riskmpc evaluate`` compiles every kernel
-into an empty folder of its own, and the test then copies that compilation into the
-session's folder, which every later test (and its subprocesses) loads. So the suite
-compiles the kernels once, not once per worker and again for that test.
+started them removes at the end.
 
-While that compile runs (about a minute on one core) the other worker runs the tests
-that need no compiled kernel: the test order is the reproducibility test, then every
-module not in :data:`KERNEL_MODULES`, then those. The list only orders the tests (a
-module missing from it is correct, at worst it compiles kernels for itself).
+The autouse fixture :func:`compiled_kernels` compiles every kernel riskmpc's jit module
+registers (:func:`riskmpc.evaluation.run.warmup.warm_kernels`) into that folder before a
+worker's first test: the first worker to get there compiles, the others wait for it (a
+file lock) and then load the kernels from the cache, as every later test and subprocess
+does. A test marked ``own_numba_cache`` (the cold-versus-warm reproducibility test: its
+runs compile into an empty folder of their own) does not wait for it and runs first, so
+that its compile and the session's run side by side.
 """
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 import pytest
 
 from .helpers import EVALUATE, TINY_RUN
-
-#: Test modules that run numba kernels in the test process (found by refusing every
-#: kernel compile in a run without the reproducibility test).
-KERNEL_MODULES = frozenset({
-    "test_agents_base", "test_predict", "test_estimation_filter", "test_estimation_grid",
-    "test_estimation_posterior", "test_estimation_regions", "test_estimation_resampling",
-    "test_mpc_agents", "test_mpc_kernels", "test_mpc_lbfgsb", "test_mpc_solver",
-    "test_peer_casadi", "test_task_settings"})
-
 
 #: The environment variable that hands the session's folder from the pytest process
 #: that made it to the pytest-xdist workers it starts (they inherit its environment).
@@ -51,6 +44,8 @@ def _session_cache() -> tuple[Path, bool]:
     return path, True
 
 
+# numba reads NUMBA_CACHE_DIR when it is imported: the helpers imported above must not import it
+assert "numba" not in sys.modules, "numba was imported before the session's cache was set"
 SESSION_CACHE, _MADE_HERE = _session_cache()
 os.environ["NUMBA_CACHE_DIR"] = str(SESSION_CACHE)
 
@@ -61,14 +56,33 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         shutil.rmtree(SESSION_CACHE, ignore_errors=True)
 
 
-def _module(item: pytest.Item) -> str:
-    return item.module.__name__.rpartition(".")[2]
-
-
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The reproducibility test first, the modules of :data:`KERNEL_MODULES` last."""
-    rank = {"test_reproducibility": 0}
-    items.sort(key=lambda i: rank.get(_module(i), 2 if _module(i) in KERNEL_MODULES else 1))
+    """The tests with a numba cache of their own first (a stable sort: the rest keep their
+    order)."""
+    items.sort(key=lambda item: item.get_closest_marker("own_numba_cache") is None)
+
+
+@pytest.fixture(scope="session")
+def session_kernels() -> list[str]:
+    """Every kernel of riskmpc compiled into the session's cache, once for the session
+    (whichever process gets here first; the others wait, then load them from the cache).
+    Returns the kernels the warm-up did not reach (the compiling process's
+    :func:`riskmpc.jit.uncompiled`)."""
+    done = SESSION_CACHE / "warm-kernels.json"
+    with open(SESSION_CACHE / "warm-kernels.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            from riskmpc.evaluation.run.warmup import warm_kernels
+
+            done.write_text(json.dumps(warm_kernels()))
+    return json.loads(done.read_text())
+
+
+@pytest.fixture(autouse=True)
+def compiled_kernels(request: pytest.FixtureRequest) -> None:
+    """:func:`session_kernels` before every test but those marked ``own_numba_cache``."""
+    if request.node.get_closest_marker("own_numba_cache") is None:
+        request.getfixturevalue("session_kernels")
 
 
 @pytest.fixture()

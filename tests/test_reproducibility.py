@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -57,21 +56,6 @@ def _assert_identical(a: dict, b: dict) -> None:
             assert np.array_equal(arr, b[key][1][name], equal_nan=True), (key, name)
 
 
-def _publish(cache: Path, into: Path) -> None:
-    """Copy the compilation in ``cache`` into the (still empty) folder ``into``: data files
-    first, each index last, each file renamed into place, so that a process loading from
-    ``into`` meanwhile finds either nothing or a complete entry."""
-    if any(into.rglob("*.nb[ic]")):  # another process compiled there meanwhile: keep it
-        return
-    files = sorted(cache.rglob("*.nb[ic]"), key=lambda p: p.suffix == ".nbi")
-    for src in files:
-        dst = into / src.relative_to(cache)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(f"{dst.name}.{os.getpid()}.tmp")
-        shutil.copy2(src, tmp)
-        os.replace(tmp, dst)
-
-
 def _cold(tmp_path: Path) -> tuple[Path, dict]:
     """A serial run that compiles every kernel into an empty cache: ``(cache, its episodes)``."""
     cache = tmp_path / "numba-cache"  # empty: the first run compiles every kernel
@@ -83,17 +67,15 @@ def _cold(tmp_path: Path) -> tuple[Path, dict]:
     return cache, cold
 
 
+@pytest.mark.own_numba_cache  # its runs compile into a cache of their own
 def test_cold_cache_and_warm_cache_are_bit_identical(tmp_path):
     cache, cold = _cold(tmp_path)
-    # the session's cache (tests/conftest.py): the later tests load this compilation
-    session = os.environ.get("NUMBA_CACHE_DIR")
-    if session and Path(session).is_dir():
-        _publish(cache, Path(session))
     _evaluate(tmp_path / "warm", cache, "--backend", "serial")   # loads them from the cache
     _assert_identical(cold, _untimed(tmp_path / "warm"))
 
 
 @pytest.mark.slow  # the default suite compares the backends on the test agents (test_harness)
+@pytest.mark.own_numba_cache
 def test_a_cold_serial_run_and_a_warm_process_run_are_bit_identical(tmp_path):
     cache, cold = _cold(tmp_path)
     _evaluate(tmp_path / "process", cache, "--backend", "process", "--workers", "2")

@@ -21,6 +21,11 @@ the agents of the run (comma-separated); their classes are loaded here (importin
 modules once, not in every worker), the tasks of :data:`TASKS_VARIABLE` are warmed up,
 and every worker forked afterwards inherits them. An agent that fails to load or to act is skipped: it fails in its own
 episodes, with its error recorded.
+
+:func:`warm_kernels` compiles every kernel riskmpc registers (:data:`riskmpc.jit.KERNELS`):
+the agents of the default and the track preset through :func:`warm_up`, the vector env by
+stepping it (the test
+session runs it once, into its numba cache: ``tests/conftest.py``).
 """
 
 from __future__ import annotations
@@ -30,12 +35,19 @@ import contextlib
 import os
 import pickle
 import sys
+import importlib
 import time
 from collections.abc import Iterator
 
+import numpy as np
+
+from riskmpc import jit
+
+from riskmpc.envs.vector import HiddenCartPoleVectorEnv
 from riskmpc.evaluation.config.agent_builder import agent_class
+from riskmpc.evaluation.config.presets import load_run_config
 from riskmpc.evaluation.run.episode import (CompileClock, Task, build_task_agent, compile_clock,
-                                        start_episode)
+                                        start_episode, tasks_for)
 from riskmpc.evaluation.run.rollout import Step, run_episode
 
 VARIABLE = "RISKMPC_PRELOAD_AGENTS"
@@ -100,6 +112,41 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
                 run_episode(env, agent, obs, seed=0, observers=[enough])
             except BaseException:  # _Enough, an agent's failure, even SystemExit: go on
                 continue
+
+
+#: The modules that define kernels with :func:`riskmpc.jit.jit` (``tests/test_jit.py``
+#: checks the list against the sources).
+KERNEL_MODULES = ("riskmpc.envs.vector", "riskmpc.agents.estimation.kernels",
+                  "riskmpc.agents.mpc.kernels", "riskmpc.agents.mpc.aggregation")
+#: the runs :func:`warm_kernels` warms up: ``(preset, agents or None for the preset's,
+#: --set overrides)``; the second reaches the kernels of the track constraint's scenarios
+WARM_KERNEL_RUNS: tuple[tuple[str, list[str] | None, list[str]], ...] = (
+    ("default", None, []),
+    ("track", ["risk-averse"], ["agent.risk-averse.constraint_scenarios=2"]))
+#: the steps of :func:`warm_kernels`' episodes: the swing-up and the catch near upright
+WARM_KERNEL_STEPS = 40
+
+
+def warm_kernels(quiet: bool = True) -> list[str]:
+    """Compile (or load from numba's cache) every kernel of :data:`KERNEL_MODULES` in this
+    process: :func:`warm_up` runs the agents of :data:`WARM_KERNEL_RUNS` for episodes of
+    :data:`WARM_KERNEL_STEPS` steps, and a 2-env vector env takes 2 steps. Returns
+    :func:`riskmpc.jit.uncompiled`, the kernels not reached. Only a compile registers a
+    kernel's callees: with a warm cache the kernels called only by other kernels, and those
+    the first steps do not reach, are listed too."""
+    for module in KERNEL_MODULES:
+        importlib.import_module(module)
+    tasks: list[Task] = []
+    for preset, agents, overrides in WARM_KERNEL_RUNS:
+        config, _ = load_run_config(preset, agents=agents,
+                                    overrides=[*overrides, f"max_steps={WARM_KERNEL_STEPS}"])
+        tasks += tasks_for(config, [(a, 0) for a in config.agents])
+    warm_up(tasks, quiet)
+    env = HiddenCartPoleVectorEnv(num_envs=2, max_episode_steps=WARM_KERNEL_STEPS)
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step(np.zeros(2))
+    return jit.uncompiled()
 
 
 def encode_tasks(tasks: list[Task]) -> str:
