@@ -4,6 +4,8 @@ of two runs' records bit for bit. Fixtures are in ``conftest.py``."""
 
 from __future__ import annotations
 
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -81,3 +83,14 @@ def assert_identical(a, b):
         assert a[key][0] == b[key][0], key
         for name, arr in a[key][1].items():
             np.testing.assert_array_equal(arr, b[key][1][name], err_msg=f"{key} {name}")
+
+
+def wait_for_lines(path: Path, count: int, proc: subprocess.Popen) -> None:
+    """Return once the file ``path`` has ``count`` lines; fail if ``proc`` ends first (or
+    after 120 s: a run that hangs)."""
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if path.exists() and len(path.read_bytes().splitlines()) >= count:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"{path} did not get {count} lines (the run: {proc.poll()})")

@@ -20,7 +20,7 @@ import pytest
 
 from riskmpc.evaluation.cli import main
 
-from .helpers import CRASHING_AGENTS, TEST_AGENTS, TESTS, install_distribution
+from .helpers import CRASHING_AGENTS, TEST_AGENTS, TESTS, install_distribution, wait_for_lines
 
 TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
 
@@ -153,24 +153,17 @@ def test_the_pool_takes_few_tasks_ahead():
 
 
 # --- signals ----------------------------------------------------------------------------
-def _start_run(site: Path, out: str, *extra: str) -> subprocess.Popen:
-    """A process-backend run of slow episodes, in a session of its own."""
-    (site / "slow.toml").write_text('episodes = 6\nagents = ["swingup", "random"]\n[env]\n'
-                                    'params = "prior"\n[agent.swingup]\ndelay = 0.01\n')
+def _start_run(site: Path, out: str, gate_after: int = 3) -> subprocess.Popen:
+    """A process-backend run, in a session of its own, that cannot end by itself: its
+    swingup episodes from ticket ``gate_after`` on wait for a gate nobody opens."""
+    (site / f"{out}.toml").write_text(
+        'episodes = 6\nagents = ["swingup", "random"]\n[env]\nparams = "prior"\n'
+        f'[agent.swingup]\ngate = "{site / (out + "-gate")}"\ngate_after = {gate_after}\n')
     return subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
-                             "slow.toml", "--out", out, "--workers", "2", "--no-progress",
-                             "--no-figures", *extra], cwd=site, env=_env(site),
+                             f"{out}.toml", "--out", out, "--workers", "2", "--no-progress",
+                             "--no-figures"], cwd=site, env=_env(site),
                             start_new_session=True, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for_results(path: Path, count: int, proc: subprocess.Popen) -> None:
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline and proc.poll() is None:
-        if path.exists() and len(path.read_bytes().splitlines()) >= count:
-            return
-        time.sleep(0.02)
-    raise AssertionError("the run did not get going")
 
 
 @pytest.mark.parametrize("signum, code, group", [(signal.SIGTERM, 143, False),
@@ -180,7 +173,7 @@ def test_sigterm_and_sigint_stop_cleanly(site, signum, code, group):
     group (Ctrl-C): one line, the code, within 2 s, no process left, results kept
     (``--resume`` after a kill is tested in ``test_harness``)."""
     proc = _start_run(site, "run")
-    _wait_for_results(site / "run" / "results.jsonl", 1, proc)
+    wait_for_lines(site / "run" / "results.jsonl", 1, proc)
     sent = time.monotonic()
     (os.killpg if group else os.kill)(proc.pid, signum)
     out, err = proc.communicate(timeout=10)  # returns once no process holds the pipes
@@ -193,10 +186,14 @@ def test_sigterm_and_sigint_stop_cleanly(site, signum, code, group):
     assert len(records(site / "run")) >= 1
 
 
-@pytest.mark.parametrize("delay", [0.6])
-def test_ctrl_c_during_start_up_is_one_line(site, delay):
-    proc = _start_run(site, "run")
-    time.sleep(delay)  # the parent imports, the fork server preloads the agents
+def test_ctrl_c_during_start_up_is_one_line(site):
+    """Ctrl-C once the run has started its fork server (the parent is past its imports; the
+    server preloads the agents) and before any episode can end (every swingup episode
+    waits for the gate)."""
+    proc = _start_run(site, "run", gate_after=0)
+    while len(session_processes(proc.pid)) < 2:  # the parent and its fork server
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=10)
     assert proc.returncode == 130, err
@@ -225,7 +222,7 @@ def test_kill_9_of_the_parent_leaves_no_process(site):
     tracker exit too, and the pipes it shared with them close (``| cat`` returns)."""
     for trial in range(3):
         proc = _start_run(site, f"run{trial}")
-        _wait_for_results(site / f"run{trial}" / "results.jsonl", 1 + 2 * trial, proc)
+        wait_for_lines(site / f"run{trial}" / "results.jsonl", 1 + 2 * trial, proc)
         assert len(session_processes(proc.pid)) >= 4  # parent, tracker, server, workers
         proc.kill()
         sent = time.monotonic()

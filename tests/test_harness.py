@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +30,8 @@ from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_js
 from riskmpc.evaluation.analysis.summary import describe, metric_values, paired_tests, summarise
 from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
 
-from .helpers import TEST_AGENTS, TESTS, assert_identical, comparable, install_distribution
+from .helpers import (TEST_AGENTS, TESTS, assert_identical, comparable, install_distribution,
+                      wait_for_lines)
 
 
 
@@ -282,11 +282,14 @@ def test_duplicate_results_are_ignored(plugins, tmp_path):
 
 
 def test_kill_and_resume_equals_an_uninterrupted_run(plugins, tmp_path):
+    """Killed in the middle: the swingup episodes from the 4th on wait for a gate the test
+    opens only after the kill, so the run has written 3 to 9 of its 12 records."""
+    gate = tmp_path / "gate"
     preset = tmp_path / "slow.toml"
     preset.write_text('episodes = 6\nagents = ["swingup", "random"]\n[env]\nparams = "prior"\n'
-                      '[agent.swingup]\ndelay = 0.004\n')
+                      f'[agent.swingup]\ngate = "{gate}"\ngate_after = 3\n')
     config, _ = load_run_config(str(preset))
-    fast = dataclasses.replace(config, agent_configs={})  # the delay only sleeps
+    fast = dataclasses.replace(config, agent_configs={})  # the gate only holds episodes back
     evaluate(fast, tmp_path / "ref", backend="serial", progress=False)
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
@@ -294,15 +297,12 @@ def test_kill_and_resume_equals_an_uninterrupted_run(plugins, tmp_path):
                             start_new_session=True, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     results = out / "results.jsonl"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if results.exists() and len(results.read_bytes().splitlines()) >= 3:
-            break
-        time.sleep(0.02)
+    wait_for_lines(results, 3, proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    (gate / "open").touch()  # the resumed run's episodes go through
     done_before = len(results.read_bytes().splitlines())
-    assert 3 <= done_before < 12, "the run must be killed in the middle"
+    assert 3 <= done_before <= 9, "the run must be killed in the middle"
     with open(results, "ab") as fh:
         fh.write(b'{"agent": "swingup", "epis')  # and a line cut in half
     result = evaluate(config, out, backend="process", workers=2, resume=True, progress=False)

@@ -32,22 +32,51 @@ class Box:
         return bool(np.all((theta >= self.low) & (theta <= self.high)))
 
 
+def take_ticket(folder: Path) -> int:
+    """The lowest number N whose file ``folder/ticket-N`` this call creates (each N is
+    taken once, by one process: the files are created exclusively)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    n = 0
+    while True:
+        try:
+            (folder / f"ticket-{n}").open("x").close()
+            return n
+        except FileExistsError:
+            n += 1
+
+
+def wait_for(path: Path) -> None:
+    """Return once the file ``path`` exists."""
+    while not path.exists():
+        time.sleep(0.01)
+
+
 class SwingUpAgent(BaseAgent):
     """Energy pumping, then a PD catch near q = pi; reports seeded, shrinking fake
-    estimates (so the agent seed matters) and a box credible region."""
+    estimates (so the agent seed matters) and a box credible region.
+
+    ``gate`` (a folder, for kill tests) holds its episodes back: each episode takes a
+    ticket at its reset (:func:`take_ticket`), and from ticket ``gate_after`` on an episode
+    starts only once the file ``gate/open`` exists. So a run of more than ``gate_after``
+    such episodes cannot end before the test opens the gate, whatever the machine's speed.
+    """
 
     name = "swingup"
 
     @dataclasses.dataclass(frozen=True)
     class Config:
         gain: float = 4.0
-        delay: float = 0.0  # seconds slept per act (for kill tests)
+        delay: float = 0.0  # seconds slept per act
+        gate: str = ""  # a folder: the episodes from ticket gate_after on wait for gate/open
+        gate_after: int = 0
 
         def __post_init__(self) -> None:
             if not self.gain > 0:
                 raise ConfigError(f"gain must be > 0, got {self.gain}")
 
     def _reset(self, observation: np.ndarray, seed: int | None) -> None:
+        if self.config.gate and take_ticket(Path(self.config.gate)) >= self.config.gate_after:
+            wait_for(Path(self.config.gate) / "open")
         self._rng = np.random.default_rng(seed)
         self._k = 0
         self._mid = (self.model.prior_low + self.model.prior_high) / 2
