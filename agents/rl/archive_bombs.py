@@ -52,8 +52,8 @@ def _fake_torch() -> tuple[types.ModuleType, types.ModuleType]:
     _rebuild_tensor_v2.__module__, _rebuild_tensor_v2.__qualname__ = ("torch._utils",
                                                                        "_rebuild_tensor_v2")
     FloatStorage.__module__, FloatStorage.__qualname__ = "torch", "FloatStorage"
-    utils._rebuild_tensor_v2, torch.FloatStorage, torch._utils = (_rebuild_tensor_v2,
-                                                                  FloatStorage, utils)
+    vars(utils).update(_rebuild_tensor_v2=_rebuild_tensor_v2)
+    vars(torch).update(FloatStorage=FloatStorage, _utils=utils)
     return torch, utils
 
 
@@ -95,7 +95,9 @@ def _zeros_entry(archive: zipfile.ZipFile, name: str, size: int) -> None:
 
 def _policy_pth(kind: str, size: int) -> bytes:
     buffer = io.BytesIO()
-    count, shape, stride = 1, (1,), (1,)
+    count = 1
+    shape: tuple[int, ...] = (1,)
+    stride: tuple[int, ...] = (1,)
     if kind == "stride":
         shape, stride = (16384, 16384), (0, 0)
     elif kind in ("count", "storage"):
