@@ -172,7 +172,7 @@ class BaseAgent:
             raise ValueError(f"{self.name}: episode_start has {starts.size} entries for {n} "
                              "observations")
         actions = np.empty((n, 1), dtype=np.float32)
-        for i, (agent, x) in enumerate(zip(agents, batch)):
+        for i, (agent, x) in enumerate(zip(agents, batch, strict=False)):
             if starts[i] or not agent._started:
                 agent.reset(x, seed=predict_seed(self.predict_root_seed, i, int(episodes[i])))
                 episodes[i] += 1

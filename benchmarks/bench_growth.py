@@ -38,8 +38,7 @@ from collections.abc import Callable
 import numpy as np
 
 from riskmpc.agents.estimation import AmbiguitySet, BoxRegion, ParticleFilter  # noqa: E402
-from riskmpc.agents.mpc import (Aggregator, MPCAgent, PlanningCost, PlanSolver,  # noqa: E402
-                                kernels, lqr_table)
+from riskmpc.agents.mpc import Aggregator, MPCAgent, PlanningCost, PlanSolver, kernels, lqr_table  # noqa: E402
 from riskmpc.envs.model import CartPoleModel  # noqa: E402
 
 MODEL = CartPoleModel()
@@ -79,8 +78,9 @@ def mpc_growth(horizons: list[int], counts: list[int], repeats: int, peer: bool)
             plan = np.random.default_rng(0).uniform(-5, 5, n)
             weights = STATES[1][2].weights(MODEL)
             zeros = np.zeros((s_real, 4, 4))
-            evaluation = median_time(lambda: kernels.plan_costs(np.array(STATES[1][1]), plan, thetas,
-                                                                weights, zeros, grad, np.ones((s_real, 2))), 20 * repeats)
+            evaluation = median_time(lambda: kernels.plan_costs(
+                np.array(STATES[1][1]), plan, thetas, weights, zeros, grad, np.ones((s_real, 2))),
+                20 * repeats)
             solvers = [("ours", lambda cost: PlanSolver(
                 MODEL, n, cost, DEFAULT.policy, DEFAULT.max_iterations if cost is SWING
                 else DEFAULT.catch_iterations, None))]
@@ -153,8 +153,8 @@ def step_breakdown(presets: list[str]) -> list[dict]:
     The times are the harness's ``act`` wall times and the agent-reported ``solve_time``;
     the first step (warm-up) is left out.
     """
-    from riskmpc.evaluation.run.episode import run_task, tasks_for
     from riskmpc.evaluation.config.presets import load_run_config
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
 
     rows = []
     for preset in presets:

@@ -33,8 +33,8 @@ from pathlib import Path
 
 from riskmpc.evaluation.config.presets import load_run_config
 from riskmpc.evaluation.report.report import write_report
-from riskmpc.evaluation.run.runner import evaluate
 from riskmpc.evaluation.results.store import ResultsStore
+from riskmpc.evaluation.run.runner import evaluate
 
 
 class PeakMemory:
@@ -65,7 +65,7 @@ class PeakMemory:
             self.peak = max(self.peak, self._sample())
             self._stop.wait(self.interval)
 
-    def __enter__(self) -> "PeakMemory":
+    def __enter__(self) -> PeakMemory:
         if self._me is not None:
             self._thread = threading.Thread(target=self._loop, daemon=True)
             self._thread.start()

@@ -27,8 +27,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 import argparse
 
 from riskmpc.agents.mpc import lbfgsb
-from riskmpc.evaluation.run.bench import agent_table, bench_agents, step_stats, step_times
 from riskmpc.evaluation.config.presets import load_run_config
+from riskmpc.evaluation.run.bench import agent_table, bench_agents, step_stats, step_times
 
 SWEEPS = (("horizon", (5, 10, 15, 20, 30)), ("n_scenarios", (1, 4, 9, 16, 25)))
 

@@ -106,7 +106,7 @@ def main() -> None:
                      for w in counts}
             line = f"{backend} {key}: median by workers {rates}"
             if len(counts) == 2:  # the ratio within each repeat (same load), then its median
-                per = [b[key] / a[key] for a, b in zip(mine[0::2], mine[1::2])]
+                per = [b[key] / a[key] for a, b in zip(mine[0::2], mine[1::2], strict=False)]
                 line += (f"; {counts[1]}/{counts[0]} ratios {[round(x, 2) for x in per]}, "
                          f"median {statistics.median(per):.2f}")
             print(line)

@@ -73,7 +73,8 @@ def coverage(episodes: int, level: float, seed: int) -> dict:
                     agent = make_agent("risk-averse", MODEL, rule=rule, coverage=level, credible_level=level)
                     held: list[bool] = []
                     run_episode(env, agent, x, seed=seed + e,
-                                observers=[lambda _: held.append(_holds(agent, theta))])
+                                observers=[lambda _, held=held, agent=agent, theta=theta:
+                                           held.append(_holds(agent, theta))])
                     ok = all(held)
                     pf = agent.estimator.filter
                     final = agent.estimator.ambiguity_region()

@@ -18,8 +18,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 from riskmpc.agents import make_agent
-from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
 from riskmpc.envs import CartPoleModel
+from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
 
 
 def main() -> None:

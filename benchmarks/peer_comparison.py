@@ -31,11 +31,11 @@ from typing import Any
 import numpy as np
 
 from riskmpc.agents.mpc.peer_casadi import HESSIANS, RiskAverseIpoptMPC
-from riskmpc.evaluation.run.bench import machine, step_stats
-from riskmpc.evaluation.run.episode import run_task, tasks_for
+from riskmpc.evaluation.analysis.summary import metric_values, paired_tests, summarise
 from riskmpc.evaluation.config.presets import RunConfig, load_run_config
 from riskmpc.evaluation.report.report import format_table
-from riskmpc.evaluation.analysis.summary import metric_values, paired_tests, summarise
+from riskmpc.evaluation.run.bench import machine, step_stats
+from riskmpc.evaluation.run.episode import run_task, tasks_for
 
 AGENTS = ("risk-averse", "risk-averse-ipopt")
 METRICS = ("total_cost", "tracking_error", "violations", "success", "solver_failures")

@@ -29,8 +29,8 @@ import numpy as np
 from scipy.stats import binomtest
 
 from riskmpc.evaluation.analysis.statistics import holm, mean_interval
-from riskmpc.evaluation.results.store import ResultsStore
 from riskmpc.evaluation.analysis.summary import common_episodes, metric_values, oracle_agent
+from riskmpc.evaluation.results.store import ResultsStore
 
 ALPHA = 0.05
 SEPARATES = (0.9, 0.8)  # the oracle safe in >= 90 %, nominal in < 80 %
@@ -66,7 +66,7 @@ def cell_rows(folder: Path) -> list[dict]:
         common = sorted(common_episodes(values))
         oracle = oracle_agent(records, agents)
 
-        def arr(agent: str, metric: str) -> np.ndarray:
+        def arr(agent: str, metric: str, values=values, common=common) -> np.ndarray:
             return np.array([values[agent][metric][e] for e in common])
 
         for agent in agents:
@@ -103,7 +103,7 @@ def with_holm(rows: list[dict]) -> None:
     for key in keys:
         for agent in sorted({r["agent"] for r in rows}):
             members = [r for r in rows if r["agent"] == agent and key in r]
-            for r, p in zip(members, holm([r[key] for r in members])):
+            for r, p in zip(members, holm([r[key] for r in members]), strict=True):
                 r[key.replace("p_", "p_holm_", 1)] = p
 
 

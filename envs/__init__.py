@@ -12,8 +12,13 @@ Importing this package registers ``riskmpc/HiddenCartPole-v0`` with Gymnasium::
 from gymnasium.envs.registration import register, registry
 
 from riskmpc.envs.cartpole import HiddenCartPoleEnv
-from riskmpc.envs.dynamics import (derivatives, mechanical_energy, rk4_step, rk4_step_scalar,
-                                   upright_linearization)
+from riskmpc.envs.dynamics import (
+    derivatives,
+    mechanical_energy,
+    rk4_step,
+    rk4_step_scalar,
+    upright_linearization,
+)
 from riskmpc.envs.model import CartPoleModel, CartPoleParams
 
 ENV_ID = "riskmpc/HiddenCartPole-v0"

@@ -117,7 +117,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     | terminate_on_track_limit | False | end the episode when the cart leaves the track  |
     | params         | None           | fix theta = (m, l) for every reset                |
     | param_schedule | None           | ``[(time [s], (m, l)), ...]``: theta changes at these times |
-    | model          | None           | a whole :class:`CartPoleModel` (excludes the five model kwargs above) |
+    | model          | None           | a whole :class:`CartPoleModel` (not with the five above) |
 
     ```python
     import gymnasium as gym

@@ -25,12 +25,10 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from riskmpc.envs import dynamics
-from riskmpc.envs.cartpole import (RESET_OPTIONS, TaskSettings, episode_params, in_prior,
-                                   initial_state)
+from riskmpc.envs.cartpole import RESET_OPTIONS, TaskSettings, episode_params, in_prior, initial_state
 from riskmpc.envs.inputs import as_params, as_seed, reset_options
+from riskmpc.envs.model import CartPoleModel, CartPoleParams, constraint_flags, stage_cost_terms
 from riskmpc.jit import jit
-from riskmpc.envs.model import (CartPoleModel, CartPoleParams, constraint_flags,
-                                stage_cost_terms)
 
 # The project's kernel flags (riskmpc.jit): strict IEEE arithmetic, so that the compiled
 # step rounds as the Python one does, cold cache or warm.
@@ -396,7 +394,7 @@ class HiddenCartPoleVectorEnv(VectorEnv):
             self._renderers = [CartPoleRenderer(self.render_mode, self.metadata["render_fps"])
                                for _ in range(self.num_envs)]
         return tuple(r.draw(tuple(x), p.length)  # type: ignore[union-attr]
-                     for r, x, p in zip(self._renderers, self._state.tolist(), self._params))
+                     for r, x, p in zip(self._renderers, self._state.tolist(), self._params, strict=True))
 
     def close_extras(self, **kwargs: Any) -> None:
         for r in self._renderers or ():

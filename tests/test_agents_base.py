@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 
 import riskmpc.envs
-from riskmpc.agents import (Agent, BaseAgent, ConfigError, RandomAgent, UnknownAgentError,
-                            list_agents, make_agent)
+from riskmpc.agents import (
+    Agent,
+    BaseAgent,
+    ConfigError,
+    RandomAgent,
+    UnknownAgentError,
+    list_agents,
+    make_agent,
+)
 from riskmpc.agents.base import build_config
 from riskmpc.envs import CartPoleModel
 

@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from riskmpc.evaluation.run.bench import step_stats
 from riskmpc.evaluation.cli import main
+from riskmpc.evaluation.run.bench import step_stats
 
 
 @pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)

@@ -60,7 +60,8 @@ def test_evaluate_then_report_end_to_end(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["evaluate", "nopreset"], "unknown preset 'nopreset'; give one of ['default', 'outside', 'paper', 'payload', 'safe', 'track']"),
+    (["evaluate", "nopreset"], "unknown preset 'nopreset'; give one of "
+                               "['default', 'outside', 'paper', 'payload', 'safe', 'track']"),
     (["evaluate", "--agents", "random,ghost"], "unknown agent(s) ['ghost']; installed: "),
     (["evaluate", "--episodes", "0"], "'episodes' must be an integer >= 1"),
     (["evaluate", "--resume"], "--resume needs --out DIR"),

@@ -14,9 +14,9 @@ import uuid
 import numpy as np
 import pytest
 
+from riskmpc.evaluation.config.presets import EnvSpec
 from riskmpc.evaluation.run import warmup
 from riskmpc.evaluation.run.episode import Task, run_task
-from riskmpc.evaluation.config.presets import EnvSpec
 
 SOURCE = '''
 import numba

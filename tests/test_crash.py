@@ -132,9 +132,9 @@ def test_keyboard_interrupt_of_a_plugin_fails_it_only_in_a_worker(monkeypatch):
 
 # --- the pool ---------------------------------------------------------------------------
 def test_the_pool_takes_few_tasks_ahead():
+    from riskmpc.evaluation.config.presets import parse_run_config
     from riskmpc.evaluation.run.backends import fork_context
     from riskmpc.evaluation.run.episode import iter_tasks
-    from riskmpc.evaluation.config.presets import parse_run_config
     from riskmpc.evaluation.run.workers import DEPTH, run_pool
 
     config, _ = parse_run_config("t", {"episodes": 40, "max_steps": 5, "agents": ["random"]})

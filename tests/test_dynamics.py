@@ -7,8 +7,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from riskmpc.envs import (CartPoleModel, derivatives, mechanical_energy, rk4_step,
-                          rk4_step_scalar, upright_linearization)
+from riskmpc.envs import (
+    CartPoleModel,
+    derivatives,
+    mechanical_energy,
+    rk4_step,
+    rk4_step_scalar,
+    upright_linearization,
+)
 
 THETA = np.array([0.2, 0.5])
 

@@ -211,7 +211,7 @@ def test_step_before_reset_is_a_clear_error():
     with pytest.raises(RuntimeError, match="before reset"):
         HiddenCartPoleEnv().step(np.array([0.0]))
     with pytest.raises(RuntimeError, match="reset"):
-        HiddenCartPoleEnv().hidden_params
+        _ = HiddenCartPoleEnv().hidden_params
 
 
 @pytest.mark.parametrize("kwargs, name", [

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents.estimation import ParticleFilter
-from riskmpc.agents.estimation import kernels
-from riskmpc.jit import jit
+from riskmpc.agents.estimation import ParticleFilter, kernels
 from riskmpc.envs.model import CartPoleModel
+from riskmpc.jit import jit
 
 MODEL = CartPoleModel()
 

@@ -14,8 +14,7 @@ import pytest
 from scipy.stats import binom
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents.estimation import (AmbiguitySet, FisherInformation, ParticleFilter,
-                                       credible_region)
+from riskmpc.agents.estimation import AmbiguitySet, FisherInformation, ParticleFilter, credible_region
 from riskmpc.envs.model import CartPoleModel
 
 TRUTH = (0.2, 0.5)
@@ -81,7 +80,7 @@ def test_filter_matches_grid_posterior(seed, params, steps, amplitude):
     assert np.all((p_std > 0.65 * g_std) & (p_std < 1.35 * g_std))
     g_box = credible_region(theta, w, 0.9).bounding_box()
     p_box = pf.credible_region(0.9).bounding_box()
-    for g, p in zip(g_box, p_box):
+    for g, p in zip(g_box, p_box, strict=False):
         assert np.all(np.abs(g - p) <= 1.0 * g_std)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from riskmpc.agents.estimation import (AmbiguitySet, BoxRegion, HPDRegion, credible_region)
+from riskmpc.agents.estimation import AmbiguitySet, BoxRegion, HPDRegion, credible_region
 from riskmpc.envs.model import CartPoleModel
 
 MODEL = CartPoleModel()
@@ -212,7 +212,7 @@ def test_worst_case_over_scenarios_is_close_to_the_dense_worst_case(kind, tolera
 def test_ambiguity_set_api():
     amb = AmbiguitySet(0.9, "eti", n_scenarios=4)
     with pytest.raises(ValueError, match="update"):
-        amb.radius
+        _ = amb.radius
     pts, _, _ = gaussian_cloud(1000, seed=14)
     region = amb.update(pts, np.full(1000, 1e-3))
     assert amb.region is region and amb.accepted and amb.radius == region.diameter / 2

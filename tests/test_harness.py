@@ -19,20 +19,17 @@ from scipy import stats
 
 from riskmpc.envs.model import CartPoleModel
 from riskmpc.evaluation.analysis import metrics as M
-from riskmpc.evaluation.run.episode import run_task, tasks_for
-from riskmpc.evaluation.config.agent_builder import check_agents
-from riskmpc.evaluation.config.presets import (PresetError, load_run_config, parse_run_config,
-                                        read_preset)
-from riskmpc.evaluation.report.report import write_report
-from riskmpc.evaluation.run.runner import evaluate
-from riskmpc.evaluation.config.seeding import episode_seeds
-from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_json
 from riskmpc.evaluation.analysis.summary import describe, metric_values, paired_tests, summarise
+from riskmpc.evaluation.config.agent_builder import check_agents
+from riskmpc.evaluation.config.presets import PresetError, load_run_config, parse_run_config, read_preset
+from riskmpc.evaluation.config.seeding import episode_seeds
+from riskmpc.evaluation.report.report import write_report
+from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_json
 from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
+from riskmpc.evaluation.run.episode import run_task, tasks_for
+from riskmpc.evaluation.run.runner import evaluate
 
-from .helpers import (TEST_AGENTS, TESTS, assert_identical, comparable, install_distribution,
-                      wait_for_lines)
-
+from .helpers import TEST_AGENTS, TESTS, assert_identical, comparable, install_distribution, wait_for_lines
 
 
 @pytest.fixture(scope="module")
@@ -430,7 +427,8 @@ def test_bad_agent_tables_are_rejected_when_read(plugins, agents, tables, messag
 
 def test_preset_sources(tmp_path):
     with pytest.raises(PresetError,
-                       match=r"unknown preset 'papr'; give one of \['default', 'outside', 'paper', 'payload', 'safe', 'track'\]"):
+                       match=r"unknown preset 'papr'; give one of "
+                             r"\['default', 'outside', 'paper', 'payload', 'safe', 'track'\]"):
         read_preset("papr")
     with pytest.raises(PresetError, match="does not exist"):
         read_preset(str(tmp_path / "none.toml"))
@@ -548,7 +546,7 @@ def test_package_exports_the_harness_lazily():
 
     assert evaluation.evaluate is runner.evaluate and "write_report" in evaluation.__all__
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
-        evaluation.nope
+        _ = evaluation.nope
 
 
 def test_fork_server_preload_loads_agents_and_ignores_failures(monkeypatch):

@@ -3,6 +3,7 @@ parameters, bounded finite actions with the fallback, diagnostics and swing-up."
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import gymnasium as gym
@@ -169,7 +170,7 @@ def test_risk_averse_keeps_a_corner_theta_and_swings_up(theta):
     qs, _, diags = run(agent, theta=theta)
     boxes = [d["ambiguity_set"] for d in diags]
     assert all(b.contains(np.array(theta)) for b in boxes)
-    assert all(b.is_subset_of(a) for a, b in zip(boxes, boxes[1:]))
+    assert all(b.is_subset_of(a) for a, b in itertools.pairwise(boxes))
     assert boxes[-1].radius < 0.05 * boxes[0].radius
     assert np.all(np.abs(qs[-20:] - math.pi) < 0.2)
 

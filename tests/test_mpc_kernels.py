@@ -35,7 +35,8 @@ def problem(seed: int, n: int = 12, s: int = 5):
 
 def reference_cost(x0, u, theta, w, p):
     """The planning cost written with the NumPy model: stage + terminal."""
-    ref, q, qf = w[kernels.W_REF:kernels.W_REF + 4], w[kernels.W_Q:kernels.W_Q + 4], w[kernels.W_QF:kernels.W_QF + 4]
+    ref = w[kernels.W_REF:kernels.W_REF + 4]
+    q, qf = w[kernels.W_Q:kernels.W_Q + 4], w[kernels.W_QF:kernels.W_QF + 4]
 
     def limit(x):
         return (w[kernels.W_LIM] * max(0.0, abs(x[2]) - w[kernels.W_QLIM]) ** 2
@@ -80,7 +81,7 @@ def test_costs_equal_numpy_reference(terminal):
     p = p if terminal == "lqr" else np.zeros_like(p)
     w = weights(terminal)
     got = kernels.plan_costs(x0, u, thetas, w, p, NO_GRAD, np.ones((len(thetas), 2)))
-    want = [reference_cost(x0, u, t, w, ps) for t, ps in zip(thetas, p)]
+    want = [reference_cost(x0, u, t, w, ps) for t, ps in zip(thetas, p, strict=True)]
     np.testing.assert_allclose(got, want, rtol=1e-11)
 
 
@@ -158,7 +159,7 @@ def test_cvar_objective_is_the_minimum_over_its_threshold(alpha):
         tau = 0.01 * np.mean(costs)
         agg = Aggregator("cvar", weights, alpha=alpha, tau=tau)
 
-        def over_t(t):
+        def over_t(t, weights=weights, tau=tau, costs=costs):
             return t + weights @ (tau * np.logaddexp(0.0, (costs - t) / tau)) / alpha
 
         ref = minimize_scalar(over_t, bounds=(costs.min() - 40 * tau, costs.max() + 40 * tau),

@@ -12,8 +12,7 @@ pytest.importorskip("casadi")
 from riskmpc.agents import make_agent  # noqa: E402
 from riskmpc.agents.base import ConfigError  # noqa: E402
 from riskmpc.agents.mpc import Aggregator, PlanningCost, PlanSolver, kernels, lqr_table  # noqa: E402
-from riskmpc.agents.mpc.peer_casadi import (HESSIANS, IpoptPlanSolver,  # noqa: E402
-                                            build_epigraph_nlp, pack_parameters)
+from riskmpc.agents.mpc.peer_casadi import HESSIANS, IpoptPlanSolver, build_epigraph_nlp, pack_parameters  # noqa: E402
 from riskmpc.envs.model import CartPoleModel  # noqa: E402
 
 MODEL = CartPoleModel()
@@ -44,7 +43,8 @@ def test_scenario_costs_equal_the_kernel(horizon: int, n_scenarios: int, cost_na
         plan = rng.uniform(-MODEL.force_bound, MODEL.force_bound, horizon)
         thetas = MODEL.sample_prior(rng, n_scenarios)
         p = _terminal_p(cost, thetas)
-        expected = kernels.plan_costs(x0, plan, thetas, weights, p, np.zeros((0, 0)), np.ones((len(thetas), 2)))
+        expected = kernels.plan_costs(x0, plan, thetas, weights, p, np.zeros((0, 0)),
+                                      np.ones((len(thetas), 2)))
         got = np.asarray(nlp.costs(plan, pack_parameters(x0, thetas, weights, p))).ravel()
         np.testing.assert_allclose(got, expected, rtol=1e-9, atol=0)
 
@@ -144,7 +144,7 @@ def test_peer_agent_plans_over_the_same_scenarios() -> None:
         ours._previous = peer._previous  # replay the peer's last force in our filter
         obs, *_ = env.step(action)
     assert len(seen_peer) == len(seen_ours) == 4
-    for (t_peer, _, p_peer, g_peer), (t_ours, _, p_ours, g_ours) in zip(seen_peer, seen_ours):
+    for (t_peer, _, p_peer, g_peer), (t_ours, _, p_ours, g_ours) in zip(seen_peer, seen_ours, strict=False):
         np.testing.assert_array_equal(t_peer, t_ours)
         np.testing.assert_array_equal(p_peer, p_ours)
         assert g_peer == g_ours

@@ -16,16 +16,15 @@ from hypothesis import strategies as st
 
 from riskmpc.evaluation.analysis import claims as C
 from riskmpc.evaluation.analysis import metrics as M
+from riskmpc.evaluation.analysis.metrics import METRICS
+from riskmpc.evaluation.analysis.statistics import holm, median_interval, spread_greater_paired
+from riskmpc.evaluation.analysis.summary import describe
+from riskmpc.evaluation.cli import main
+from riskmpc.evaluation.config.presets import parse_run_config
+from riskmpc.evaluation.config.seeding import episode_seeds
 from riskmpc.evaluation.report import style
 from riskmpc.evaluation.results import provenance
-from riskmpc.evaluation.cli import main
-from riskmpc.evaluation.analysis.metrics import METRICS
-from riskmpc.evaluation.config.presets import parse_run_config
-from riskmpc.evaluation.analysis.statistics import (holm, median_interval,
-                                           spread_greater_paired)
-from riskmpc.evaluation.config.seeding import episode_seeds
 from riskmpc.evaluation.results.store import ResultsStore, write_atomic
-from riskmpc.evaluation.analysis.summary import describe
 from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
 
 
@@ -107,7 +106,8 @@ def test_claim_verdicts_on_synthetic_episodes():
     assert C.verdict(claims["6"]) == "refuted"           # tube has the most, not the fewest
     assert C.verdict(claims["4a"]) == "reproduced"       # nominal ~ stochastic within 10%
     assert C.verdict(claims["4b"]) == "not significant"  # same spread
-    shares = dict(zip(claims, C.stability(values_of(costs), list(claims.values()), resamples=40)))
+    stability = C.stability(values_of(costs), list(claims.values()), resamples=40)
+    shares = dict(zip(claims, stability, strict=True))
     assert shares["1"] == 1.0 and shares["3"] == 1.0  # clear effects: every resample agrees
     assert "stable" in C.stable_verdict(claims["1"], shares["1"])
     assert C.stable_verdict(claims["1"], 0.6) == "fragile (reproduced in 60% of resamples)"

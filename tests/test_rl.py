@@ -28,9 +28,9 @@ from riskmpc.agents import Agent, ConfigError, make_agent
 from riskmpc.agents.rl.agent import shipped_policy_path
 from riskmpc.agents.rl.features import PolicyFeatures, TrainingCost, policy_features
 from riskmpc.agents.rl.training import make_training_env
-from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
 from riskmpc.envs import CartPoleModel
 from riskmpc.evaluation.cli import main
+from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
 
 MODEL = CartPoleModel()
 
@@ -153,15 +153,19 @@ def test_numpy_actor_equals_the_torch_actor(tiny_run: Path):
     import torch
 
     from riskmpc.agents.rl.actors import NumpyActor
-    from riskmpc.agents.rl.policy_archive import (build_sac_policy, force_space,
-                                                  read_policy_arrays, read_policy_state)
+    from riskmpc.agents.rl.policy_archive import (
+        build_sac_policy,
+        force_space,
+        read_policy_arrays,
+        read_policy_state,
+    )
 
     actor = build_sac_policy(read_policy_state(tiny_run / "model.zip"), force_space(10.0)).actor
     fast = NumpyActor(read_policy_arrays(tiny_run / "model.zip"))
     feats = policy_features(np.random.default_rng(1).normal(scale=3.0, size=(20, 4)))
     with torch.no_grad():
         mean, log_std, _ = actor.get_action_dist_params(torch.as_tensor(feats))
-    for f, m, s in zip(feats, mean.numpy(), log_std.numpy()):
+    for f, m, s in zip(feats, mean.numpy(), log_std.numpy(), strict=False):
         got_mean, got_log_std = fast(f)
         np.testing.assert_allclose(got_mean, m, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(got_log_std, s, rtol=1e-5, atol=1e-6)

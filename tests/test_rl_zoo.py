@@ -13,8 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from riskmpc.agents.rl.hyperparams import (HyperparamsError, LinearSchedule, algorithm_kwargs,
-                                           parse_policy_kwargs, read_hyperparams)
+from riskmpc.agents.rl.hyperparams import (
+    HyperparamsError,
+    LinearSchedule,
+    algorithm_kwargs,
+    parse_policy_kwargs,
+    read_hyperparams,
+)
 from riskmpc.envs import ENV_ID, CartPoleModel
 from riskmpc.evaluation.cli import main
 

@@ -5,6 +5,7 @@ their episodes through it."""
 from __future__ import annotations
 
 import ast
+import itertools
 from pathlib import Path
 
 import gymnasium as gym
@@ -12,10 +13,10 @@ import numpy as np
 
 import riskmpc.envs
 from riskmpc.agents import make_agent
+from riskmpc.evaluation.config.presets import load_run_config
 from riskmpc.evaluation.run.bench import timed_episode
 from riskmpc.evaluation.run.episode import build_task_agent, run_task, start_episode, tasks_for
 from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
-from riskmpc.evaluation.config.presets import load_run_config
 from riskmpc.evaluation.run.rollout import PolicyAgent, Transitions, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +31,7 @@ def test_observers_see_every_step_in_order_and_the_loop_stops_at_the_time_limit(
     assert n == 30 and [s.index for s in seen] == list(range(30))
     assert seen[-1].truncated and not any(s.truncated for s in seen[:-1])
     np.testing.assert_array_equal(seen[0].observation, obs)
-    for a, b in zip(seen, seen[1:]):
+    for a, b in itertools.pairwise(seen):
         np.testing.assert_array_equal(a.next_observation, b.observation)
     assert all(s.act_time >= 0 and s.env_time >= 0 and np.isnan(s.act_cpu_time) for s in seen)
     assert [u for _, u, _ in transitions.steps] == [s.info["applied_force"] for s in seen]

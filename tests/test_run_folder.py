@@ -15,7 +15,8 @@ import pytest
 from riskmpc.evaluation.cli import main
 from riskmpc.evaluation.commands.evaluate import default_out
 
-from .helpers import EVALUATE, TINY_RUN as TINY
+from .helpers import EVALUATE
+from .helpers import TINY_RUN as TINY
 
 
 def lines(out: Path) -> list[bytes]:
@@ -37,7 +38,8 @@ def test_resume_reads_the_runs_own_config_and_extends_it(run, capsys):
     assert "2 episode(s) run, 3 already done" in capsys.readouterr().out
     assert json.loads((run / "config.json").read_text())["episodes"] == 5
     assert resume("tiny.toml", "--episodes", "5") == 0  # the preset agrees but for episodes
-    for options, message in ((["--seed", "4"], "--seed contradicts the run in run: it differs in seed (the run's: 0);"),
+    for options, message in ((["--seed", "4"], "--seed contradicts the run in run: it differs in "
+                                               "seed (the run's: 0);"),
                              (["--agents", "nominal"], "--agents contradicts"),
                              (["--episodes", "2"], "--episodes 2 is fewer than the 5")):
         assert resume(*options) == 2

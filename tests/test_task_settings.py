@@ -41,7 +41,7 @@ def test_track_limit_counts_violations_and_can_terminate():
     first = flags.index(True)
     env = make(track_limit=0.3, terminate_on_track_limit=True, params=(0.2, 0.5))
     env.reset(seed=0)
-    for k in range(20):
+    for k in range(20):  # noqa: B007  (k: the step it ended at, read after the loop)
         obs, _, terminated, _, info = env.step([10.0])
         if terminated:
             break
@@ -147,9 +147,9 @@ def test_presets_take_the_task_settings_and_check_them():
 
 
 def test_a_recorded_episode_follows_the_schedule_and_so_do_its_errors(tmp_path):
-    from riskmpc.evaluation.run.episode import run_task, tasks_for
     from riskmpc.evaluation.analysis.metrics import estimation_errors
     from riskmpc.evaluation.results.trajectory import Trajectory
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
 
     raw = {"agents": ["nominal"], "episodes": 1, "max_steps": 20,
            "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.6]]]}}
@@ -172,8 +172,8 @@ def test_coverage_and_the_crlb_of_a_scheduled_episode_use_each_step_s_theta():
     """ambiguity_coverage asks for the theta in force at each step; the Fisher information
     takes each transition at the theta it was simulated with."""
     from riskmpc.agents.estimation import FisherInformation
-    from riskmpc.evaluation.run.episode import run_task, tasks_for
     from riskmpc.evaluation.analysis.metrics import episode_metrics
+    from riskmpc.evaluation.run.episode import run_task, tasks_for
 
     raw = {"agents": ["nominal"], "episodes": 1, "max_steps": 20,
            "env": {"params": [0.2, 0.5], "param_schedule": [[0.5, [0.4, 0.6]]]}}
@@ -282,7 +282,7 @@ def test_the_change_point_is_found_where_the_schedule_put_it(new, seed):
     model, rng = env.unwrapped.model, np.random.default_rng(seed)
     test = MisspecificationTest(model)
     low, high = model.prior_low / 3, model.prior_high * 3
-    for k in range(60):
+    for k in range(60):  # noqa: B007  (k: the step it fired at, read after the loop)
         u = float(np.float32(rng.uniform(-10, 10)))
         nxt = env.step([u])[0]
         test.add(obs, u, nxt)

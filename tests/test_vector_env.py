@@ -15,8 +15,7 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.envs import ENV_ID, MAX_EPISODE_STEPS, CartPoleModel, CartPoleParams
-from riskmpc.envs import vector
+from riskmpc.envs import ENV_ID, MAX_EPISODE_STEPS, CartPoleModel, CartPoleParams, vector
 from riskmpc.envs.dynamics import rk4_step_scalar
 from riskmpc.envs.vector import HiddenCartPoleVectorEnv
 
@@ -45,7 +44,7 @@ def _same(a, b, what: str = "") -> None:
 
 
 def _same_step(x: tuple, y: tuple, k: int) -> None:
-    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), x[:4], y[:4]):
+    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), x[:4], y[:4], strict=True):
         _same(a, b, f"step {k} {name}")
     assert x[4].keys() == y[4].keys(), (k, x[4].keys(), y[4].keys())
     for key in x[4]:
@@ -97,7 +96,7 @@ def test_each_env_is_a_single_env_seeded_seed_plus_i():
                 ref = (env.reset()[0], 0.0, False, False)
             else:
                 ref = env.step(action[i])[:4]
-            for a, b in zip((x[0][i], x[1][i], x[2][i], x[3][i]), ref):
+            for a, b in zip((x[0][i], x[1][i], x[2][i], x[3][i]), ref, strict=False):
                 _same(a, np.asarray(b, dtype=np.asarray(a).dtype), f"step {k} env {i}")
             assert native.hidden_params[i] == env.unwrapped.hidden_params
             done[i] = bool(x[2][i] or x[3][i])
@@ -200,7 +199,7 @@ def test_checker_style_determinism_and_contents():
     actions = [env.action_space.sample() for _ in range(30)]
     first = [env.step(a) for a in actions]
     env.reset(seed=123)
-    for k, (a, x) in enumerate(zip(actions, first)):
+    for k, (a, x) in enumerate(zip(actions, first, strict=False)):
         y = env.step(a)
         _same_step(x, y, k)
         obs, reward, terminated, truncated, info = y
@@ -212,7 +211,7 @@ def test_checker_style_determinism_and_contents():
     env.reset(seed=124)
     assert env.step(actions[0])[0].tobytes() != first[0][0].tobytes()
     env.reset(seed=123)  # what step returns is the caller's: changing it changes nothing
-    for k, (a, x) in enumerate(zip(actions, first)):
+    for k, (a, x) in enumerate(zip(actions, first, strict=False)):
         y = env.step(a)
         _same_step(x, y, k)
         for array in (*y[:4], *y[4].values()):
@@ -255,9 +254,9 @@ def test_kernel_is_the_scalar_step_and_cost_bit_for_bit():
     assert status == 0
     u = np.clip(u_raw, -10, 10)
     ref_cost = np.array([model.stage_cost_scalar(tuple(x), v)
-                         for x, v in zip(state.tolist(), u.tolist())])
+                         for x, v in zip(state.tolist(), u.tolist(), strict=True)])
     ref_next = np.array([rk4_step_scalar(tuple(x), v, m, l, model.dt)
-                         for x, v, (m, l) in zip(state.tolist(), u.tolist(), theta.tolist())])
+                         for x, v, (m, l) in zip(state.tolist(), u.tolist(), theta.tolist(), strict=True)])
     _same(floats[vector.F_COST], ref_cost)
     _same(out, ref_next)
     _same(floats[vector.F_FORCE], u)

@@ -15,9 +15,9 @@ import pytest
 
 from riskmpc.evaluation.results import provenance
 
-ROOT = Path(__file__).resolve().parents[1]
-
 from .helpers import EVALUATE
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("version, state", [

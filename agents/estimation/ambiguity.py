@@ -28,8 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskmpc.agents.estimation.regions import (REGION_KINDS, BoxRegion, CredibleRegion,
-                                               credible_region)
+from riskmpc.agents.estimation.regions import REGION_KINDS, BoxRegion, CredibleRegion, credible_region
 
 SHRINKING_RULES = ("paper", "intersect")
 #: every rule of the risk-averse agent: eq. 14 on particles, or the grid confidence sequence

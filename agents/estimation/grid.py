@@ -40,8 +40,8 @@ The planner needs a box: :meth:`GridPosterior.ambiguity_box` is the bounding box
 nodes in ``A_k``, padded by one node spacing (the set may reach that far between
 nodes), clipped to ``Theta`` and intersected with the previous box (so the boxes are
 nested, except when a node of the set lies outside the previous box, which was then
-under-resolved: see :meth:`GridPosterior._update_box`). It can touch ``Theta``'s boundary and corners, since the grid's nodes include
-the edges of its box.
+under-resolved: see :meth:`GridPosterior._update_box`). It can touch ``Theta``'s boundary
+and corners, since the grid's nodes include the edges of its box.
 """
 
 from __future__ import annotations
@@ -301,7 +301,8 @@ class GridPosterior:
         """``log L_k(theta)`` (without the Gaussian's constant) at each ``theta (..., 2)``."""
         return self._replay(theta, np.full(self.n_updates, -np.inf))[0]
 
-    def _replay(self, theta: ArrayLike, log_z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def _replay(self, theta: ArrayLike,
+                log_z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(log L_k, slack)`` at ``theta (..., 2)`` from every stored transition."""
         theta = np.asarray(theta, dtype=float)
         flat = theta.reshape(-1, 2)

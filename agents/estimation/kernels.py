@@ -24,9 +24,9 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from riskmpc.jit import jit
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
+from riskmpc.jit import jit
 
 _accelerations = jit(inline=True)(dynamics.accelerations)
 _rk4_components = jit(inline=True)(dynamics.rk4_components)

@@ -132,7 +132,7 @@ class MisspecificationTest:
         reach = np.full(2, 1.02)  # the local grid spans [best / reach, best * reach]
         for _ in range(12):
             lo, hi = np.maximum(best / reach, low), np.minimum(best * reach, high)
-            axes = [np.geomspace(a, b, self.grid) for a, b in zip(lo, hi)]
+            axes = [np.geomspace(a, b, self.grid) for a, b in zip(lo, hi, strict=True)]
             nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
             ok = nodes[self.ssr(nodes) <= limit]
             ok = np.vstack([ok, best[None]])
@@ -166,7 +166,7 @@ class MisspecificationTest:
         from scipy import optimize  # here: importing riskmpc.agents.estimation need not
 
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
-        axes = [np.geomspace(lo, hi, self.grid) for lo, hi in zip(low, high)]
+        axes = [np.geomspace(lo, hi, self.grid) for lo, hi in zip(low, high, strict=True)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
         values = self.ssr(nodes, rows)
         best = int(np.argmin(values))

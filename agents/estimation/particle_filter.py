@@ -54,7 +54,6 @@ from riskmpc.agents.estimation.resampling import get_scheme
 from riskmpc.envs.model import CartPoleModel
 
 
-
 def _chi2_4_isf(p: float) -> float:
     """The chi-square(4) quantile with upper-tail mass ``p``: solves the closed-form
     survival function ``exp(-x/2) (1 + x/2) = p`` by Newton's method in log space (so an

@@ -9,8 +9,7 @@ from riskmpc.agents.mpc.agent import MPCAgent
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import LqrTable, discrete_lqr, lqr_table
 from riskmpc.agents.mpc.solver import PlanningCost, PlanResult, PlanSolver
-from riskmpc.agents.mpc.variants import (CVaRMPC, NominalMPC, OracleMPC, RiskAverseMPC,
-                                         StochasticMPC, TubeMPC)
+from riskmpc.agents.mpc.variants import CVaRMPC, NominalMPC, OracleMPC, RiskAverseMPC, StochasticMPC, TubeMPC
 
 __all__ = ["Aggregator", "CVaRMPC", "LqrTable", "MPCAgent", "NominalMPC", "OracleMPC",
            "PlanResult", "PlanSolver", "PlanningCost", "RiskAverseMPC", "StochasticMPC",

@@ -26,8 +26,7 @@ from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.agents.estimation.estimator import AmbiguityConfig, Estimator, FilterConfig
 from riskmpc.agents.estimation.regions import BoxRegion
 from riskmpc.agents.mpc import kernels
-from riskmpc.agents.mpc.agent import (MPCAgent, PlanningConfig, ScenarioConfig, SmoothingConfig,
-                                      SolverConfig)
+from riskmpc.agents.mpc.agent import MPCAgent, PlanningConfig, ScenarioConfig, SmoothingConfig, SolverConfig
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import discrete_lqr
 from riskmpc.agents.mpc.solver import Planner

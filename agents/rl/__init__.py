@@ -13,5 +13,5 @@ from riskmpc.agents.rl.agent import PPOAgent, SACAgent, TD3Agent, shipped_policy
 from riskmpc.agents.rl.features import PolicyFeatures, TrainingCost, policy_features
 from riskmpc.agents.rl.training import TrainSettings, train
 
-__all__ = ["PPOAgent", "PolicyFeatures", "SACAgent", "TD3Agent", "TrainSettings", "TrainingCost", "policy_features",
-           "shipped_policy_path", "train"]
+__all__ = ["PPOAgent", "PolicyFeatures", "SACAgent", "TD3Agent", "TrainSettings", "TrainingCost",
+           "policy_features", "shipped_policy_path", "train"]

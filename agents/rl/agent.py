@@ -15,8 +15,8 @@ from numpy.typing import NDArray
 
 from riskmpc.agents.base import BaseAgent, ConfigError
 from riskmpc.agents.diagnostics import Diagnostics
-from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.actors import NumpyActor
+from riskmpc.agents.rl.features import policy_features
 from riskmpc.agents.rl.policy_archive import read_policy_arrays, read_policy_settings
 from riskmpc.envs.model import CartPoleModel
 

@@ -153,7 +153,7 @@ def _value(node: ast.AST, source: str) -> Any:
         items = [_value(e, source) for e in node.elts]
         return items if isinstance(node, ast.List) else tuple(items)
     if isinstance(node, ast.Dict) and all(k is not None for k in node.keys):
-        return {_value(k, source): _value(v, source) for k, v in zip(node.keys, node.values)
+        return {_value(k, source): _value(v, source) for k, v in zip(node.keys, node.values, strict=True)
                 if k is not None}
     if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict"
             and not node.args and all(k.arg for k in node.keywords)):

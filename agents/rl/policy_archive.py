@@ -123,11 +123,12 @@ class _WeightsUnpickler(pickle.Unpickler):
             raise pickle.UnpicklingError("a tensor with a malformed offset, size or stride")
         if offset < 0 or any(s < 0 for s in size) or any(s < 0 for s in stride):
             raise pickle.UnpicklingError("negative tensor offset, size or stride")
-        if any(n > 1 and s == 0 for n, s in zip(size, stride)):
+        if any(n > 1 and s == 0 for n, s in zip(size, stride, strict=False)):
             raise pickle.UnpicklingError("a zero stride on a dimension longer than 1 (a view "
                                          "that repeats its storage)")
         elements = math.prod(size)
-        end = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1 if elements else offset
+        reach = sum((n - 1) * s for n, s in zip(size, stride, strict=False)) + 1
+        end = offset + reach if elements else offset
         if end > storage.shape[0] or elements > storage.shape[0]:
             raise pickle.UnpicklingError("a tensor reaches beyond its storage")
         self._budget -= elements * storage.dtype.itemsize

@@ -34,8 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import riskmpc.envs
-from riskmpc.agents.rl.features import (PolicyFeatures, RewardScale, TrainingCost,
-                                        policy_features)
+from riskmpc.agents.rl.features import PolicyFeatures, RewardScale, TrainingCost, policy_features
 from riskmpc.agents.rl.hyperparams import algorithm_kwargs
 from riskmpc.agents.rl.sb3_import import import_sb3
 
@@ -176,7 +175,8 @@ def _write_settings(s: TrainSettings, out: Path) -> None:
     import stable_baselines3
     import torch
 
-    record = {"settings": {**dataclasses.asdict(s), "hyperparams": dict(s.hyperparams)}, "env_id": riskmpc.envs.ENV_ID,
+    record = {"settings": {**dataclasses.asdict(s), "hyperparams": dict(s.hyperparams)},
+              "env_id": riskmpc.envs.ENV_ID,
               "features": "riskmpc.agents.rl.features.policy_features",
               "versions": {"python": platform.python_version(), "numpy": np.__version__,
                            "gymnasium": gym.__version__, "torch": torch.__version__,

@@ -1,1 +1,2 @@
-"""What the results mean: per-episode metrics, summaries, the statistics and the paper's claims. Imports results and config."""
+"""What the results mean: per-episode metrics, summaries, the statistics and the paper's
+claims. Imports results and config."""

@@ -55,8 +55,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from riskmpc.evaluation.analysis.statistics import (ALPHA, MIN_PAIRS, NO_INTERVAL, TestResult, holm,
-                                           median_interval, signed_rank, spread_greater_paired)
+from riskmpc.evaluation.analysis.statistics import (
+    ALPHA,
+    MIN_PAIRS,
+    NO_INTERVAL,
+    TestResult,
+    holm,
+    median_interval,
+    signed_rank,
+    spread_greater_paired,
+)
 from riskmpc.evaluation.analysis.summary import Values, paired
 
 EQUIVALENCE_MARGIN = 0.10  # relative to the median of both agents' values
@@ -239,8 +247,9 @@ def stability(values: Values, claims: list[Claim], resamples: int = RESAMPLES,
         draw = rng.integers(0, len(episodes), len(episodes))
         checked = check_claims(resample(sub, episodes, draw), method="approx")
         checked = with_holm(checked, holm(p_values(checked)))
-        same += [verdict(cl) == v for cl, v in zip(checked, verdicts)]
-    return [None if v == "not testable" else float(k / resamples) for k, v in zip(same, verdicts)]
+        same += [verdict(cl) == v for cl, v in zip(checked, verdicts, strict=False)]
+    return [None if v == "not testable" else float(k / resamples)
+            for k, v in zip(same, verdicts, strict=False)]
 
 
 def stable_verdict(claim: Claim, share: float | None) -> str:

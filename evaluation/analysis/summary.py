@@ -15,8 +15,7 @@ from typing import Any
 import numpy as np
 
 from riskmpc.evaluation.analysis.metrics import METRICS, metric_info
-from riskmpc.evaluation.analysis.statistics import (NO_INTERVAL, mean_interval, median_interval,
-                                           signed_rank)
+from riskmpc.evaluation.analysis.statistics import NO_INTERVAL, mean_interval, median_interval, signed_rank
 
 REFERENCE_AGENT = "risk-averse"
 TESTED_METRICS = ("total_cost", "tracking_error", "violations")
@@ -165,4 +164,4 @@ def paired_tests(values: Values, baselines: list[str]) -> tuple[list[PairedTest]
 
 def with_holm(tests: list[PairedTest], adjusted: list[float | None]) -> list[PairedTest]:
     """``tests`` with their Holm-adjusted p-values ``adjusted`` (same order)."""
-    return [replace(t, p_holm=p) for t, p in zip(tests, adjusted)]
+    return [replace(t, p_holm=p) for t, p in zip(tests, adjusted, strict=True)]

@@ -9,8 +9,13 @@ from __future__ import annotations
 
 import argparse
 
-from riskmpc.agents.registry import (AgentLoadError, install_command, list_agents,
-                                     load_agent_class, missing_extras)
+from riskmpc.agents.registry import (
+    AgentLoadError,
+    install_command,
+    list_agents,
+    load_agent_class,
+    missing_extras,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,5 +53,5 @@ def run(args: argparse.Namespace) -> int:
     header = ("agent", "package", "target", "status")
     widths = [max(len(r[i]) for r in rows + [header]) for i in range(3)]
     for row in [header] + rows:
-        print("  ".join(c.ljust(w) for c, w in zip(row[:3], widths)) + "  " + row[3])
+        print("  ".join(c.ljust(w) for c, w in zip(row[:3], widths, strict=False)) + "  " + row[3])
     return 1 if problems else 0

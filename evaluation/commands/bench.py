@@ -41,8 +41,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from riskmpc.evaluation.run.bench import (agent_table, bench_agents, env_table, env_throughput,
-                                          machine, vector_table, vector_throughput)
+    from riskmpc.evaluation.run.bench import (
+        agent_table,
+        bench_agents,
+        env_table,
+        env_throughput,
+        machine,
+        vector_table,
+        vector_throughput,
+    )
 
     for name, value in (("--episodes", args.episodes), ("--max-steps", args.max_steps or 1),
                         ("--env-steps", args.env_steps), ("--env-repeats", args.env_repeats)):

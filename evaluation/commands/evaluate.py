@@ -13,12 +13,16 @@ from pathlib import Path
 from typing import Any
 
 from riskmpc.agents.registry import MissingExtraError
-from riskmpc.evaluation.commands.options import (add_backend_options, add_folder_options,
-                                            add_output_flags, add_preset_options)
-from riskmpc.evaluation.run.interrupts import exit_code, signal_name
-from riskmpc.evaluation.run.logs import LOGGER
+from riskmpc.evaluation.commands.options import (
+    add_backend_options,
+    add_folder_options,
+    add_output_flags,
+    add_preset_options,
+)
 from riskmpc.evaluation.config.presets import PresetError, RunConfig, load_run_config
 from riskmpc.evaluation.results.store import StoreError
+from riskmpc.evaluation.run.interrupts import exit_code, signal_name
+from riskmpc.evaluation.run.logs import LOGGER
 
 EXIT_FAILED_EPISODES = 1
 EXIT_BAD_INPUT = 2

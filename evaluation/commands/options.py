@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from riskmpc.evaluation.run.backends import BACKENDS
 from riskmpc.evaluation.config.presets import preset_names
+from riskmpc.evaluation.run.backends import BACKENDS
 from riskmpc.evaluation.run.time_limit import DEFAULT_TIMEOUT
 
 

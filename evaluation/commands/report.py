@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 EXIT_CODES = ("exit codes: 0 report written; 2 DIR is no usable results folder (missing, "
-              "damaged config.json, a linked results.jsonl, a run and a sweep mixed); 3 an OS error while reading or "
-              "writing (a folder made read-only, a full disk), named in one line")
+              "damaged config.json, a linked results.jsonl, a run and a sweep mixed); 3 an OS "
+              "error while reading or writing (a folder made read-only, a full disk), named in "
+              "one line")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,10 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from riskmpc.evaluation.results.folder_kind import FolderKindError, check_single_kind
     from riskmpc.evaluation.report.report import write_report
-    from riskmpc.evaluation.run.runner import os_error_message
+    from riskmpc.evaluation.results.folder_kind import FolderKindError, check_single_kind
     from riskmpc.evaluation.results.store import StoreError
+    from riskmpc.evaluation.run.runner import os_error_message
     from riskmpc.evaluation.studies.sweep_report import is_sweep, write_sweep_report
 
     try:

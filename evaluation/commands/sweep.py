@@ -8,10 +8,14 @@ import time
 from pathlib import Path
 
 from riskmpc.evaluation.commands.evaluate import EXIT_CODES, finish, guarded, run_and_report
-from riskmpc.evaluation.commands.options import (add_backend_options, add_folder_options,
-                                            add_output_flags, add_preset_options)
-from riskmpc.evaluation.run.logs import LOGGER
+from riskmpc.evaluation.commands.options import (
+    add_backend_options,
+    add_folder_options,
+    add_output_flags,
+    add_preset_options,
+)
 from riskmpc.evaluation.config.presets import PresetError
+from riskmpc.evaluation.run.logs import LOGGER
 from riskmpc.evaluation.studies.sweep import MAX_CELLS, MAX_VALUES
 
 
@@ -53,8 +57,13 @@ def run(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.config.presets import preset_table
-    from riskmpc.evaluation.studies.sweep import (check_sweep_size, parse_grid, parse_values,
-                                          plan_sweep, run_sweep)
+    from riskmpc.evaluation.studies.sweep import (
+        check_sweep_size,
+        parse_grid,
+        parse_values,
+        plan_sweep,
+        run_sweep,
+    )
     from riskmpc.evaluation.studies.sweep_report import write_sweep_report
 
     for option in ("max_values", "max_cells"):

@@ -16,13 +16,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, agent_traits,
-                                     is_interrupt, load_agent_class)
+from riskmpc.agents.registry import (
+    AgentLoadError,
+    DuplicateAgentError,
+    agent_traits,
+    is_interrupt,
+    load_agent_class,
+)
 from riskmpc.envs.model import CartPoleModel
 from riskmpc.evaluation.config.presets import PresetError, RunConfig
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def agent_class(name: str) -> Any:
     """The class (or factory) registered as ``name``, loaded once per process (the
     registry scans every installed distribution); raises what

@@ -33,16 +33,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 from collections.abc import Callable
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 from riskmpc.agents.base import ConfigError
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, agent_traits,
-                                     config_keys, is_import_path, load_agent_class)
+from riskmpc.agents.registry import (
+    AgentLoadError,
+    DuplicateAgentError,
+    agent_traits,
+    config_keys,
+    is_import_path,
+    load_agent_class,
+)
 
 VARIANT_KEY = "agent"
 #: Keys whose product bounds the work of one step -> its largest value.
@@ -114,7 +120,7 @@ def _check_step_budget(name: str, cls: Any, config: dict[str, Any],
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
             continue
         if math.prod(values) > most:
-            shown = " x ".join(f"{k} {v}" for k, v in zip(keys, values))
+            shown = " x ".join(f"{k} {v}" for k, v in zip(keys, values, strict=False))
             raise error(f"[agent.{name}]: {shown} = {math.prod(values):.3g} per step, more "
                         f"than the {most:.3g} one step may take (memory and time); lower "
                         f"{', '.join(keys)}")

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from riskmpc.evaluation.analysis.metrics import METRICS, estimation_errors
-from riskmpc.evaluation.report.style import FLOOR_AGENTS, color, ordered
 from riskmpc.evaluation.analysis.summary import Stat
+from riskmpc.evaluation.report.style import FLOOR_AGENTS, color, ordered
 from riskmpc.evaluation.results.trajectory import Trajectory
 
 PANELS = ("total_cost", "tracking_error", "estimation_error", "violations")
@@ -120,7 +120,7 @@ def plot_distributions(values: dict[str, dict[str, dict[int, float]]], path: Pat
     agents = ordered(list(values))
     fig, subplots = figure(figsize=(3.4 * len(metrics), 4.0))
     axes = subplots(1, len(metrics), squeeze=False)[0]
-    for ax, metric in zip(axes, metrics):
+    for ax, metric in zip(axes, metrics, strict=False):
         data = {a: np.array([x for e, x in values[a][metric].items() if e in episodes], dtype=float)
                 for a in agents}
         _distribution_panel(ax, data, metric)
@@ -181,7 +181,7 @@ def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float)
     rows = math.ceil(len(agents) / cols)
     fig, subplots = figure(figsize=(4.2 * cols, 3.0 * rows))
     axes = subplots(rows, cols, sharey=True, squeeze=False).ravel()
-    for ax, agent in zip(axes, agents):
+    for ax, agent in zip(axes, agents, strict=False):
         q = _stack(trajectories[agent], lambda t: t.states[:, 2])
         med, lo, hi = _band(q)
         t = dt * np.arange(q.shape[1])

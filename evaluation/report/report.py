@@ -10,22 +10,32 @@ report says how many episodes are present, not how many were planned.
 from __future__ import annotations
 
 import math
-
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from riskmpc.evaluation.analysis import claims as claims_module
 from riskmpc.evaluation.analysis import metrics as metrics_module
-from riskmpc.evaluation.report import style
-from riskmpc.evaluation.results import provenance
-from riskmpc.evaluation.report import tables as tables
 from riskmpc.evaluation.analysis.metrics import DERIVED, METRICS
-from riskmpc.evaluation.config.presets import EnvSpec
 from riskmpc.evaluation.analysis.statistics import holm
+from riskmpc.evaluation.analysis.summary import (
+    REFERENCE_AGENT,
+    Stat,
+    Values,
+    beats_oracle,
+    common_episodes,
+    finished_episodes,
+    metric_values,
+    oracle_agent,
+    paired_tests,
+    summarise,
+    with_holm,
+)
+from riskmpc.evaluation.config.presets import EnvSpec
+from riskmpc.evaluation.report import style
+from riskmpc.evaluation.report import tables as tables
+from riskmpc.evaluation.results import provenance
 from riskmpc.evaluation.results.store import ResultsStore, TrajectoryError, write_atomic
-from riskmpc.evaluation.analysis.summary import (REFERENCE_AGENT, Stat, Values, beats_oracle,
-                                        common_episodes, finished_episodes, metric_values,
-                                        oracle_agent, paired_tests, summarise, with_holm)
 
 #: Shown in the printed table and report.md; summary.csv/md hold every metric.
 MAIN_METRICS = ("total_cost", "tracking_error", "estimation_error", "violations", "success",
@@ -235,8 +245,9 @@ def _write_figures(store: ResultsStore, values: Values, summary: dict[str, dict[
                    records: list[dict[str, Any]], agents: list[str], config: dict[str, Any],
                    common: set[int]) -> str | None:
     try:
-        from riskmpc.evaluation.report import plots
         import matplotlib  # noqa: F401
+
+        from riskmpc.evaluation.report import plots
     except ImportError:
         return "figures skipped: install the 'report' extra (pip install 'riskmpc[report]')"
     trajs: dict[str, list[Any]] = {a: [] for a in agents}

@@ -82,7 +82,7 @@ def plain(header: list[str], body: list[list[str]]) -> str:
     """Aligned plain text (what ``riskmpc evaluate`` prints)."""
     table = [header] + body
     widths = [max(len(r[i]) for r in table) for i in range(len(header))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in table)
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)).rstrip() for r in table)
 
 
 def markdown(header: list[str], body: list[list[str]]) -> str:
@@ -117,7 +117,7 @@ def claims_markdown(claims: list[Claim], shares: list[float | None] | None = Non
     header = ["claim", "verdict", "comparison", "test", "n", "effect [95% CI]",
               "p claimed (Holm)", "p opposite (Holm)"]
     body = []
-    for cl, share in zip(claims, shares):
+    for cl, share in zip(claims, shares, strict=False):
         for i, c in enumerate(cl.comparisons):
             effect = (f"std diff {fmt(c.effect)}" if c.kind == "spread" else
                       f"{fmt(c.effect)} {interval(c.ci_low, c.ci_high)}")

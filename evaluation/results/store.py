@@ -165,7 +165,7 @@ class ResultsStore:
 
     # --- opening ----------------------------------------------------------------------
     @classmethod
-    def create(cls, root: Path, config: dict[str, Any]) -> "ResultsStore":
+    def create(cls, root: Path, config: dict[str, Any]) -> ResultsStore:
         """A new store; refuses a folder that already holds results."""
         root = Path(root)
         if any(os.path.lexists(root / name) for name in (RESULTS, CONFIG)):
@@ -179,7 +179,7 @@ class ResultsStore:
 
     @classmethod
     def open(cls, root: Path, config: dict[str, Any] | None = None, *,
-             writer: bool = False) -> "ResultsStore":
+             writer: bool = False) -> ResultsStore:
         """Reopen ``root``: to read it (a report, also of a run in progress) or, with
         ``writer``, to complete it (``--resume``; one writer at a time).
 

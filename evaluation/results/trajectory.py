@@ -76,7 +76,7 @@ class Trajectory:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
-    def from_arrays(cls, arrays: Any) -> "Trajectory":
+    def from_arrays(cls, arrays: Any) -> Trajectory:
         """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``). Fields missing from
         a file written before they existed are NaN (``theta_final``: ``theta_true``;
         ``theta_path``: ``theta_true`` at every step)."""

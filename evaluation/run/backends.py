@@ -256,4 +256,4 @@ def _cores(client: Any) -> int:
 
 
 def _take(iterator: Iterator[Task], count: int) -> list[Task]:
-    return [task for _, task in zip(range(count), iterator)]
+    return [task for _, task in zip(range(count), iterator, strict=False)]

@@ -26,11 +26,10 @@ import gymnasium as gym
 import numpy as np
 
 import riskmpc.envs  # noqa: F401  (registers the environment)
-from riskmpc.agents.registry import (AgentLoadError, DuplicateAgentError, UnknownAgentError,
-                                     load_agent_class)
+from riskmpc.agents.registry import AgentLoadError, DuplicateAgentError, UnknownAgentError, load_agent_class
 from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
-from riskmpc.evaluation.run.episode import Task, build_task_agent, start_episode, tasks_for
 from riskmpc.evaluation.config.presets import RunConfig, load_run_config
+from riskmpc.evaluation.run.episode import Task, build_task_agent, start_episode, tasks_for
 from riskmpc.evaluation.run.rollout import run_episode
 
 #: Quantiles of the step time reported per agent, as (JSON key suffix, percentile).
@@ -220,7 +219,7 @@ def _looped(envs: list[gym.Env], actions: np.ndarray):
         batch = actions[:limit]
         start = time.perf_counter()
         for a in batch:
-            for env, ai in zip(envs, a):
+            for env, ai in zip(envs, a, strict=False):
                 _, _, terminated, truncated, _ = env.step(ai)
                 if terminated or truncated:
                     env.reset()

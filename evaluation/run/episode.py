@@ -40,14 +40,14 @@ from riskmpc.agents.base import Agent
 from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
 from riskmpc.agents.registry import agent_traits, is_interrupt
 from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
+from riskmpc.evaluation.analysis.metrics import episode_metrics
 from riskmpc.evaluation.config.agent_builder import agent_class, build_agent
 from riskmpc.evaluation.config.bounded_text import cut, shorten
-from riskmpc.evaluation.analysis.metrics import episode_metrics
 from riskmpc.evaluation.config.presets import EnvSpec, RunConfig
-from riskmpc.evaluation.run.rollout import Step, run_episode
 from riskmpc.evaluation.config.seeding import EpisodeSeeds, draw_theta, episode_seeds
-from riskmpc.evaluation.run.time_limit import EpisodeTimeout, call_with_limit
 from riskmpc.evaluation.results.trajectory import Trajectory, TrajectoryRecorder
+from riskmpc.evaluation.run.rollout import Step, run_episode
+from riskmpc.evaluation.run.time_limit import EpisodeTimeout, call_with_limit
 
 
 @dataclass(frozen=True)

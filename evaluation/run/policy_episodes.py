@@ -16,8 +16,8 @@ from numpy.typing import NDArray
 
 import riskmpc.envs
 from riskmpc.evaluation.analysis.metrics import episode_metrics
-from riskmpc.evaluation.run.rollout import PolicyAgent, run_episode
 from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
+from riskmpc.evaluation.run.rollout import PolicyAgent, run_episode
 
 #: The per-episode metrics :func:`evaluate_episodes` returns.
 EPISODE_KEYS = ("total_cost", "tracking_error", "violations", "success")
@@ -50,10 +50,10 @@ def evaluate_episodes(act: Callable[[NDArray[np.float64]], Any], seeds: Sequence
         obs, _ = env.reset(seed=int(seed))
         recorder = TrajectoryRecorder(obs, cartpole.hidden_params.as_array())
         run_episode(env, agent, obs, seed=int(seed), observers=[
-            lambda step: recorder.add(state=step.next_observation, info=step.info,
+            lambda step, recorder=recorder: recorder.add(state=step.next_observation, info=step.info,
                                       diagnostics={}, act_time=step.act_time, step_time=0.0,
                                       theta=cartpole.hidden_params.as_array())])
         metrics = episode_metrics(recorder.finish(covered=None), cartpole.model.dt)
         rows.append([metrics[k] for k in EPISODE_KEYS])
     env.close()
-    return dict(zip(EPISODE_KEYS, np.array(rows).T))
+    return dict(zip(EPISODE_KEYS, np.array(rows).T, strict=False))

@@ -6,23 +6,28 @@ import contextlib
 import logging
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from riskmpc.evaluation.results import provenance
-from riskmpc.evaluation.run import logs, warmup
 from riskmpc.evaluation.config.agent_builder import check_agents
-from riskmpc.evaluation.run.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
-                                         start_fork_server)
-from riskmpc.evaluation.run.episode import iter_tasks, tasks_for
-from riskmpc.evaluation.results.folder_kind import refuse_other_kind
 from riskmpc.evaluation.config.presets import PresetError, RunConfig, parse_run_config
+from riskmpc.evaluation.results import provenance
+from riskmpc.evaluation.results.folder_kind import refuse_other_kind
 from riskmpc.evaluation.results.store import ResultsStore, StoreError, append_command, read_config
-from riskmpc.evaluation.run.time_limit import DEFAULT_TIMEOUT, check_timeout
 from riskmpc.evaluation.results.trajectory import Trajectory
+from riskmpc.evaluation.run import logs, warmup
+from riskmpc.evaluation.run.backends import (
+    DaskConnection,
+    check_backend,
+    connect_dask,
+    run_tasks,
+    start_fork_server,
+)
+from riskmpc.evaluation.run.episode import iter_tasks, tasks_for
+from riskmpc.evaluation.run.time_limit import DEFAULT_TIMEOUT, check_timeout
 
 
 @dataclass(frozen=True)

@@ -11,16 +11,16 @@ every recorded ``act_time``, two ways:
   forked from it inherits the compiled kernels, and they are compiled once, not once per
   worker) and in this process for the serial backend
   (:func:`riskmpc.evaluation.run.runner.evaluate`).
-- :class:`~riskmpc.evaluation.run.episode.CompileClock` measures numba's compiles: an episode subtracts what an ``act``
-  spent compiling from that step's ``act_time`` (a kernel the warm-up did not reach, or a
-  Dask worker, which is not warmed up) and records the episode's total as the record's
-  ``compile_time`` [s] (:mod:`riskmpc.evaluation.run.episode`).
+- :class:`~riskmpc.evaluation.run.episode.CompileClock` measures numba's compiles: an
+  episode subtracts what an ``act`` spent compiling from that step's ``act_time`` (a kernel
+  the warm-up did not reach, or a Dask worker, which is not warmed up) and records the
+  episode's total as the record's ``compile_time`` [s] (:mod:`riskmpc.evaluation.run.episode`).
 
 The fork server imports this module at its start. If :data:`VARIABLE` is set, it names
 the agents of the run (comma-separated); their classes are loaded here (importing their
 modules once, not in every worker), the tasks of :data:`TASKS_VARIABLE` are warmed up,
-and every worker forked afterwards inherits them. An agent that fails to load or to act is skipped: it fails in its own
-episodes, with its error recorded.
+and every worker forked afterwards inherits them. An agent that fails to load or to act is
+skipped: it fails in its own episodes, with its error recorded.
 
 :func:`warm_kernels` compiles every kernel riskmpc registers (:data:`riskmpc.jit.KERNELS`):
 the agents of the default and the track preset through :func:`warm_up`, the vector env by
@@ -32,22 +32,28 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import importlib
 import os
 import pickle
 import sys
-import importlib
 import time
 from collections.abc import Iterator
 
 import numpy as np
 
 from riskmpc import jit
-
+from riskmpc.agents.base import Agent
 from riskmpc.envs.vector import HiddenCartPoleVectorEnv
 from riskmpc.evaluation.config.agent_builder import agent_class
 from riskmpc.evaluation.config.presets import load_run_config
-from riskmpc.evaluation.run.episode import (CompileClock, Task, build_task_agent, compile_clock,
-                                        start_episode, tasks_for)
+from riskmpc.evaluation.run.episode import (
+    CompileClock,
+    Task,
+    build_task_agent,
+    compile_clock,
+    start_episode,
+    tasks_for,
+)
 from riskmpc.evaluation.run.rollout import Step, run_episode
 
 VARIABLE = "RISKMPC_PRELOAD_AGENTS"
@@ -104,7 +110,7 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
                 agent = build_task_agent(task, env.unwrapped.model, theta)  # type: ignore[attr-defined]
                 before = clock.compiles
 
-                def enough(step: Step) -> None:
+                def enough(step: Step, agent: Agent = agent, before: int = before) -> None:
                     agent.diagnostics()  # as the recorder reads them (credible regions, ...)
                     if step.index + 1 >= WARMUP_STEPS and clock.compiles == before:
                         raise _Enough

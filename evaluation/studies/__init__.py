@@ -1,1 +1,2 @@
-"""Studies over many runs: sweeps, their tables and maps. Imports run, report, analysis, results and config."""
+"""Studies over many runs: sweeps, their tables and maps. Imports run, report, analysis,
+results and config."""

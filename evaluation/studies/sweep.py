@@ -42,20 +42,40 @@ from typing import Any
 
 import numpy as np
 
-from riskmpc.evaluation.config.bounded_text import loads_json, quote
-from riskmpc.evaluation.run.backends import (DaskConnection, check_backend, connect_dask, run_tasks,
-                                         start_fork_server)
-from riskmpc.evaluation.run.episode import Task, iter_tasks
-from riskmpc.evaluation.config.overrides import (OverrideError, key_path, parse_value,
-                                          set_key, split_assignment)
 from riskmpc.evaluation.config.agent_builder import check_agents
+from riskmpc.evaluation.config.bounded_text import loads_json, quote
+from riskmpc.evaluation.config.overrides import (
+    OverrideError,
+    key_path,
+    parse_value,
+    set_key,
+    split_assignment,
+)
 from riskmpc.evaluation.config.presets import PresetError, RunConfig, parse_run_config
-from riskmpc.evaluation.results.provenance import SessionRecorder
-from riskmpc.evaluation.run.runner import (RunAborted, missing_pairs, os_error_message, progress_bar,
-                                      store_outcome)
 from riskmpc.evaluation.results.folder_kind import refuse_other_kind
-from riskmpc.evaluation.results.store import (ResultsStore, StoreError, append_command, lock_folder,
-                                      write_atomic)
+from riskmpc.evaluation.results.provenance import SessionRecorder
+from riskmpc.evaluation.results.store import (
+    ResultsStore,
+    StoreError,
+    append_command,
+    lock_folder,
+    write_atomic,
+)
+from riskmpc.evaluation.run.backends import (
+    DaskConnection,
+    check_backend,
+    connect_dask,
+    run_tasks,
+    start_fork_server,
+)
+from riskmpc.evaluation.run.episode import Task, iter_tasks
+from riskmpc.evaluation.run.runner import (
+    RunAborted,
+    missing_pairs,
+    os_error_message,
+    progress_bar,
+    store_outcome,
+)
 from riskmpc.evaluation.run.time_limit import DEFAULT_TIMEOUT, check_timeout
 
 INDEX = "sweep.json"
@@ -186,7 +206,7 @@ def plan_sweep(name: str, raw: dict[str, Any], axes: list[Axis], reference: str 
     warnings: list[str] = []
     seen: dict[str, str] = {}
     for number, combo in enumerate(itertools.product(*(a.values for a in axes))):
-        values = dict(zip(keys, combo))
+        values = dict(zip(keys, combo, strict=True))
         label = ", ".join(f"{k}={v}" for k, v in values.items())
         table = copy.deepcopy(raw)
         try:
@@ -230,8 +250,8 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
 
     Without ``resume``, ``out`` must not hold a sweep; with it, ``out`` must hold this
     sweep (the same ``sweep.json``). An episode over ``episode_timeout`` seconds is
-    recorded as failed, as in :func:`~riskmpc.evaluation.run.runner.evaluate`. A Dask scheduler is connected to (within
-    ``connect_timeout`` seconds) before ``out`` is made. Raises what
+    recorded as failed, as in :func:`~riskmpc.evaluation.run.runner.evaluate`. A Dask
+    scheduler is connected to (within ``connect_timeout`` seconds) before ``out`` is made. Raises what
     :func:`riskmpc.evaluation.run.runner.evaluate` raises (``PresetError``, ``StoreError``,
     ``OSError``, ``RunAborted``, ``KeyboardInterrupt``), with the same meaning.
     """

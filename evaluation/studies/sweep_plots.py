@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from riskmpc.evaluation.analysis.metrics import metric_info
+from riskmpc.evaluation.analysis.statistics import MIN_PAIRS
 from riskmpc.evaluation.report.plots import figure, save
 from riskmpc.evaluation.report.style import color
-from riskmpc.evaluation.analysis.statistics import MIN_PAIRS
 from riskmpc.evaluation.studies.rows import DIFFERENCE_METRICS, MAP_METRICS, Row
 
 #: Axis labels of well-known keys (with units); other keys are shown as they are.
@@ -98,7 +98,7 @@ def _heatmap(fig: Any, ax: Any, axes: list[dict[str, Any]], values: np.ndarray,
     """Draw the map on ``ax``; returns its colour bar."""
     mesh = ax.pcolormesh(values, cmap=cmap, norm=norm, edgecolors="white", linewidth=0.5)
     bar = fig.colorbar(mesh, ax=ax, label=label, shrink=0.9)
-    for iy, ix in zip(*np.nonzero(outside)):
+    for iy, ix in zip(*np.nonzero(outside), strict=True):
         ax.add_patch(_patch(ix, iy, fill=False, hatch="//", edgecolor="0.45", linewidth=0))
     for (iy, ix), text in np.ndenumerate(texts):
         if text:
@@ -143,7 +143,7 @@ def _agent_maps(path: Path, axes: list[dict[str, Any]], agent: str, rows: list[R
         return False
     fig, subplots = figure(figsize=(5.2 * len(panels), 4.6))
     axs = np.atleast_1d(subplots(1, len(panels)))
-    for ax, (metric, values, outside) in zip(axs, panels):
+    for ax, (metric, values, outside) in zip(axs, panels, strict=False):
         fraction = metric_info(metric).kind == "fraction"
         norm = Normalize(0.0, 1.0) if fraction else Normalize(np.nanmin(values), np.nanmax(values))
         texts = np.vectorize(lambda v, m=metric: _fmt(v, m), otypes=[object])(values)
@@ -249,7 +249,7 @@ def _x_axis(ax: Any, axis: dict[str, Any]) -> None:
 def _lines(path: Path, axis: dict[str, Any], agents: list[str], rows: list[Row]) -> None:
     fig, subplots = figure(figsize=(5.0 * len(MAP_METRICS), 4.2))
     axs = np.atleast_1d(subplots(1, len(MAP_METRICS)))
-    for ax, metric in zip(axs, MAP_METRICS):
+    for ax, metric in zip(axs, MAP_METRICS, strict=False):
         for agent in agents:
             x, mean, low, high, inside = _line_values(axis, rows, "mean", agent, metric)
             if np.isfinite(mean).any():

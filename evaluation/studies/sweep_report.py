@@ -25,13 +25,12 @@ import numpy as np
 
 from riskmpc.evaluation.analysis.metrics import metric_info
 from riskmpc.evaluation.analysis.statistics import ALPHA, holm, mean_interval, signed_rank
-from riskmpc.evaluation.results.store import ResultsStore, StoreError, write_atomic
+from riskmpc.evaluation.analysis.summary import common_episodes, describe, metric_values, oracle_agent, paired
 from riskmpc.evaluation.report.style import FLOOR_AGENTS, ordered
-from riskmpc.evaluation.analysis.summary import (common_episodes, describe, metric_values, oracle_agent,
-                                        paired)
+from riskmpc.evaluation.results.store import ResultsStore, StoreError, write_atomic
+from riskmpc.evaluation.studies.rows import COLUMNS, CSV_METRICS, DIFFERENCE_METRICS, Row
 from riskmpc.evaluation.studies.sweep import CELLS, INDEX
-from riskmpc.evaluation.studies.rows import (COLUMNS, CSV_METRICS, DIFFERENCE_METRICS,
-                                                   Row)
+
 
 def read_index(out: Path) -> dict[str, Any]:
     """``sweep.json`` of the sweep folder ``out``."""
@@ -104,7 +103,7 @@ def _with_holm(rows: list[Row]) -> list[Row]:
         if row.kind == "difference":
             families.setdefault((row.agent, row.metric), []).append(i)
     for members in families.values():
-        for i, p in zip(members, holm([rows[i].p for i in members])):
+        for i, p in zip(members, holm([rows[i].p for i in members]), strict=True):
             out[i] = replace(rows[i], p_holm=p)
     return out
 
