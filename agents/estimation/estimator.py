@@ -39,7 +39,8 @@ from riskmpc.envs.model import CartPoleModel
 MISSPECIFICATION = ("recover", "detect", "off")
 #: a widened support reaches this factor beyond the thetas that explain the data
 SUPPORT_PAD = 1.2
-#: 1e6 particles: a risk-averse worker peaks near 350 MB, ~2 s per step
+#: the cap on ``n_particles``: a worker's memory and step time grow linearly with the
+#: particles (docs/performance.md: their size at the cap)
 MAX_PARTICLES = 1_000_000
 
 

@@ -39,16 +39,17 @@ def readonly(a: NDArray[_Scalar]) -> NDArray[_Scalar]:
 
     numba types the writeable flag, so a kernel called with read-only and writeable
     arrays is compiled once for each combination (the filter's own arrays are read-only,
-    those an update makes writeable): seconds of compile per extra signature."""
+    those an update makes writeable): one more compile per extra signature."""
     view = a.view()
     view.flags.writeable = False
     return view
 
 
 # sin / cos of the residual loop: libm's are opaque calls that keep the loop scalar; these
-# polynomials (Cody-Waite reduction by pi/2, Cephes minimax on [-pi/4, pi/4]) vectorise, and
-# the loop runs 2.4x faster. Absolute error <= 4e-16 + 4e-17 |a| (measured to |a| = 1e12,
-# i.e. below one ulp of the argument itself), non-finite for non-finite a.
+# polynomials (Cody-Waite reduction by pi/2, Cephes minimax on [-pi/4, pi/4]) vectorise
+# (docs/performance.md: the loop's time with each). Absolute error <= 4e-16 + 4e-17 |a|
+# (measured to |a| = 1e12, i.e. below one ulp of the argument itself), non-finite for
+# non-finite a.
 _TWO_OVER_PI = 2.0 / math.pi
 _PIO2 = (1.5707963267341256, 6.077100506506192e-11, 2.0222662487959506e-21)
 _SIN = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
@@ -283,8 +284,8 @@ def normalise(log_w, d2, beta, out_log_w, out_w):
 def _merge_argsort(keys):
     """The stable permutation ``(k,)`` that sorts finite ``keys (k,)`` ascending (a
     bottom-up merge sort): the same as ``np.argsort(keys, kind="stable")``, whose compiled
-    form numba re-optimises inside every kernel that calls it (replacing it cut the default
-    run's cold compile from 36.1 s to 29.3 s)."""
+    form numba re-optimises inside every kernel that calls it (so replacing it shortens the
+    cold compile: docs/performance.md)."""
     k = keys.shape[0]
     idx = np.arange(k)
     tmp = np.empty(k, dtype=np.intp)

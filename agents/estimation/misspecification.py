@@ -42,8 +42,8 @@ from riskmpc.envs.model import CartPoleModel
 def threshold(n: int, alpha: float) -> float:
     """The test's threshold on ``SSR_n``: the ``1 - alpha / (n (n + 1))`` quantile of
     ``chi^2(4 n)``."""
-    # scipy.stats.chi2.isf computes exactly this; importing scipy.stats costs ~1.5 s
-    # per evaluation worker, scipy.special nothing more (scipy.optimize has imported it)
+    # scipy.stats.chi2.isf computes exactly this, but every evaluation worker would import
+    # scipy.stats for it; scipy.special costs nothing more (scipy.optimize has imported it)
     from scipy.special import chdtri
 
     return float(chdtri(4 * n, alpha / (n * (n + 1.0))))

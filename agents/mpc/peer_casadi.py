@@ -238,7 +238,9 @@ class RiskAverseIpoptMPC(RiskAverseMPC):
     L-BFGS-B: filter, ambiguity set, scenarios, terminal cost and warm start unchanged."""
 
     name = "risk-averse-ipopt"
-    traits = AgentTraits(benchmark_peer=True)  # not in a preset's "all": ~14x slower, needs CasADi
+    # not in a preset's "all": a benchmark peer, slower than risk-averse (docs/performance.md),
+    # needs CasADi
+    traits = AgentTraits(benchmark_peer=True)
 
     @dataclasses.dataclass(frozen=True)
     class Config(PlanningConfig, FilterConfig, MisspecificationConfig, ScenarioConfig,

@@ -90,7 +90,7 @@ def _check_io(algo: str, n_in: int, n_out: int, n_actions: int, source: str) -> 
 
 class NumpyActor:
     """An SB3 actor of ``algo`` (``sac``, ``td3`` or ``ppo``) as a NumPy forward pass:
-    ~10x faster than torch for one state.
+    no torch needed, and faster than torch's for one state (docs/performance.md).
 
     Args:
         state: policy weights by SB3's names (arrays or tensors), see the module table.

@@ -141,7 +141,7 @@ _NO_VECTOR = (math.nan, math.nan)
 def _vector(value: Any) -> tuple[float, float] | list[float]:
     """Two floats (a copy: agents may reuse arrays), NaN if missing or malformed."""
     if type(value) is np.ndarray and value.shape == (2,) and value.dtype.kind == "f":
-        return value.tolist()  # the common case, ~10x cheaper than np.array(...)
+        return value.tolist()  # the common case: a float (2,) array, converted directly
     if value is None:
         return _NO_VECTOR
     try:

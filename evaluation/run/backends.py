@@ -100,9 +100,9 @@ def start_fork_server(agents: list[str]) -> None:
 
     The workers fork from it, so what it loads once they all inherit: it imports the
     harness and, through :mod:`riskmpc.evaluation.run.warmup`, the classes of ``agents``
-    (their modules cost ~0.7 s to import, otherwise paid by every worker before its first
-    episode). Called before the parent's own start-up work (checking the agents, opening
-    the store), so the two overlap. A no-op without fork servers (not Linux) or if this
+    (their modules' import, otherwise paid by every worker before its first episode).
+    Called before the parent's own start-up work (checking the agents, opening the store),
+    so the two overlap. A no-op without fork servers (not Linux) or if this
     process already runs one.
     """
     if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
@@ -133,7 +133,7 @@ def fork_context(preload: list[str] | None = None) -> ForkServerContext | SpawnC
 
     context = multiprocessing.get_context("forkserver")
     # every episode's metrics use the Fisher information (riskmpc.evaluation.analysis.metrics):
-    # imported once here, not ~2.5 s in every worker
+    # imported once here, not in every worker
     context.set_forkserver_preload([lifeline.__name__, "riskmpc.evaluation.run.episode",
                                     "riskmpc.agents.estimation.fisher", *(preload or [])])
     # first the tracker: it blocks SIGINT for its own start, then *unblocks* it

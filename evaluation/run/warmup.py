@@ -1,9 +1,9 @@
 """Compiling the numba kernels before the timed episodes, and saying so.
 
-The kernels are compiled once per install (numba's disk cache), on the first run: about a
-minute or two of one core. That run prints one line on stderr with its time, ``riskmpc:
-compiling kernels (first run only)... done in 93.1 s``, and keeps the compile out of
-every recorded ``act_time``, two ways:
+The kernels are compiled once per install (numba's disk cache), on the first run (its
+duration: docs/performance.md). That run prints one line on stderr with its time,
+``riskmpc: compiling kernels (first run only)... done in X s``, and keeps the compile out
+of every recorded ``act_time``, two ways:
 
 - :func:`warm_up` runs each of riskmpc's own agents of the run (its config, the run's env) for
   :data:`WARMUP_STEPS` untimed, discarded steps before the first episode, or for a whole
