@@ -413,7 +413,7 @@ def test_bad_agent_values_are_rejected_before_running(plugins, tmp_path):
 @pytest.mark.parametrize("agents, tables, message", [
     (["swingup"], {"swingup": {"gian": 2.0}},
      r"\[agent.swingup\]: unknown config key\(s\) \['gian'\] for agent 'swingup'; "
-     r"allowed: \['delay', 'gain'\]"),
+     r"allowed: \['delay', 'gain', 'gate', 'gate_after'\]"),
     # a table of an agent the run does not select is checked too
     (["random"], {"oracle": {"n_particles": 100}},
      r"\[agent.oracle\]: unknown config key\(s\) \['n_particles'\] for agent 'oracle'"),
