@@ -59,7 +59,7 @@ def scipy_value(plan_solver: solver.PlanSolver, args: tuple, kwargs: dict) -> fl
     """SciPy's L-BFGS-B on the recorded problem: its value, or the best start's if lower."""
     names = ("x0", "thetas", "aggregator", "warm", "terminal_p", "guesses", "scales",
              "track_start")
-    call = {**dict(zip(names, args)), **kwargs}
+    call = {**dict(zip(names, args, strict=False)), **kwargs}
     thetas, agg = call["thetas"], call["aggregator"]
     scales = call.get("scales")
     scales = np.ones((len(thetas), 2)) if scales is None else scales

@@ -2,10 +2,11 @@
 
 Each agent runs ``--episodes`` closed-loop episodes of the registered environment with its
 own defaults (theta* = (0.2, 0.5), seeds 0, 1, ...), after one untimed warm-up episode,
-through the harness's episode loop; ``act()`` is timed with the thread's CPU clock. With ``--baseline PYTHON`` (the interpreter
-of another riskmpc install, e.g. an older commit's venv) the same measurement runs in that
-interpreter too, the two alternating ``--rounds`` times, and the table gives the median CPU
-time per step of both and their ratio (baseline / this). Only the public API is used
+through the harness's episode loop; ``act()`` is timed with the thread's CPU clock. With
+``--baseline PYTHON`` (the interpreter of another riskmpc install, e.g. an older commit's
+venv) the same measurement runs in that interpreter too, the two alternating ``--rounds``
+times, and the table gives the median CPU time per step of both and their ratio
+(baseline / this). Only the public API is used
 (``gym.make``, ``make_agent``, ``run_episode``), so any riskmpc version can be the baseline.
 
     python benchmarks/step_cost.py
@@ -99,7 +100,7 @@ def main() -> None:
                 f"{rounds['this'][0][name]['upright']:>5}/{args.episodes:<2}")
         if args.baseline:
             base = [r[name]["cpu_per_step"] for r in rounds["baseline"]]
-            ratios = [b / t for b, t in zip(base, this)]
+            ratios = [b / t for b, t in zip(base, this, strict=True)]
             line += (f" {1e3 * statistics.median(base):>14.3f} "
                      f"{rounds['baseline'][0][name]['upright']:>5}/{args.episodes:<2}"
                      f" {statistics.median(ratios):>6.2f}x {min(ratios):>5.2f}-{max(ratios):<5.2f}")

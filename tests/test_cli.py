@@ -12,6 +12,8 @@ import pytest
 
 from riskmpc.evaluation.cli import main
 
+from .helpers import TEST_AGENTS, TESTS, install_distribution
+
 TINY = 'episodes = 2\nmax_steps = 20\nagents = ["random"]\n'
 
 
@@ -58,7 +60,8 @@ def test_evaluate_then_report_end_to_end(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["evaluate", "nopreset"], "unknown preset 'nopreset'; give one of ['default', 'outside', 'paper', 'payload', 'safe', 'track']"),
+    (["evaluate", "nopreset"], "unknown preset 'nopreset'; give one of "
+                               "['default', 'outside', 'paper', 'payload', 'safe', 'track']"),
     (["evaluate", "--agents", "random,ghost"], "unknown agent(s) ['ghost']; installed: "),
     (["evaluate", "--episodes", "0"], "'episodes' must be an integer >= 1"),
     (["evaluate", "--resume"], "--resume needs --out DIR"),
@@ -82,12 +85,8 @@ def test_unknown_option_is_a_usage_error(tmp_path, monkeypatch, capsys):
 
 def test_failed_episodes_exit_1(tmp_path, monkeypatch, capsys):
     """In this process, on 2 worker processes, with the failing agent as a plug-in."""
-    tests = Path(__file__).parent
-    monkeypatch.syspath_prepend(str(tests))
-    import test_harness_agents as helper
-
-    helper.install_distribution(tmp_path, "cli-test-agents",
-                                {"failing": helper.TEST_AGENTS["failing"]})
+    monkeypatch.syspath_prepend(str(TESTS))  # the failing agent's module, as a user's plug-in
+    install_distribution(tmp_path, "cli-test-agents", {"failing": TEST_AGENTS["failing"]})
     monkeypatch.syspath_prepend(str(tmp_path))  # the plug-in, here and in the workers
     monkeypatch.chdir(tmp_path)
     (tmp_path / "tiny.toml").write_text(TINY.replace('["random"]', '["random", "failing"]'))

@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,18 +19,17 @@ from scipy import stats
 
 from riskmpc.envs.model import CartPoleModel
 from riskmpc.evaluation.analysis import metrics as M
-from riskmpc.evaluation.run.episode import run_task, tasks_for
-from riskmpc.evaluation.config.agent_builder import check_agents
-from riskmpc.evaluation.config.presets import (PresetError, load_run_config, parse_run_config,
-                                        read_preset)
-from riskmpc.evaluation.report.report import write_report
-from riskmpc.evaluation.run.runner import evaluate
-from riskmpc.evaluation.config.seeding import episode_seeds
-from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_json
 from riskmpc.evaluation.analysis.summary import describe, metric_values, paired_tests, summarise
-from riskmpc.evaluation.results.trajectory import Trajectory, TrajectoryRecorder
+from riskmpc.evaluation.config.agent_builder import check_agents
+from riskmpc.evaluation.config.presets import PresetError, load_run_config, parse_run_config, read_preset
+from riskmpc.evaluation.config.seeding import episode_seeds
+from riskmpc.evaluation.report.report import write_report
+from riskmpc.evaluation.results.store import ResultsStore, StoreError, strict_json
+from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
+from riskmpc.evaluation.run.episode import run_task, tasks_for
+from riskmpc.evaluation.run.runner import evaluate
 
-TESTS = Path(__file__).parent
+from .helpers import TEST_AGENTS, TESTS, assert_identical, comparable, install_distribution, wait_for_lines
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +42,7 @@ def plugins(tmp_path_factory):
     mp.setenv("PYTHONPATH", path)
     mp.syspath_prepend(str(TESTS))
     mp.syspath_prepend(str(root))
-    helper = importlib.import_module("test_harness_agents")
-    helper.install_distribution(root, "harness-test-agents", helper.TEST_AGENTS)
+    install_distribution(root, "harness-test-agents", TEST_AGENTS)
     importlib.invalidate_caches()
     yield root
     mp.undo()
@@ -56,29 +53,6 @@ def config_of(agents, episodes=3, params=(0.2, 0.5), **extra):
            "env": {"params": "prior" if params is None else list(params)}, **extra}
     config, _ = parse_run_config("test", raw)
     return config
-
-
-def comparable(store):
-    """Records and trajectories without wall-clock fields: what must be bit-identical."""
-    out = {}
-    for rec in store.records():
-        rec = {k: v for k, v in rec.items() if k not in ("wall_time", "traceback")}
-        if rec["metrics"]:
-            rec["metrics"] = {k: v for k, v in rec["metrics"].items() if not M.METRICS[k].timing}
-        arrays = {}
-        if rec["status"] == "ok":
-            arrays = {k: v for k, v in store.trajectory(rec).to_arrays().items()
-                      if k not in Trajectory.TIMING}
-        out[(rec["agent"], rec["episode"])] = (rec, arrays)
-    return out
-
-
-def assert_identical(a, b):
-    assert a.keys() == b.keys()
-    for key in a:
-        assert a[key][0] == b[key][0], key
-        for name, arr in a[key][1].items():
-            np.testing.assert_array_equal(arr, b[key][1][name], err_msg=f"{key} {name}")
 
 
 # --- seeds -------------------------------------------------------------------------------
@@ -305,11 +279,14 @@ def test_duplicate_results_are_ignored(plugins, tmp_path):
 
 
 def test_kill_and_resume_equals_an_uninterrupted_run(plugins, tmp_path):
+    """Killed in the middle: the swingup episodes from the 4th on wait for a gate the test
+    opens only after the kill, so the run has written 3 to 9 of its 12 records."""
+    gate = tmp_path / "gate"
     preset = tmp_path / "slow.toml"
     preset.write_text('episodes = 6\nagents = ["swingup", "random"]\n[env]\nparams = "prior"\n'
-                      '[agent.swingup]\ndelay = 0.004\n')
+                      f'[agent.swingup]\ngate = "{gate}"\ngate_after = 3\n')
     config, _ = load_run_config(str(preset))
-    fast = dataclasses.replace(config, agent_configs={})  # the delay only sleeps
+    fast = dataclasses.replace(config, agent_configs={})  # the gate only holds episodes back
     evaluate(fast, tmp_path / "ref", backend="serial", progress=False)
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate",
@@ -317,15 +294,12 @@ def test_kill_and_resume_equals_an_uninterrupted_run(plugins, tmp_path):
                             start_new_session=True, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     results = out / "results.jsonl"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if results.exists() and len(results.read_bytes().splitlines()) >= 3:
-            break
-        time.sleep(0.02)
+    wait_for_lines(results, 3, proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    (gate / "open").touch()  # the resumed run's episodes go through
     done_before = len(results.read_bytes().splitlines())
-    assert 3 <= done_before < 12, "the run must be killed in the middle"
+    assert 3 <= done_before <= 9, "the run must be killed in the middle"
     with open(results, "ab") as fh:
         fh.write(b'{"agent": "swingup", "epis')  # and a line cut in half
     result = evaluate(config, out, backend="process", workers=2, resume=True, progress=False)
@@ -439,7 +413,7 @@ def test_bad_agent_values_are_rejected_before_running(plugins, tmp_path):
 @pytest.mark.parametrize("agents, tables, message", [
     (["swingup"], {"swingup": {"gian": 2.0}},
      r"\[agent.swingup\]: unknown config key\(s\) \['gian'\] for agent 'swingup'; "
-     r"allowed: \['delay', 'gain'\]"),
+     r"allowed: \['delay', 'gain', 'gate', 'gate_after'\]"),
     # a table of an agent the run does not select is checked too
     (["random"], {"oracle": {"n_particles": 100}},
      r"\[agent.oracle\]: unknown config key\(s\) \['n_particles'\] for agent 'oracle'"),
@@ -453,7 +427,8 @@ def test_bad_agent_tables_are_rejected_when_read(plugins, agents, tables, messag
 
 def test_preset_sources(tmp_path):
     with pytest.raises(PresetError,
-                       match=r"unknown preset 'papr'; give one of \['default', 'outside', 'paper', 'payload', 'safe', 'track'\]"):
+                       match=r"unknown preset 'papr'; give one of "
+                             r"\['default', 'outside', 'paper', 'payload', 'safe', 'track'\]"):
         read_preset("papr")
     with pytest.raises(PresetError, match="does not exist"):
         read_preset(str(tmp_path / "none.toml"))
@@ -571,7 +546,7 @@ def test_package_exports_the_harness_lazily():
 
     assert evaluation.evaluate is runner.evaluate and "write_report" in evaluation.__all__
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
-        evaluation.nope
+        _ = evaluation.nope
 
 
 def test_fork_server_preload_loads_agents_and_ignores_failures(monkeypatch):

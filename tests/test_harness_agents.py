@@ -1,9 +1,10 @@
-"""Test-only agents for the harness tests, and a writer of throw-away distributions.
+"""Test-only agents for the harness tests.
 
-Not a test module: ``test_harness*.py`` and ``test_plugins.py`` put this folder on the
-path and install the agents below as a plug-in (a ``*.dist-info`` folder with an
-``entry_points.txt``), so the harness finds them through the ``riskmpc.agents``
-entry-point group in this process and in its worker processes alike.
+Not a test module: the tests put this folder on the path (``PYTHONPATH`` of a run's
+processes, ``monkeypatch.syspath_prepend`` in the test process) and install the agents
+below as a plug-in (:func:`tests.helpers.install_distribution`), so the harness finds them
+through the ``riskmpc.agents`` entry-point group in this process and in its worker
+processes alike. It imports nothing from the test package: the runs load it on its own.
 """
 
 from __future__ import annotations
@@ -20,28 +21,6 @@ import numpy as np
 from riskmpc.agents.base import BaseAgent, ConfigError
 from riskmpc.agents.diagnostics import AgentTraits
 
-TEST_AGENTS = {"swingup": "test_harness_agents:SwingUpAgent",
-               "failing": "test_harness_agents:FailingAgent",
-               "truth": "test_harness_agents:TruthAgent"}
-#: Agents that end their process or raise SystemExit (``test_crash``).
-CRASHING_AGENTS = {"zero": "test_harness_agents:ZeroForce", "exits": "test_harness_agents:Exits",
-                   "system-exits": "test_harness_agents:SystemExits",
-                   "killed-once": "test_harness_agents:KilledOnce"}
-
-
-def install_distribution(root: Path, name: str, entry_points: dict[str, str],
-                         modules: dict[str, str] | None = None) -> Path:
-    """Write distribution ``name`` 0.0 into folder ``root`` (to be put on the path), with
-    ``entry_points`` (agent name -> ``module:attr``) and optional module sources."""
-    info = Path(root) / f"{name.replace('-', '_')}-0.0.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.0\n")
-    lines = ["[riskmpc.agents]"] + [f"{k} = {v}" for k, v in entry_points.items()]
-    (info / "entry_points.txt").write_text("\n".join(lines) + "\n")
-    for module, source in (modules or {}).items():
-        (Path(root) / f"{module}.py").write_text(source)
-    return info
-
 
 class Box:
     """A credible region: the axis-aligned box [low, high] (2,)."""
@@ -53,22 +32,51 @@ class Box:
         return bool(np.all((theta >= self.low) & (theta <= self.high)))
 
 
+def take_ticket(folder: Path) -> int:
+    """The lowest number N whose file ``folder/ticket-N`` this call creates (each N is
+    taken once, by one process: the files are created exclusively)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    n = 0
+    while True:
+        try:
+            (folder / f"ticket-{n}").open("x").close()
+            return n
+        except FileExistsError:
+            n += 1
+
+
+def wait_for(path: Path) -> None:
+    """Return once the file ``path`` exists."""
+    while not path.exists():
+        time.sleep(0.01)
+
+
 class SwingUpAgent(BaseAgent):
     """Energy pumping, then a PD catch near q = pi; reports seeded, shrinking fake
-    estimates (so the agent seed matters) and a box credible region."""
+    estimates (so the agent seed matters) and a box credible region.
+
+    ``gate`` (a folder, for kill tests) holds its episodes back: each episode takes a
+    ticket at its reset (:func:`take_ticket`), and from ticket ``gate_after`` on an episode
+    starts only once the file ``gate/open`` exists. So a run of more than ``gate_after``
+    such episodes cannot end before the test opens the gate, whatever the machine's speed.
+    """
 
     name = "swingup"
 
     @dataclasses.dataclass(frozen=True)
     class Config:
         gain: float = 4.0
-        delay: float = 0.0  # seconds slept per act (for kill tests)
+        delay: float = 0.0  # seconds slept per act
+        gate: str = ""  # a folder: the episodes from ticket gate_after on wait for gate/open
+        gate_after: int = 0
 
         def __post_init__(self) -> None:
             if not self.gain > 0:
                 raise ConfigError(f"gain must be > 0, got {self.gain}")
 
     def _reset(self, observation: np.ndarray, seed: int | None) -> None:
+        if self.config.gate and take_ticket(Path(self.config.gate)) >= self.config.gate_after:
+            wait_for(Path(self.config.gate) / "open")
         self._rng = np.random.default_rng(seed)
         self._k = 0
         self._mid = (self.model.prior_low + self.model.prior_high) / 2

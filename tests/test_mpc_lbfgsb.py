@@ -84,7 +84,7 @@ def test_a_solve_run_in_chunks_is_the_same_solve(chunk):
     parts, status_parts = compiled(problem, z0, low, high, 40, chunk=chunk,
                                    **solver.OPTIMAL_TOLERANCE)
     assert status == status_parts
-    for a, b in zip(whole, parts):
+    for a, b in zip(whole, parts, strict=True):
         np.testing.assert_array_equal(a, b)
 
 

@@ -38,7 +38,7 @@ def test_batched_riccati_equals_scipy_solve_discrete_are():
     thetas = MODEL.sample_prior(np.random.default_rng(0), 12)
     p, k = discrete_lqr_batch(MODEL, thetas)
     q, r = np.diag(MODEL.state_weights), np.array([[MODEL.control_weight]])
-    for theta, pb, kb in zip(thetas, p, k):
+    for theta, pb, kb in zip(thetas, p, k, strict=True):
         a, b = upright_linearization(theta)
         phi = expm(np.block([[a, b[:, None]], [np.zeros((1, 5))]]) * MODEL.dt)
         ad, bd = phi[:4, :4], phi[:4, 4:]
@@ -52,7 +52,7 @@ def test_lqr_table_matches_exact_riccati_on_its_grid_and_between():
     table = lqr_table(MODEL)
     thetas = np.array([[0.05, 0.25], [0.5, 1.0], [0.2, 0.5], [0.33, 0.71]])
     p, k = table.lookup(thetas)
-    for theta, pt, kt in zip(thetas, p, k):
+    for theta, pt, kt in zip(thetas, p, k, strict=True):
         pe, ke = discrete_lqr(MODEL, theta)
         np.testing.assert_allclose(kt, ke, rtol=0.03)
         np.testing.assert_allclose(pt, pe, rtol=0.05, atol=1e-3 * np.abs(pe).max())

@@ -15,17 +15,8 @@ import pytest
 from riskmpc.evaluation.cli import main
 from riskmpc.evaluation.commands.evaluate import default_out
 
-TINY = 'episodes = 3\nmax_steps = 5\nagents = ["random"]\n'
-EVALUATE = ["evaluate", "--backend", "serial", "--no-progress", "--no-figures"]
-
-
-@pytest.fixture()
-def run(tmp_path, monkeypatch):
-    """A finished 3-episode ``random`` run in ``tmp_path/run`` (the working folder)."""
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "tiny.toml").write_text(TINY)
-    assert main(EVALUATE + ["tiny.toml", "--out", "run"]) == 0
-    return tmp_path / "run"
+from .helpers import EVALUATE
+from .helpers import TINY_RUN as TINY
 
 
 def lines(out: Path) -> list[bytes]:
@@ -47,7 +38,8 @@ def test_resume_reads_the_runs_own_config_and_extends_it(run, capsys):
     assert "2 episode(s) run, 3 already done" in capsys.readouterr().out
     assert json.loads((run / "config.json").read_text())["episodes"] == 5
     assert resume("tiny.toml", "--episodes", "5") == 0  # the preset agrees but for episodes
-    for options, message in ((["--seed", "4"], "--seed contradicts the run in run: it differs in seed (the run's: 0);"),
+    for options, message in ((["--seed", "4"], "--seed contradicts the run in run: it differs in "
+                                               "seed (the run's: 0);"),
                              (["--agents", "nominal"], "--agents contradicts"),
                              (["--episodes", "2"], "--episodes 2 is fewer than the 5")):
         assert resume(*options) == 2

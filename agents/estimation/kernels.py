@@ -25,9 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riskmpc import trig
-from riskmpc.jit import jit
 from riskmpc.envs import dynamics
 from riskmpc.envs.model import CartPoleModel
+from riskmpc.jit import jit
 
 _accelerations = jit(inline=True)(dynamics.accelerations)
 _rk4_components = jit(inline=True)(dynamics.rk4_components)
@@ -40,7 +40,7 @@ def readonly(a: NDArray[_Scalar]) -> NDArray[_Scalar]:
 
     numba types the writeable flag, so a kernel called with read-only and writeable
     arrays is compiled once for each combination (the filter's own arrays are read-only,
-    those an update makes writeable): seconds of compile per extra signature."""
+    those an update makes writeable): one more compile per extra signature."""
     view = a.view()
     view.flags.writeable = False
     return view
@@ -245,8 +245,8 @@ def normalise(log_w, d2, beta, out_log_w, out_w):
 def _merge_argsort(keys):
     """The stable permutation ``(k,)`` that sorts finite ``keys (k,)`` ascending (a
     bottom-up merge sort): the same as ``np.argsort(keys, kind="stable")``, whose compiled
-    form numba re-optimises inside every kernel that calls it (replacing it cut the default
-    run's cold compile from 36.1 s to 29.3 s)."""
+    form numba re-optimises inside every kernel that calls it (so replacing it shortens the
+    cold compile: docs/performance.md)."""
     k = keys.shape[0]
     idx = np.arange(k)
     tmp = np.empty(k, dtype=np.intp)

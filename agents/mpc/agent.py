@@ -31,8 +31,7 @@ from numpy.typing import NDArray
 from riskmpc.agents.base import BaseAgent
 from riskmpc.agents.config import ConfigSection, check, check_choice, check_int, check_number
 from riskmpc.agents.diagnostics import Diagnostics
-from riskmpc.agents.estimation.estimator import (Estimator, FilterConfig,
-                                                 MisspecificationConfig)
+from riskmpc.agents.estimation.estimator import Estimator, FilterConfig, MisspecificationConfig
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import LazyLqrTable, LqrTable, lqr_table

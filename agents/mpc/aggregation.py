@@ -25,7 +25,6 @@ during the solve, and the sub-optimal comparison of paper eq. 20 is exact):
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, replace
 
 import numpy as np

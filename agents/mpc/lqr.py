@@ -15,8 +15,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from riskmpc.envs.dynamics import upright_linearization
-from riskmpc.jit import jit
 from riskmpc.envs.model import CartPoleModel
+from riskmpc.jit import jit
 
 
 def discrete_lqr(model: CartPoleModel, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -256,7 +256,7 @@ class LqrTable:
         self.low = np.asarray(model.prior_low, dtype=float)
         self.high = np.asarray(model.prior_high, dtype=float)
         self.grid = int(grid)
-        axes = [np.linspace(lo, hi, self.grid) for lo, hi in zip(self.low, self.high)]
+        axes = [np.linspace(lo, hi, self.grid) for lo, hi in zip(self.low, self.high, strict=True)]
         m, l = np.meshgrid(*axes, indexing="ij")
         p, k = discrete_lqr_batch(model, np.stack([m.ravel(), l.ravel()], axis=-1))
         self._p = p.reshape(self.grid, self.grid, 4, 4)

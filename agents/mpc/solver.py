@@ -19,9 +19,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from riskmpc.agents.mpc import kernels
+from riskmpc.agents.mpc import kernels, lbfgsb
 from riskmpc.agents.mpc.aggregation import Aggregator
-from riskmpc.agents.mpc import lbfgsb
 from riskmpc.envs.model import CartPoleModel
 
 POLICIES = ("optimal", "suboptimal")

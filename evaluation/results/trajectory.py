@@ -76,7 +76,7 @@ class Trajectory:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
-    def from_arrays(cls, arrays: Any) -> "Trajectory":
+    def from_arrays(cls, arrays: Any) -> Trajectory:
         """Inverse of :meth:`to_arrays` (a dict or an open ``.npz``). Fields missing from
         a file written before they existed are NaN (``theta_final``: ``theta_true``;
         ``theta_path``: ``theta_true`` at every step)."""
@@ -141,7 +141,7 @@ _NO_VECTOR = (math.nan, math.nan)
 def _vector(value: Any) -> tuple[float, float] | list[float]:
     """Two floats (a copy: agents may reuse arrays), NaN if missing or malformed."""
     if type(value) is np.ndarray and value.shape == (2,) and value.dtype.kind == "f":
-        return value.tolist()  # the common case, ~10x cheaper than np.array(...)
+        return value.tolist()  # the common case: a float (2,) array, converted directly
     if value is None:
         return _NO_VECTOR
     try:

@@ -1,9 +1,9 @@
 """Compiling the numba kernels before the timed episodes, and saying so.
 
-The kernels are compiled once per install (numba's disk cache), on the first run: about a
-minute or two of one core. That run prints one line on stderr with its time, ``riskmpc:
-compiling kernels (first run only)... done in 93.1 s``, and keeps the compile out of
-every recorded ``act_time``, two ways:
+The kernels are compiled once per install (numba's disk cache), on the first run (its
+duration: docs/performance.md). That run prints one line on stderr with its time,
+``riskmpc: compiling kernels (first run only)... done in X s``, and keeps the compile out
+of every recorded ``act_time``, two ways:
 
 - :func:`warm_up` runs each of riskmpc's own agents of the run (its config, the run's env) for
   :data:`WARMUP_STEPS` untimed, discarded steps before the first episode, or for a whole
@@ -11,31 +11,49 @@ every recorded ``act_time``, two ways:
   forked from it inherits the compiled kernels, and they are compiled once, not once per
   worker) and in this process for the serial backend
   (:func:`riskmpc.evaluation.run.runner.evaluate`).
-- :class:`~riskmpc.evaluation.run.episode.CompileClock` measures numba's compiles: an episode subtracts what an ``act``
-  spent compiling from that step's ``act_time`` (a kernel the warm-up did not reach, or a
-  Dask worker, which is not warmed up) and records the episode's total as the record's
-  ``compile_time`` [s] (:mod:`riskmpc.evaluation.run.episode`).
+- :class:`~riskmpc.evaluation.run.episode.CompileClock` measures numba's compiles: an
+  episode subtracts what an ``act`` spent compiling from that step's ``act_time`` (a kernel
+  the warm-up did not reach, or a Dask worker, which is not warmed up) and records the
+  episode's total as the record's ``compile_time`` [s] (:mod:`riskmpc.evaluation.run.episode`).
 
 The fork server imports this module at its start. If :data:`VARIABLE` is set, it names
 the agents of the run (comma-separated); their classes are loaded here (importing their
 modules once, not in every worker), the tasks of :data:`TASKS_VARIABLE` are warmed up,
-and every worker forked afterwards inherits them. An agent that fails to load or to act is skipped: it fails in its own
-episodes, with its error recorded.
+and every worker forked afterwards inherits them. An agent that fails to load or to act is
+skipped: it fails in its own episodes, with its error recorded.
+
+:func:`warm_kernels` compiles every kernel riskmpc registers (:data:`riskmpc.jit.KERNELS`):
+the agents of the default and the track preset through :func:`warm_up`, the vector env by
+stepping it (the test
+session runs it once, into its numba cache: ``tests/conftest.py``).
 """
 
 from __future__ import annotations
 
 import base64
 import contextlib
+import importlib
 import os
 import pickle
 import sys
 import time
 from collections.abc import Iterator
 
+import numpy as np
+
+from riskmpc import jit
+from riskmpc.agents.base import Agent
+from riskmpc.envs.vector import HiddenCartPoleVectorEnv
 from riskmpc.evaluation.config.agent_builder import agent_class
-from riskmpc.evaluation.run.episode import (CompileClock, Task, build_task_agent, compile_clock,
-                                        start_episode)
+from riskmpc.evaluation.config.presets import load_run_config
+from riskmpc.evaluation.run.episode import (
+    CompileClock,
+    Task,
+    build_task_agent,
+    compile_clock,
+    start_episode,
+    tasks_for,
+)
 from riskmpc.evaluation.run.rollout import Step, run_episode
 
 VARIABLE = "RISKMPC_PRELOAD_AGENTS"
@@ -92,7 +110,7 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
                 agent = build_task_agent(task, env.unwrapped.model, theta)  # type: ignore[attr-defined]
                 before = clock.compiles
 
-                def enough(step: Step) -> None:
+                def enough(step: Step, agent: Agent = agent, before: int = before) -> None:
                     agent.diagnostics()  # as the recorder reads them (credible regions, ...)
                     if step.index + 1 >= WARMUP_STEPS and clock.compiles == before:
                         raise _Enough
@@ -100,6 +118,43 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
                 run_episode(env, agent, obs, seed=0, observers=[enough])
             except BaseException:  # _Enough, an agent's failure, even SystemExit: go on
                 continue
+
+
+#: The modules that define kernels with :func:`riskmpc.jit.jit` (``tests/test_jit.py``
+#: checks the list against the sources).
+KERNEL_MODULES = ("riskmpc.envs.vector", "riskmpc.agents.estimation.kernels",
+                  "riskmpc.agents.estimation.regions", "riskmpc.agents.mpc.kernels",
+                  "riskmpc.agents.mpc.aggregation", "riskmpc.agents.mpc.lbfgsb",
+                  "riskmpc.agents.mpc.lqr")
+#: the runs :func:`warm_kernels` warms up: ``(preset, agents or None for the preset's,
+#: --set overrides)``; the second reaches the kernels of the track constraint's scenarios
+WARM_KERNEL_RUNS: tuple[tuple[str, list[str] | None, list[str]], ...] = (
+    ("default", None, []),
+    ("track", ["risk-averse"], ["agent.risk-averse.constraint_scenarios=2"]))
+#: the steps of :func:`warm_kernels`' episodes: the swing-up and the catch near upright
+WARM_KERNEL_STEPS = 40
+
+
+def warm_kernels(quiet: bool = True) -> list[str]:
+    """Compile (or load from numba's cache) every kernel of :data:`KERNEL_MODULES` in this
+    process: :func:`warm_up` runs the agents of :data:`WARM_KERNEL_RUNS` for episodes of
+    :data:`WARM_KERNEL_STEPS` steps, and a 2-env vector env takes 2 steps. Returns
+    :func:`riskmpc.jit.uncompiled`, the kernels not reached. Only a compile registers a
+    kernel's callees: with a warm cache the kernels called only by other kernels, and those
+    the first steps do not reach, are listed too."""
+    for module in KERNEL_MODULES:
+        importlib.import_module(module)
+    tasks: list[Task] = []
+    for preset, agents, overrides in WARM_KERNEL_RUNS:
+        config, _ = load_run_config(preset, agents=agents,
+                                    overrides=[*overrides, f"max_steps={WARM_KERNEL_STEPS}"])
+        tasks += tasks_for(config, [(a, 0) for a in config.agents])
+    warm_up(tasks, quiet)
+    env = HiddenCartPoleVectorEnv(num_envs=2, max_episode_steps=WARM_KERNEL_STEPS)
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step(np.zeros(2))
+    return jit.uncompiled()
 
 
 def encode_tasks(tasks: list[Task]) -> str:
