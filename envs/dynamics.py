@@ -8,7 +8,7 @@ the end of a massless rod).
 The equations live once, in :func:`accelerations` and :func:`rk4_components`, written
 over plain arithmetic so that the same source runs on NumPy arrays (the vectorised
 :func:`derivatives` / :func:`rk4_step` used by the particle filter and the MPC), on Python
-floats (:func:`rk4_step_scalar`, the environment's fast path), on CasADi symbols (the
+floats compiled (:func:`rk4_step_scalar`, the environment's step), on CasADi symbols (the
 IPOPT peer) and inside compiled kernels: both take the math they are built from as
 arguments (``sin``, ``cos``, and for :func:`rk4_components` the ``accelerations``
 function itself), so a numba kernel passes its compiled copies
@@ -17,12 +17,14 @@ function itself), so a numba kernel passes its compiled copies
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from riskmpc import trig
+from riskmpc.jit import jit
 
 T = TypeVar("T", float, np.ndarray)
 
@@ -118,9 +120,11 @@ def rk4_step(x: ArrayLike, u: ArrayLike, theta: ArrayLike, dt: float, *,
 def rk4_step_scalar(x: tuple[float, float, float, float], u: float, m: float, l: float,
                     dt: float, cart_mass: float = 1.0,
                     gravity: float = 9.81) -> tuple[float, float, float, float]:
-    """:func:`rk4_step` for one state in Python floats (the environment's fast path)."""
-    return rk4_components(x[0], x[1], x[2], x[3], u, m, l, dt, cart_mass, gravity,
-                          math.sin, math.cos, accelerations)
+    """:func:`rk4_step` for one state (the environment's step): :func:`rk4_components`
+    compiled with :mod:`riskmpc.trig`'s sin / cos, so the plant rounds the same way on every
+    CPU and OS (libm's sin / cos differ with the CPU's FMA support)."""
+    return _rk4_scalar(float(x[0]), float(x[1]), float(x[2]), float(x[3]), float(u), float(m),
+                       float(l), float(dt), float(cart_mass), float(gravity))
 
 
 def mechanical_energy(x: ArrayLike, theta: ArrayLike, *, cart_mass: float = 1.0,
@@ -148,3 +152,13 @@ def upright_linearization(theta: ArrayLike, *, cart_mass: float = 1.0,
     a[3, 2] = (cart_mass + m) * gravity / (l * cart_mass)
     b = np.array([0.0, 1.0 / cart_mass, 0.0, 1.0 / (l * cart_mass)])
     return a, b
+
+
+_compiled_accelerations = jit(inline=True)(accelerations)
+_compiled_rk4 = jit(inline=True)(rk4_components)
+
+
+@jit
+def _rk4_scalar(p, pd, q, qd, u, m, l, dt, cart_mass, gravity):
+    return _compiled_rk4(p, pd, q, qd, u, m, l, dt, cart_mass, gravity, trig.sin, trig.cos,
+                         _compiled_accelerations)

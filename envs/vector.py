@@ -24,6 +24,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
+from riskmpc import trig
 from riskmpc.envs import dynamics
 from riskmpc.envs.cartpole import RESET_OPTIONS, TaskSettings, episode_params, in_prior, initial_state
 from riskmpc.envs.inputs import as_params, as_seed, reset_options
@@ -39,15 +40,7 @@ _stage_cost_terms = _inline(stage_cost_terms)
 _constraint_flags = _inline(constraint_flags)
 
 
-@_inline
-def _sin(a: float) -> float:
-    return math.sin(a)  # libm's, as math.sin in the single env
-
-
-@_inline
-def _cos(a: float) -> float:
-    return math.cos(a)
-
+_sin, _cos = trig.sin, trig.cos  # as the single env's step
 
 #: Layout of the constants array of :func:`_step_rows`.
 (C_NOISE, C_DT, C_CART, C_GRAV, C_W, C_TARGET, C_R, C_TWO, C_BOUND, C_TRACK, C_TERMINATE,

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from riskmpc.jit import jit
 
 _TWO_OVER_PI = 2.0 / math.pi
@@ -50,3 +52,12 @@ def cos(a: float) -> float:
     k, sin_r, cos_r = _quadrant(a)
     v = sin_r if (k == 1.0 or k == 3.0) else cos_r
     return -v if (k == 1.0 or k == 2.0) else v
+
+
+@jit
+def sin_cos_array(a):
+    """``(sin a, cos a)`` of every entry of the 1-D float array ``a``: two ``(n,)`` arrays."""
+    s, c = np.empty(a.shape[0]), np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        s[i], c[i] = sin(a[i]), cos(a[i])
+    return s, c

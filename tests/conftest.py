@@ -27,8 +27,6 @@ from pathlib import Path
 
 import pytest
 
-from .helpers import EVALUATE, TINY_RUN
-
 #: The environment variable that hands the session's folder from the pytest process
 #: that made it to the pytest-xdist workers it starts (they inherit its environment).
 _HANDOVER = "RISKMPC_TEST_SESSION_NUMBA_CACHE"
@@ -44,10 +42,12 @@ def _session_cache() -> tuple[Path, bool]:
     return path, True
 
 
-# numba reads NUMBA_CACHE_DIR when it is imported: the helpers imported above must not import it
+# numba reads NUMBA_CACHE_DIR when it is imported: riskmpc (which imports it) comes after
 assert "numba" not in sys.modules, "numba was imported before the session's cache was set"
 SESSION_CACHE, _MADE_HERE = _session_cache()
 os.environ["NUMBA_CACHE_DIR"] = str(SESSION_CACHE)
+
+from .helpers import EVALUATE, TINY_RUN  # noqa: E402  (imports riskmpc, hence numba)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:

@@ -11,7 +11,7 @@ from riskmpc.evaluation.run.warmup import KERNEL_MODULES
 
 ROOT = Path(__file__).resolve().parents[1]
 #: source folder -> its package, as mapped in pyproject.toml
-PACKAGES = {"envs": "riskmpc.envs", "agents": "riskmpc.agents",
+PACKAGES = {"riskmpc-root": "riskmpc", "envs": "riskmpc.envs", "agents": "riskmpc.agents",
             "evaluation": "riskmpc.evaluation"}
 
 

@@ -20,28 +20,49 @@ SAC and TD3, Tanh for PPO; ``policy_kwargs.activation_fn`` when it was set).
 
 from __future__ import annotations
 
+import math
 import re
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from riskmpc.agents.rl.features import FEATURE_DIM
+from riskmpc.jit import jit
 
 #: SB3's clamp of the SAC actor's log standard deviation (``sac.policies.LOG_STD_MIN/MAX``).
 LOG_STD_BOUNDS = (-20.0, 2.0)
 
 Array = NDArray[np.float64]
 
-#: ``torch.nn`` activation class name -> its NumPy function (torch's default parameters)
-ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
-    "ReLU": lambda h: np.maximum(h, 0.0),
-    "Tanh": np.tanh,
-    "ELU": lambda h: np.where(h > 0.0, h, np.expm1(np.minimum(h, 0.0))),
-    "LeakyReLU": lambda h: np.where(h > 0.0, h, 0.01 * h),
-    "SiLU": lambda h: h / (1.0 + np.exp(-h)),
-}
+#: ``torch.nn`` activation class name -> its code in :func:`dense` (torch's default parameters)
+ACTIVATIONS: dict[str, int] = {"ReLU": 1, "Tanh": 2, "ELU": 3, "LeakyReLU": 4, "SiLU": 5}
+
+
+@jit
+def dense(w, h, b, activation):
+    """``act(w @ h + b)`` for ``w (n, k)``, ``h (k,)``, ``b (n,)``: each dot product summed
+    in index order and the activations from libm (no BLAS, no NumPy SIMD loops: the same
+    numbers on every x86-64 CPU with FMA). ``activation``: 0 none, else
+    :data:`ACTIVATIONS`' codes."""
+    out = np.empty(w.shape[0])
+    for i in range(w.shape[0]):
+        total = 0.0
+        for j in range(w.shape[1]):
+            total += w[i, j] * h[j]
+        v = total + b[i]
+        if activation == 1:
+            v = max(v, 0.0)
+        elif activation == 2:
+            v = math.tanh(v)
+        elif activation == 3:
+            v = v if v > 0.0 else math.expm1(v)
+        elif activation == 4:
+            v = v if v > 0.0 else 0.01 * v
+        elif activation == 5:
+            v = v / (1.0 + math.exp(-v))
+        out[i] = v
+    return out
 #: SB3's default ``activation_fn`` per algorithm
 DEFAULT_ACTIVATION = {"sac": "ReLU", "td3": "ReLU", "ppo": "Tanh"}
 #: the weight that marks each algorithm's actor
@@ -146,7 +167,7 @@ class NumpyActor:
         """The last hidden layer's output for ``features (6,)``."""
         h = np.asarray(features, dtype=np.float64)
         for w, b in self.hidden:
-            h = self.activation(w @ h + b)
+            h = dense(w, h, b, self.activation)
         return h
 
     def __call__(self, features: NDArray[Any]) -> tuple[Array, Array]:
@@ -154,10 +175,10 @@ class NumpyActor:
         Gaussian (PPO); for TD3 the action in ``[-1, 1]`` and ``-inf`` (deterministic)."""
         h = self.latent(features)
         (w, b) = self.heads[0]
-        out = w @ h + b
+        out = dense(w, h, b, 0)
         if self.algo == "sac":
             w_std, b_std = self.heads[1]
-            return out, np.clip(w_std @ h + b_std, *self.log_std_bounds)
+            return out, np.clip(dense(w_std, h, b_std, 0), *self.log_std_bounds)
         if self.algo == "td3":
-            return np.tanh(out), np.full_like(out, -np.inf)
+            return dense(w, h, b, 2), np.full_like(out, -np.inf)
         return out, self.ppo_log_std

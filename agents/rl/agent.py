@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 from importlib import resources
 from pathlib import Path
@@ -98,11 +99,11 @@ class PolicyAgent(BaseAgent):
         mean, log_std = self._actor(policy_features(observation))
         pre = float(mean[0])
         if not self.config.deterministic and self.algo != "td3":
-            pre += float(np.exp(log_std[0])) * float(self._rng.standard_normal())
+            pre += math.exp(float(log_std[0])) * float(self._rng.standard_normal())
         bound = self.model.force_bound
         if self.algo == "ppo":  # SB3 clips an unsquashed Gaussian to the action space
             return min(max(pre, -bound), bound)
-        return bound * (float(np.tanh(pre)) if self.algo == "sac" else pre)
+        return bound * (math.tanh(pre) if self.algo == "sac" else pre)  # libm's, not NumPy's SIMD
 
     def diagnostics(self) -> Diagnostics:
         """The policy file and whether the mean action is applied (no estimator)."""

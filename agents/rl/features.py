@@ -13,6 +13,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
+from riskmpc import trig
+
 if TYPE_CHECKING:
     from riskmpc.envs import HiddenCartPoleEnv
 
@@ -35,8 +37,9 @@ def policy_features(x: ArrayLike) -> NDArray[np.float32]:
     if x.shape[-1:] != (4,):
         raise ValueError(f"x must have shape (..., 4), got {x.shape}")
     q = x[..., 2]
-    return np.stack([x[..., 0], x[..., 1], np.sin(q), np.cos(q), q - math.pi, x[..., 3]],
-                    axis=-1).astype(np.float32)
+    sin_q, cos_q = trig.sin_cos_array(np.ascontiguousarray(q).reshape(-1))  # the same on any CPU
+    return np.stack([x[..., 0], x[..., 1], sin_q.reshape(q.shape), cos_q.reshape(q.shape),
+                     q - math.pi, x[..., 3]], axis=-1).astype(np.float32)
 
 
 def feature_space() -> spaces.Box:

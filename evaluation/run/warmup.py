@@ -122,10 +122,10 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
 
 #: The modules that define kernels with :func:`riskmpc.jit.jit` (``tests/test_jit.py``
 #: checks the list against the sources).
-KERNEL_MODULES = ("riskmpc.envs.vector", "riskmpc.agents.estimation.kernels",
+KERNEL_MODULES = ("riskmpc.envs.dynamics", "riskmpc.envs.vector", "riskmpc.agents.estimation.kernels",
                   "riskmpc.agents.estimation.regions", "riskmpc.agents.mpc.kernels",
                   "riskmpc.agents.mpc.aggregation", "riskmpc.agents.mpc.lbfgsb",
-                  "riskmpc.agents.mpc.lqr")
+                  "riskmpc.agents.mpc.lqr", "riskmpc.agents.rl.actors", "riskmpc.trig")
 #: the runs :func:`warm_kernels` warms up: ``(preset, agents or None for the preset's,
 #: --set overrides)``; the second reaches the kernels of the track constraint's scenarios
 WARM_KERNEL_RUNS: tuple[tuple[str, list[str] | None, list[str]], ...] = (
