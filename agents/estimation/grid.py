@@ -97,7 +97,7 @@ class GridPosterior:
         self._params = kernels.move_params(model, 1.0, np.zeros(2))
         self._low, self._high = model.prior_low, model.prior_high
         self._min_width = 1e-9 * (self._high - self._low)
-        self._log_volume = float(np.log(np.prod(self._high - self._low)))
+        self._log_volume = math.log(float(np.prod(self._high - self._low)))
         self.reset()
 
     # --- state -------------------------------------------------------------------------
@@ -130,10 +130,9 @@ class GridPosterior:
         coarse = np.zeros(n)
         coarse[::2] = 1.0
         coarse[[0, -1]] = 0.5
-        with np.errstate(divide="ignore"):  # log 0 = -inf: not a node of the coarse rule
-            cell = np.log(max(float(np.prod(self._spacing)), 1e-300))
-            self._log_w = np.log(np.outer(trap, trap).ravel()) + cell
-            self._log_w2 = np.log(np.outer(coarse, coarse).ravel()) + cell + math.log(4.0)
+        cell = math.log(max(float(np.prod(self._spacing)), 1e-300))
+        self._log_w = _log(np.outer(trap, trap).ravel()) + cell
+        self._log_w2 = _log(np.outer(coarse, coarse).ravel()) + cell + math.log(4.0)
 
     # --- updates -------------------------------------------------------------------------
     def update(self, x_prev: ArrayLike, u_prev: float, x: ArrayLike) -> None:
@@ -327,8 +326,9 @@ class GridPosterior:
     def weights(self) -> NDArray[np.float64]:
         """Posterior mass of each node ``(n^2,)`` (trapezoidal weights), summing to 1."""
         a = self._log_lik + self._log_w
-        w = np.exp(a - a.max())
-        return w / w.sum()
+        log_w, w = np.empty_like(a), np.empty_like(a)
+        kernels.normalise(a, np.zeros_like(a), 0.0, log_w, w)
+        return w
 
     def mean(self) -> NDArray[np.float64]:
         """Posterior mean ``(2,)`` [kg, m]."""
@@ -349,3 +349,9 @@ def _solve2(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float6
     """``a^-1 b`` for ``a (2, 2)`` by Cramer's rule (no LAPACK: the same on every CPU)."""
     det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
     return np.array([a[1, 1] * b[0] - a[0, 1] * b[1], a[0, 0] * b[1] - a[1, 0] * b[0]]) / det
+
+
+def _log(values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``log`` of each entry (``-inf`` for 0) by libm's scalar ``log``, not NumPy's
+    CPU-dispatched loop."""
+    return np.array([math.log(v) if v > 0.0 else -math.inf for v in values.tolist()])
