@@ -15,7 +15,7 @@ import pytest
 
 from riskmpc.evaluation.results import provenance
 
-from .helpers import EVALUATE
+from .helpers import EVALUATE, GOOD, TINY_RUN
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,3 +70,39 @@ def test_a_wheel_built_from_a_clone_names_its_commit(tmp_path):
                        archive.read(meta).decode().splitlines() if line.startswith("Version: "))
     state = provenance.build_state(version)
     assert state is not None and head.startswith(state["commit"]) and not state["dirty"]
+
+
+def test_resume_refuses_an_agent_whose_code_changed_unless_forced(tmp_path, monkeypatch,
+                                                                  capsys):
+    from riskmpc.evaluation.cli import main
+
+    module = tmp_path / "changing_agent.py"
+    module.write_text(GOOD)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "tiny.toml").write_text(TINY_RUN.replace('["random"]',
+                                                         '["changing_agent:ZeroForce"]'))
+    assert main(EVALUATE + ["tiny.toml", "--out", "run"]) == 0
+    recorded = json.loads((tmp_path / "run" / "provenance.json").read_text())
+    source = recorded["sessions"][-1]["agent_sources"]["changing_agent:ZeroForce"]
+    assert source["module"] == "changing_agent" and source["files"] == 1 and source["sha256"]
+    assert main(EVALUATE + ["--out", "run", "--resume", "--episodes", "4"]) == 0  # unchanged
+    module.write_text(GOOD + "\n# a change\n")
+    provenance._files_hash.cache_clear()  # this process hashed the old file
+    capsys.readouterr()
+    assert main(EVALUATE + ["--out", "run", "--resume", "--episodes", "5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "'changing_agent:ZeroForce'" in err and "changed" in err and "--force" in err
+    assert len(err.splitlines()) == 1
+    assert main(EVALUATE + ["--out", "run", "--resume", "--episodes", "5", "--force"]) == 0
+
+
+def test_a_built_in_agent_s_source_covers_the_agents_and_envs_code():
+    from riskmpc.agents.mpc import NominalMPC
+
+    source = provenance.agent_source(NominalMPC)
+    files = provenance._code_files("riskmpc")
+    names = {p.name for p in files}
+    assert {"trig.py", "jit.py", "variants.py", "lbfgsb.py", "cartpole.py"} <= names
+    assert not any("evaluation" in p.parts for p in files)
+    assert source["files"] == len(files) and len(source["sha256"]) == 64

@@ -8,7 +8,9 @@ completed when it closes it::
                    "versions": {"riskmpc": ..., "python": ..., "numpy": ..., ...},
                    "git": {"commit": "58279e9...", "dirty": false} | null,
                    "cpu": {"model": ..., "cores": 2}, "platform": ...,
-                   "agent_configs": {agent: {every Config key: value}}}]}
+                   "agent_configs": {agent: {every Config key: value}},
+                   "agent_sources": {agent: {"module": ..., "files": n, "sha256": ...,
+                                             "distribution": "name version" | null}}}]}
 
 ``git`` is the code's commit (:func:`code_state`): the checkout riskmpc runs from (an
 editable install), else the commit it was built from (an installed wheel; ``"source":
@@ -16,7 +18,11 @@ editable install), else the commit it was built from (an installed wheel; ``"sou
 :func:`build_state`), else null (built without git: the version is then ``0.0``).
 
 A variant (``[agent.NAME] agent = "risk-averse"``) is recorded under its own name with
-``"agent"``: the agent it configures, then its resolved config.
+``"agent"``: the agent it configures, then its resolved config. ``agent_sources`` names the
+code each agent runs (:func:`agent_source`): the hash of every ``.py`` file of the
+top-level package its class comes from (riskmpc's agents and envs for a built-in agent, the
+plug-in's package or module file otherwise), so that ``--resume`` can refuse a run whose agent code
+changed, even within one commit or version.
 
 A session without ``end`` was stopped before it closed the folder. Last digits of the
 results may differ across machines and library versions: this is how a reader can tell.
@@ -26,12 +32,15 @@ Nothing here raises: what cannot be found is recorded as null or as an error str
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import json
 import math
 import os
 import platform
 import re
 import subprocess
+import sys
 import time
 from datetime import datetime, timezone
 from importlib import metadata
@@ -144,6 +153,71 @@ def resolved_agent_config(name: str, overrides: dict[str, Any], model: Any) -> d
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
+#: the code a built-in agent runs: riskmpc's top-level modules (jit, trig) and these packages
+AGENT_CODE = ("riskmpc.agents", "riskmpc.envs")
+
+
+@functools.cache
+def _files_hash(files: tuple[Path, ...]) -> str:
+    """sha256 over ``files`` (sorted absolute paths): each file's name and content."""
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def _code_files(top: str) -> tuple[Path, ...]:
+    """The ``.py`` files of the top-level package or module ``top`` (for riskmpc: its own
+    modules and the :data:`AGENT_CODE` packages, wherever an editable install keeps them)."""
+    import importlib
+
+    origin = getattr(sys.modules.get(top), "__file__", None)
+    if origin is None:
+        return ()
+    path = Path(origin).resolve()
+    if path.name != "__init__.py":
+        return (path,)
+    if top != "riskmpc":
+        return tuple(sorted(path.parent.rglob("*.py")))
+    files = set(path.parent.glob("*.py"))
+    for name in AGENT_CODE:
+        files.update(Path(importlib.import_module(name).__file__ or "").resolve().parent
+                     .rglob("*.py"))
+    return tuple(sorted(files))
+
+
+def agent_source(cls: type) -> dict[str, Any]:
+    """The code agent class ``cls`` runs: its module, the count and sha256 of the ``.py``
+    files of its top-level package (:func:`_code_files`), and the distribution that
+    installed it ("name version", or None)."""
+    top = cls.__module__.split(".")[0]
+    files = _code_files(top)
+    dists = metadata.packages_distributions().get(top) or []
+    dist = None
+    if dists:
+        try:
+            dist = f"{dists[0]} {metadata.version(dists[0])}"
+        except metadata.PackageNotFoundError:
+            dist = None
+    return {"module": cls.__module__, "files": len(files),
+            "sha256": _files_hash(files) if files else None, "distribution": dist}
+
+
+def agent_sources(config: dict[str, Any]) -> dict[str, Any]:
+    """:func:`agent_source` of every agent of the run ``config`` (a variant: of the agent
+    it configures); an agent that cannot be loaded gives ``{"error": ...}``."""
+    from riskmpc.agents.registry import load_agent_class
+
+    variants = config.get("variants", {})
+    out: dict[str, Any] = {}
+    for a in config.get("agents", []):
+        try:
+            out[a] = agent_source(load_agent_class(variants.get(a, a)))
+        except Exception as exc:  # provenance never stops a run
+            out[a] = {"error": f"{type(exc).__name__}: {exc}"}
+    return out
+
+
 def session(config: dict[str, Any]) -> dict[str, Any]:
     """A new session entry for the run ``config`` (the store's ``config.json``)."""
     try:
@@ -160,7 +234,7 @@ def session(config: dict[str, Any]) -> dict[str, Any]:
         agent_configs = {"error": f"{type(exc).__name__}: {exc}"}
     return {"start": now(), "end": None, "wall_time_s": None, "versions": versions(),
             "git": code_state(), "cpu": cpu(), "platform": platform.platform(),
-            "agent_configs": agent_configs}
+            "agent_configs": agent_configs, "agent_sources": agent_sources(config)}
 
 
 def read(root: Path) -> list[dict[str, Any]]:

@@ -89,9 +89,15 @@ def stored_config(out: Path) -> RunConfig:
     return config
 
 
-def check_same_code(out: Path) -> None:
+_RESUME_ANYWAY = ("resumed episodes may differ from the first ones; pass --force to resume "
+                  "anyway, or start a new run")
+
+
+def check_same_code(out: Path, config: RunConfig) -> None:
     """Refuse (:class:`StoreError`) to resume ``out`` with another riskmpc version or git
-    commit than its last session recorded in ``provenance.json`` (``--force`` skips this)."""
+    commit than its last session recorded in ``provenance.json``, or with an agent whose
+    code (:func:`~riskmpc.evaluation.results.provenance.agent_source`) changed since
+    (``--force`` skips this)."""
     sessions = provenance.read(out)
     if not sessions:
         return
@@ -102,9 +108,16 @@ def check_same_code(out: Path) -> None:
         def text(version_commit: tuple[Any, Any]) -> str:
             version, commit = version_commit
             return f"riskmpc {version}" + (f" at commit {commit[:10]}" if commit else "")
-        raise StoreError(f"{out} was written by {text(was)} and this is {text(now)}: resumed "
-                         "episodes may differ from the first ones; pass --force to resume "
-                         "anyway, or start a new run")
+        raise StoreError(f"{out} was written by {text(was)} and this is {text(now)}: "
+                         + _RESUME_ANYWAY)
+    recorded = last.get("agent_sources") or {}
+    current = provenance.agent_sources(config.to_json())
+    for agent, source in current.items():
+        before = recorded.get(agent)
+        if before and "sha256" in before and "sha256" in source and before != source:
+            raise StoreError(f"{out}: the code of agent {agent!r} ({source['module']}) changed "
+                             "since the run was written (its files hash differently): "
+                             + _RESUME_ANYWAY)
 
 
 def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
@@ -146,7 +159,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
     refuse_other_kind(out, "run")
     broken = check_agents(config)
     if resume and not force:
-        check_same_code(out)
+        check_same_code(out, config)
     dask = connect_dask(scheduler, workers, connect_timeout) if backend == "dask" else None
     try:
         store = (ResultsStore.open(out, config.to_json(), writer=True) if resume
