@@ -6,7 +6,7 @@ import contextlib
 import logging
 import os
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +26,7 @@ from riskmpc.evaluation.run.backends import (
     run_tasks,
     start_fork_server,
 )
-from riskmpc.evaluation.run.episode import iter_tasks, tasks_for
+from riskmpc.evaluation.run.episode import Task, iter_tasks, tasks_for
 from riskmpc.evaluation.run.time_limit import DEFAULT_TIMEOUT, check_timeout
 
 
@@ -201,21 +201,34 @@ def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
     for note in notes:
         log(note)
     done = store.done()
+    ran, failed = drain(iter_tasks(config, missing_pairs(config, done), timeout),
+                        sum(1 for _ in missing_pairs(config, done)),
+                        lambda record: (store, record), backend, workers, dask, progress, log)
+    return RunResult(out=store.root, ran=ran, failed=failed, skipped=len(done),
+                     failed_total=len(store.failed()), notes=tuple(notes))
+
+
+def drain(tasks: Iterable[Task], total: int,
+          route: Callable[[dict[str, Any]], tuple[ResultsStore, dict[str, Any]]], backend: str,
+          workers: int | None, dask: DaskConnection | None, progress: bool,
+          log: Callable[[str], None]) -> tuple[int, int]:
+    """Run ``tasks`` (``total`` of them) on ``backend`` and store every outcome as it comes,
+    in the store ``route(record)`` names, with the record it returns (a run: its one store;
+    a sweep: the cell's); the progress bar, the first error of each agent and, at the end,
+    each agent's failure count go to the user. Returns ``(stored, failed)``."""
     ran = 0
     failed_agents: dict[str, int] = {}
-    bar = progress_bar(sum(1 for _ in missing_pairs(config, done)), progress)
+    bar = progress_bar(total, progress)
     try:
-        with closing(run_tasks(iter_tasks(config, missing_pairs(config, done), timeout), backend,
-                               workers=workers, dask=dask)) as outcomes:
+        with closing(run_tasks(tasks, backend, workers=workers, dask=dask)) as outcomes:
             for outcome in outcomes:
-                ran += store_outcome(store, outcome.record, outcome.trajectory, failed_agents, bar)
+                store, record = route(outcome.record)
+                ran += store_outcome(store, record, outcome.trajectory, failed_agents, bar)
     finally:
         bar.close()
     for agent, count in failed_agents.items():
         log(f"{agent}: {count} episode(s) failed")
-    failed_total = len(store.failed())
-    return RunResult(out=store.root, ran=ran, failed=sum(failed_agents.values()),
-                     skipped=len(done), failed_total=failed_total, notes=tuple(notes))
+    return ran, sum(failed_agents.values())
 
 
 def missing_pairs(config: RunConfig, done: set[tuple[str, int]]) -> Iterator[tuple[str, int]]:

@@ -35,7 +35,7 @@ import json
 import math
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import ExitStack, closing
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -65,16 +65,14 @@ from riskmpc.evaluation.run.backends import (
     DaskConnection,
     check_backend,
     connect_dask,
-    run_tasks,
     start_fork_server,
 )
 from riskmpc.evaluation.run.episode import Task, iter_tasks
 from riskmpc.evaluation.run.runner import (
     RunAborted,
+    drain,
     missing_pairs,
     os_error_message,
-    progress_bar,
-    store_outcome,
 )
 from riskmpc.evaluation.run.time_limit import DEFAULT_TIMEOUT, check_timeout
 
@@ -348,19 +346,12 @@ def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: s
          log: Callable[[str], None], timeout: float | None) -> SweepResult:
     skipped = sum(len(s.done()) for s in stores.values())
     total = sum(1 for c in plan.cells for _ in missing_pairs(c.config, stores[c.name].done()))
-    ran = 0
-    failed_agents: dict[str, int] = {}
-    bar = progress_bar(total, progress)
-    try:
-        with closing(run_tasks(_cell_tasks(plan, stores, timeout), backend, workers=workers,
-                               dask=dask)) as outcomes:
-            for outcome in outcomes:
-                record = dict(outcome.record)
-                cell = record.pop("cell")
-                ran += store_outcome(stores[cell], record, outcome.trajectory, failed_agents, bar)
-    finally:
-        bar.close()
-    for agent, count in failed_agents.items():
-        log(f"{agent}: {count} episode(s) failed")
+
+    def route(record: dict[str, Any]) -> tuple[ResultsStore, dict[str, Any]]:
+        record = dict(record)
+        return stores[record.pop("cell")], record
+
+    ran, _ = drain(_cell_tasks(plan, stores, timeout), total, route, backend, workers, dask,
+                   progress, log)
     failed_total = sum(r["status"] != "ok" for s in stores.values() for r in s.records())
     return SweepResult(out=out, ran=ran, skipped=skipped, failed_total=failed_total)
