@@ -150,9 +150,18 @@ def test_agent_colours_and_order_are_fixed():
     assert style.color("risk-averse") == style.PALETTE["risk-averse"]
     plug_in = style.color("my-agent")
     assert plug_in == style.color("my-agent") and plug_in.startswith("#") and len(plug_in) == 7
-    assert plug_in != style.color("other-agent")
+    assert plug_in not in style.PALETTE.values()
     assert style.ordered(["zeta", "random", "nominal", "alpha", "risk-averse"]) == [
         "risk-averse", "nominal", "random", "alpha", "zeta"]
+
+
+def test_plug_ins_of_one_figure_get_distinct_colours_never_a_built_in_s():
+    names = [f"plug-in-{i}" for i in range(len(style.EXTRA))]
+    tint = style.colors(["nominal", "risk-averse", *names])
+    assert tint["nominal"] == style.PALETTE["nominal"]
+    assert len({tint[n] for n in names}) == len(names)
+    assert not {tint[n] for n in names} & set(style.PALETTE.values())
+    assert style.colors(["plug-in-3", "nominal"])["plug-in-3"] == style.color("plug-in-3")
 
 
 # --- outcome metrics ---------------------------------------------------------------------

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from riskmpc.evaluation.analysis.metrics import METRICS, estimation_errors
+from riskmpc.evaluation.analysis.metrics import METRICS
 from riskmpc.evaluation.analysis.summary import Stat
-from riskmpc.evaluation.report.style import FLOOR_AGENTS, color, ordered
+from riskmpc.evaluation.report.style import FLOOR_AGENTS, colors, ordered
 from riskmpc.evaluation.results.trajectory import Trajectory
 
 PANELS = ("total_cost", "tracking_error", "estimation_error", "violations")
@@ -61,6 +61,7 @@ def _scale_values(data: dict[str, np.ndarray]) -> np.ndarray:
 def _distribution_panel(ax: Any, data: dict[str, np.ndarray], metric: str) -> None:
     """Box (quartiles, whiskers to 1.5 IQR) and every episode as a dot, per agent."""
     agents = list(data)
+    tint = colors(agents)
     rng = np.random.default_rng(0)  # jitter only: the same picture every time
     scale = _scale_values(data)
     log = _wants_log(scale)
@@ -76,9 +77,9 @@ def _distribution_panel(ax: Any, data: dict[str, np.ndarray], metric: str) -> No
                     transform=ax.get_xaxis_transform())
             continue
         ax.boxplot([v], positions=[i], widths=0.55, showfliers=False, patch_artist=True,
-                   boxprops={"facecolor": color(agent), "alpha": 0.3},
+                   boxprops={"facecolor": tint[agent], "alpha": 0.3},
                    medianprops={"color": "k"})
-        ax.scatter(i + rng.uniform(-0.18, 0.18, v.size), v, s=9, color=color(agent),
+        ax.scatter(i + rng.uniform(-0.18, 0.18, v.size), v, s=9, color=tint[agent],
                    alpha=0.75, zorder=3, linewidths=0)
     if log:
         ax.set_yscale("log")
@@ -103,13 +104,14 @@ def _distribution_panel(ax: Any, data: dict[str, np.ndarray], metric: str) -> No
 
 def _mark_off_scale(ax: Any, data: dict[str, np.ndarray], bottom: float, top: float) -> None:
     """Name the median of each floor agent whose median lies outside [bottom, top]."""
+    tint = colors(list(data))
     for i, agent in enumerate(data):
         v = data[agent][np.isfinite(data[agent])]
         if agent in FLOOR_AGENTS and v.size and not bottom <= float(np.median(v)) <= top:
             ax.annotate(f"{agent}\noff scale\nmedian\n{float(np.median(v)):.4g}", (i, 0.5),
                         xycoords=ax.get_xaxis_transform(), ha="center", va="center", fontsize=7,
-                        color=color(agent),
-                        bbox={"boxstyle": "round", "fc": "white", "ec": color(agent)})
+                        color=tint[agent],
+                        bbox={"boxstyle": "round", "fc": "white", "ec": tint[agent]})
 
 
 def plot_distributions(values: dict[str, dict[str, dict[int, float]]], path: Path,
@@ -137,6 +139,7 @@ def plot_outcomes(summary: dict[str, dict[str, Stat]], path: Path,
     """Fraction of episodes per outcome (success, upright) per agent with its 95% Wilson
     interval, labelled k/n."""
     agents = ordered(list(summary))
+    tint = colors(agents)
     fig, subplots = figure(figsize=(max(6.0, 0.9 * len(agents) + 2), 3.8))
     ax = subplots()
     markers, offsets = ("o", "s", "^"), np.linspace(-0.15, 0.15, len(metrics))
@@ -147,9 +150,9 @@ def plot_outcomes(summary: dict[str, dict[str, Stat]], path: Path,
                 continue
             x = i + offsets[j]
             err = [[s.mean - s.ci_low], [s.ci_high - s.mean]]
-            ax.errorbar(x, s.mean, yerr=err, fmt=markers[j], color=color(agent), capsize=3,
+            ax.errorbar(x, s.mean, yerr=err, fmt=markers[j], color=tint[agent], capsize=3,
                         markersize=6, label=METRICS[metric].label if i == 0 else None,
-                        mfc="white" if j else color(agent))
+                        mfc="white" if j else tint[agent])
             ax.annotate(f"{round(s.mean * s.n)}/{s.n}", (x, s.ci_low), xytext=(0, -4),
                         textcoords="offset points", ha="center", va="top", fontsize=6.5)
     ax.set_ylim(-0.12, 1.05)
@@ -173,29 +176,43 @@ def _stack(trajs: list[Trajectory], values: Any) -> np.ndarray:
     return np.array([values(t)[:length] for t in trajs], dtype=float)
 
 
+#: episodes drawn bold in :func:`plot_angle` (the others thin): these, where they exist
+HIGHLIGHTED = 3
+
+
 def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float) -> None:
-    """q(t) per agent: median and 10-90% band over episodes, upright (pi) and the
-    constraint |q| = pi dashed."""
+    """q(t) of every episode per agent, thin, with the first :data:`HIGHLIGHTED` episodes
+    bold (a median of two-peaked runs is nobody's trajectory); the region of the angle
+    constraint's violations (|q| > pi) shaded and their steps counted in the title; upright
+    (pi) dashed; step k at t = k dt."""
     agents = ordered(list(trajectories))
+    tint = colors(agents)
     cols = min(3, len(agents))
     rows = math.ceil(len(agents) / cols)
     fig, subplots = figure(figsize=(4.2 * cols, 3.0 * rows))
     axes = subplots(rows, cols, sharey=True, squeeze=False).ravel()
     for ax, agent in zip(axes, agents, strict=False):
         q = _stack(trajectories[agent], lambda t: t.states[:, 2])
-        med, lo, hi = _band(q)
         t = dt * np.arange(q.shape[1])
-        ax.fill_between(t, lo, hi, color=color(agent), alpha=0.25, label="10-90%")
-        ax.plot(t, med, color=color(agent), label="median")
+        for n, row in enumerate(q):
+            bold = n < HIGHLIGHTED
+            ax.plot(t, row, color=tint[agent], lw=1.3 if bold else 0.5,
+                    alpha=0.95 if bold else 0.25, zorder=3 if bold else 2,
+                    label="episodes 0-2 (bold), all (thin)" if n == 0 else None)
+        steps = int((np.abs(q) > math.pi).sum())
+        ax.axhspan(math.pi, max(math.pi, float(np.nanmax(q))) + 1.0, color="r", alpha=0.07,
+                   lw=0, label="|q| > pi: a violation")
+        ax.axhspan(min(-math.pi, float(np.nanmin(q))) - 1.0, -math.pi, color="r", alpha=0.07,
+                   lw=0)
         ax.axhline(math.pi, color="k", ls="--", lw=0.8, label="pi (upright)")
         ax.axhline(-math.pi, color="k", ls=":", lw=0.8)
-        ax.set_title(f"{agent} (n = {q.shape[0]})")
+        ax.set_title(f"{agent} (n = {q.shape[0]}, {steps} violation steps)", fontsize=9)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("q [rad]")
         ax.grid(alpha=0.3)
     for ax in axes[len(agents):]:
         ax.set_visible(False)
-    axes[0].legend(loc="lower right", fontsize=8)
+    axes[0].legend(loc="lower right", fontsize=7)
     save(fig, path)
 
 
@@ -205,6 +222,7 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
     episode: one row per agent that reports an estimate, columns m and l."""
     agents = [a for a in ordered(list(trajectories))
               if np.isfinite(trajectories[a].estimate).any()]
+    tint = colors(agents)
     rows = max(1, len(agents))
     fig, subplots = figure(figsize=(9, 1.9 * rows + 0.8))
     axes = subplots(rows, 2, sharex=True, squeeze=False)
@@ -213,13 +231,13 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
                         transform=axes[0, 0].transAxes)
     for i, agent in enumerate(agents):
         traj = trajectories[agent]
-        t = dt * np.arange(1, len(traj.estimate) + 1)
+        t = dt * np.arange(len(traj.estimate))  # the estimate step k acted on, at t = k dt
         for col, (name, unit) in enumerate((("m", "kg"), ("l", "m"))):
             ax = axes[i, col]
             if np.isfinite(traj.estimate_low[:, col]).any():
                 ax.fill_between(t, traj.estimate_low[:, col], traj.estimate_high[:, col],
-                                color=color(agent), alpha=0.25, label="credible box")
-            ax.plot(t, traj.estimate[:, col], color=color(agent), label="estimate")
+                                color=tint[agent], alpha=0.25, label="credible box")
+            ax.plot(t, traj.estimate[:, col], color=tint[agent], label="estimate")
             ax.plot(t, traj.theta_path[:, col], color="k", ls="--", lw=1.0, label="true",
                     drawstyle="steps-pre")  # theta_path[k] holds during step k
             ax.set_ylabel(f"{agent}\n{name} [{unit}]")
@@ -234,15 +252,12 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
     save(fig, path)
 
 
-def plot_over_time(trajectories: dict[str, list[Trajectory]], path: Path, dt: float,
-                   quantity: str) -> None:
-    """Median and 10-90% band over episodes of ``quantity`` per agent that reports it:
-    ``"radius"`` (ambiguity radius eps_k) or ``"estimation_error"`` (||theta_hat - theta*||)."""
-    getters = {"radius": (lambda t: t.radius, "ambiguity radius eps_k"),
-               "estimation_error": (estimation_errors, "estimation error ||theta_hat - theta*||")}
-    values, label = getters[quantity]
-    fig, subplots = figure(figsize=(8, 4.2))
-    ax = subplots()
+def _band_panel(ax: Any, trajectories: dict[str, list[Trajectory]], dt: float,
+                values: Any) -> bool:
+    """Median and 10-90% band over episodes of ``values(trajectory) (T,)`` per agent that
+    reports one, step k at t = k dt, on a log axis when the values span decades; whether
+    anything was drawn."""
+    tint = colors(list(trajectories))
     drawn = []
     for agent in ordered(list(trajectories)):
         series = _stack(trajectories[agent], values)
@@ -250,19 +265,46 @@ def plot_over_time(trajectories: dict[str, list[Trajectory]], path: Path, dt: fl
             continue  # nothing to draw (an oracle's zero error has no place on a log axis)
         med, lo, hi = _band(series)
         drawn.append(med)
-        t = dt * np.arange(1, series.shape[1] + 1)
-        ax.fill_between(t, lo, hi, color=color(agent), alpha=0.2)
-        ax.plot(t, med, color=color(agent), label=agent)
+        t = dt * np.arange(series.shape[1])
+        ax.fill_between(t, lo, hi, color=tint[agent], alpha=0.12)
+        ax.plot(t, med, color=tint[agent], label=agent)
     if drawn:
         ax.legend(fontsize=8)
         if _wants_log(np.concatenate(drawn)):
             ax.set_yscale("log")
-    else:
-        ax.text(0.5, 0.5, f"no agent reports {quantity}" if quantity != "radius" else
-                "no agent in this run plans over an ambiguity set", transform=ax.transAxes,
-                ha="center")
     ax.set_xlabel("t [s]")
-    ax.set_ylabel(label)
-    ax.set_title(f"{label}: median and 10-90% band over episodes")
     ax.grid(alpha=0.3)
+    return bool(drawn)
+
+
+def plot_radius(trajectories: dict[str, list[Trajectory]], path: Path, dt: float) -> None:
+    """The ambiguity radius eps_k over time: median and 10-90% band over episodes."""
+    fig, subplots = figure(figsize=(8, 4.2))
+    ax = subplots()
+    if not _band_panel(ax, trajectories, dt, lambda t: t.radius):
+        ax.text(0.5, 0.5, "no agent in this run plans over an ambiguity set",
+                transform=ax.transAxes, ha="center")
+    ax.set_ylabel("ambiguity radius eps_k")
+    ax.set_title("ambiguity radius eps_k: median and 10-90% band over episodes")
+    save(fig, path)
+
+
+def plot_estimation_error(trajectories: dict[str, list[Trajectory]], path: Path,
+                          dt: float) -> None:
+    """Relative estimation error of each parameter, ``|m_hat_k - m_k| / m_k`` and
+    ``|l_hat_k - l_k| / l_k`` (the estimate step k acted on, against the true theta of step
+    k), median and 10-90% band over episodes, one panel each, log axis."""
+    fig, subplots = figure(figsize=(11, 4.2))
+    axes = subplots(1, 2, sharey=True, squeeze=False)[0]
+    for col, (ax, name) in enumerate(zip(axes, ("pole mass m", "pole length l"), strict=True)):
+        def relative(t: Trajectory, col: int = col) -> np.ndarray:
+            return np.abs(t.estimate[:, col] - t.theta_path[:, col]) / t.theta_path[:, col]
+
+        if not _band_panel(ax, trajectories, dt, relative):
+            ax.text(0.5, 0.5, "no agent reports an estimate", transform=ax.transAxes,
+                    ha="center")
+        ax.set_title(f"{name}: relative error", fontsize=10)
+    axes[0].set_ylabel("|estimate - true| / true")
+    fig.suptitle("relative estimation error per parameter: median and 10-90% band over "
+                 "episodes", fontsize=10)
     save(fig, path)

@@ -278,7 +278,6 @@ def _write_figures(store: ResultsStore, values: Values, summary: dict[str, dict[
     plots.plot_estimates({a: e[first] for a, e in episodes.items()
                           if first in e and a not in oracles},
                          root / "estimates.png", dt, first)
-    plots.plot_over_time(trajs, root / "estimation_error.png", dt, "estimation_error")
-    plots.plot_over_time({a: t for a, t in trajs.items() if a in hedging}, root / "radius.png",
-                         dt, "radius")
+    plots.plot_estimation_error(trajs, root / "estimation_error.png", dt)
+    plots.plot_radius({a: t for a, t in trajs.items() if a in hedging}, root / "radius.png", dt)
     return None

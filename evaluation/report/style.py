@@ -1,14 +1,15 @@
 """One colour and one place in the order per agent, the same in every run and figure.
 
 Known agents have a fixed colour and rank (:data:`PALETTE`); any other name (a plug-in)
-gets a colour from a hash of its name, so it too keeps its colour across runs, and comes
-after the known agents, alphabetically. :data:`FLOOR_AGENTS` are references from below
-(``random``): plotted, but they do not set a figure's scale.
+gets one of the :data:`EXTRA` colours, none of them a built-in's, picked by a hash of its
+name (so it keeps its colour across runs), the next free one when another plug-in of the
+same figure has it (:func:`colors`); plug-ins come after the known agents,
+alphabetically. :data:`FLOOR_AGENTS` are references from below (``random``): plotted, but
+they do not set a figure's scale.
 """
 
 from __future__ import annotations
 
-import colorsys
 import hashlib
 
 #: agent name -> colour, in the order agents are shown.
@@ -26,15 +27,39 @@ PALETTE: dict[str, str] = {
 FLOOR_AGENTS = frozenset({"random"})
 
 
+#: the plug-ins' colours: distinct from every :data:`PALETTE` colour and from each other
+EXTRA = ("#17becf", "#bcbd22", "#7f3c8d", "#11a579", "#f2b701", "#e73f74", "#3969ac",
+         "#80ba5a", "#a5aa99", "#008695")
+
+
+def _slot(agent: str) -> int:
+    return int.from_bytes(hashlib.sha256(agent.encode("utf-8")).digest()[:4], "big") % len(EXTRA)
+
+
 def color(agent: str) -> str:
-    """The agent's colour as ``#rrggbb``: fixed for known agents, else from a hash of the
-    name (a mid-saturation hue, stable across runs and machines)."""
-    if agent in PALETTE:
-        return PALETTE[agent]
-    digest = hashlib.sha256(agent.encode("utf-8")).digest()
-    hue = int.from_bytes(digest[:2], "big") / 65536
-    r, g, b = colorsys.hsv_to_rgb(hue, 0.55 + digest[2] / 255 * 0.3, 0.55 + digest[3] / 255 * 0.3)
-    return f"#{round(r * 255):02x}{round(g * 255):02x}{round(b * 255):02x}"
+    """The agent's colour as ``#rrggbb``: fixed for known agents, else the :data:`EXTRA`
+    colour of its name's hash (:func:`colors` keeps plug-ins of one figure apart)."""
+    return PALETTE.get(agent) or EXTRA[_slot(agent)]
+
+
+def colors(agents: list[str]) -> dict[str, str]:
+    """A colour per agent of one figure: the known ones' own, the plug-ins' from
+    :data:`EXTRA` by hash, moving to the next free colour on a clash (in display order;
+    with more plug-ins than colours they repeat)."""
+    out: dict[str, str] = {}
+    taken: set[int] = set()
+    for agent in ordered(agents):
+        if agent in PALETTE:
+            out[agent] = PALETTE[agent]
+            continue
+        slot = _slot(agent)
+        for step in range(len(EXTRA)):
+            if (slot + step) % len(EXTRA) not in taken:
+                slot = (slot + step) % len(EXTRA)
+                break
+        taken.add(slot)
+        out[agent] = EXTRA[slot]
+    return out
 
 
 def ordered(agents: list[str]) -> list[str]:
