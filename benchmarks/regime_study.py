@@ -13,7 +13,12 @@ prints, against the oracle and against ``nominal`` on the paired episodes:
 
 Usage::
 
-    python benchmarks/regime_study.py SWEEP_DIR [SWEEP_DIR ...] [--csv OUT.csv]
+    python benchmarks/regime_study.py SWEEP_DIR [SWEEP_DIR ...] [--csv OUT.csv] [--markdown]
+
+``--markdown`` prints instead the table of docs/regime-study.md: per cell the oracle's,
+nominal's and the risk-averse forms' safe / success rates, marked **S+** (safer than
+nominal), **W+** (succeeds more than nominal) and **W-o** (succeeds less than the oracle),
+Holm over the cells, and risk-averse's paired median cost ratio to nominal.
 """
 
 from __future__ import annotations
@@ -107,13 +112,47 @@ def with_holm(rows: list[dict]) -> None:
                 r[key.replace("p_", "p_holm_", 1)] = p
 
 
+TABLE_AGENTS = ("oracle", "nominal", "risk-averse", "ra-paper", "ra-backoff")
+
+
+def markdown(rows: list[dict]) -> str:
+    """The per-cell table of docs/regime-study.md (see the module docstring)."""
+    lines = ["| sweep | cell | " + " | ".join(f"{a} safe / success" for a in TABLE_AGENTS)
+             + " | risk-averse cost / nominal (median) |",
+             "|---|---|" + "---|" * (len(TABLE_AGENTS) + 1)]
+    for sweep, cell in sorted({(r["sweep"], r["cell"]) for r in rows}):
+        members = {r["agent"]: r for r in rows if r["cell"] == cell and r["sweep"] == sweep}
+        any_row = next(iter(members.values()))
+        label = " ".join(f"{k.replace('_', ' ')}={any_row[k]:g}" for k in any_row
+                         if k in ("track_limit", "noise_std", "force_limit"))
+        entries = []
+        for agent in TABLE_AGENTS:
+            r = members.get(agent)
+            if r is None:
+                entries.append("n/a")
+                continue
+            marks = [mark for key, mark in (("p_holm_safe_nominal", "S+"),
+                                             ("p_holm_success_nominal", "W+"),
+                                             ("p_holm_success_oracle", "W-o"))
+                     if r.get(key, 1.0) < ALPHA]
+            entries.append(f"{r['safe']:.2f} / {r['success']:.2f}"
+                           + (f" **{' '.join(marks)}**" if marks else ""))
+        ratio = members.get("risk-averse", {}).get("cost_ratio_nominal", math.nan)
+        lines.append(f"| {sweep} | {label} | " + " | ".join(entries) + f" | {ratio:.3f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", nargs="+", type=Path)
     parser.add_argument("--csv", type=Path)
+    parser.add_argument("--markdown", action="store_true", help="print the docs' table")
     args = parser.parse_args(argv)
     rows = [r for folder in args.folders for r in cell_rows(folder)]
     with_holm(rows)
+    if args.markdown:
+        print(markdown(rows))
+        return 0
     need = min_discordant()
     cells = sorted({(r["sweep"], r["cell"]) for r in rows})
     for sweep, cell in cells:
