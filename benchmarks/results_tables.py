@@ -5,7 +5,7 @@ k/n for the outcomes) from its ``summary.csv``; ``claims`` prints the claim-by-c
 verdicts (with their stability) of one or more runs side by side, from their
 ``report.md``.
 
-    python benchmarks/results_tables.py summary docs/default-run
+    python benchmarks/results_tables.py summary docs/default-run [--best] [--safe]
     python benchmarks/results_tables.py claims docs/default-run docs/prior-run docs/safe-run
 """
 
@@ -23,17 +23,21 @@ COLUMNS = (("total_cost", "total cost", 0), ("tracking_error", "tracking error [
            ("upright", "upright (0.5 rad)", None), ("oracle_ratio", "cost / oracle", 3))
 
 
-def summary_table(folder: Path) -> str:
-    """The headline table of the run in ``folder``."""
+BEST = ("best_ratio", "cost / episode's best", 3)
+SAFE = ("safe", "safe", None)
+
+
+def summary_table(folder: Path, columns: tuple = COLUMNS) -> str:
+    """The headline table of the run in ``folder`` (README's adds :data:`BEST`)."""
     rows: dict[str, dict[str, dict[str, str]]] = {}
     with (folder / "summary.csv").open(newline="") as f:
         for row in csv.DictReader(f):
             rows.setdefault(row["agent"], {})[row["metric"]] = row
-    lines = ["| agent | " + " | ".join(title for _, title, _ in COLUMNS) + " |",
-             "|---|" + "---|" * len(COLUMNS)]
+    lines = ["| agent | " + " | ".join(title for _, title, _ in columns) + " |",
+             "|---|" + "---|" * len(columns)]
     for agent, metrics in rows.items():
         cells = []
-        for metric, _, decimals in COLUMNS:
+        for metric, _, decimals in columns:
             m = metrics.get(metric)
             if m is None or m["n"] in ("", "0") or m["mean"] in ("", "nan"):
                 cells.append("n/a")
@@ -73,9 +77,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("table", choices=("summary", "claims"))
     parser.add_argument("folders", nargs="+", type=Path)
+    parser.add_argument("--best", action="store_true", help="summary: add cost / episode's best")
+    parser.add_argument("--safe", action="store_true", help="summary: add safe (a track run)")
     args = parser.parse_args()
     if args.table == "summary":
-        print("\n\n".join(summary_table(f) for f in args.folders))
+        columns = (*COLUMNS[:-1], SAFE, COLUMNS[-1]) if args.safe else COLUMNS
+        columns = (*columns, BEST) if args.best else columns
+        print("\n\n".join(summary_table(f, columns) for f in args.folders))
     else:
         print(claims_table(args.folders))
 
