@@ -43,7 +43,9 @@ def mean_interval(x: np.ndarray) -> str:
 
 
 def rate(old: np.ndarray, new: np.ndarray) -> str:
-    """``k/n -> k'/n (McNemar p)`` for paired 0/1 outcomes."""
+    """``k/n -> k'/n (McNemar p)`` for paired 0/1 outcomes ("n/a" where a run lacks them)."""
+    if np.isnan(old).any() or np.isnan(new).any():
+        return "n/a"
     gained, lost = int(np.sum((old == 0) & (new == 1))), int(np.sum((old == 1) & (new == 0)))
     p = binomtest(gained, gained + lost).pvalue if gained + lost else 1.0
     return f"{int(old.sum())}/{len(old)} -> {int(new.sum())}/{len(new)} (p = {p:.2g})"
