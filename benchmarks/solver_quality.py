@@ -106,8 +106,9 @@ def main() -> None:
           f"{', '.join(Path(p).stem for p in args.presets)}; {args.episodes} episode(s) each)")
     print(f"compiled value <= SciPy's:            {np.sum(ours <= theirs):6d} "
           f"({100 * np.mean(ours <= theirs):.2f} %)")
-    print(f"compiled worse by > 1e-12 relative:   {np.sum(excess > 1e-12):6d}")
-    print(f"compiled worse by > 1e-6 relative:    {np.sum(excess > 1e-6):6d}")
+    for tol in (1e-12, 1e-10, 1e-8, 1e-6):
+        print(f"compiled worse by > {tol:.0e} relative:  {np.sum(excess > tol):6d} "
+              f"(no worse within it: {100 * np.mean(excess <= tol):.2f} %)")
     print(f"largest relative excess over SciPy:   {excess.max():.3e}")
     print(f"compiled better by > 1e-6 relative:   {np.sum(excess < -1e-6):6d}")
     print(f"eq. 20 (value <= warm start's value): {np.sum(ours <= warm):6d} "
