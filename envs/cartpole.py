@@ -11,7 +11,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from riskmpc.envs.dynamics import rk4_step_scalar
+from riskmpc.envs.dynamics import load_step, rk4_step_scalar
 from riskmpc.envs.inputs import as_params, as_seed, reset_options
 from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, check_positive
 
@@ -164,6 +164,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self._initial_params: CartPoleParams | None = None
         self._steps = 0
         self._renderer: CartPoleRenderer | None = None
+        load_step()  # the compiled step now, not in an episode's first (timed) step
 
     # --- ground truth, for harnesses and oracles only --------------------------------
     @property

@@ -162,3 +162,10 @@ _compiled_rk4 = jit(inline=True)(rk4_components)
 def _rk4_scalar(p, pd, q, qd, u, m, l, dt, cart_mass, gravity):
     return _compiled_rk4(p, pd, q, qd, u, m, l, dt, cart_mass, gravity, trig.sin, trig.cos,
                          _compiled_accelerations)
+
+
+def load_step() -> None:
+    """Load (once per source: compile) the compiled step of :func:`rk4_step_scalar` in this
+    process now; the environment does at construction, so that no episode's first step
+    pays for it (a harness times episodes)."""
+    _rk4_scalar(0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.5, 0.05, 1.0, 9.81)

@@ -16,6 +16,14 @@ still differ (another libm's ``sin``, another CPU); the run records both.
 ``inline=True`` inlines a small helper into its callers at numba's IR level (speed only:
 it cannot change a result under strict arithmetic).
 
+**One cache per source.** numba checks a cached kernel against its own file only: a kernel
+whose callee (in another file) changed is loaded stale from the cache, with the callee's
+old code compiled into it. So this module points numba's cache at a folder named by a
+hash of every ``.py`` file of riskmpc's kernel code (:func:`source_hash`: the ``riskmpc``
+modules, ``riskmpc.envs`` and ``riskmpc.agents``): ``$NUMBA_CACHE_DIR/riskmpc-<hash>``, or
+``<user cache>/riskmpc/numba/<hash>`` when ``NUMBA_CACHE_DIR`` is unset. Any edit of that
+code gives a new folder, compiled afresh once.
+
 Every kernel :func:`jit` makes is registered in :data:`KERNELS` (of the modules imported so
 far), and :func:`uncompiled` names those this process has not compiled or loaded from the
 cache yet. :func:`riskmpc.evaluation.run.warmup.warm_kernels` imports every module that
@@ -25,8 +33,12 @@ this module, the lowest layer, imports none of them.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numba
@@ -34,6 +46,39 @@ import numba
 F = TypeVar("F", bound=Callable[..., Any])
 
 FLAGS: dict[str, Any] = {"cache": True, "error_model": "numpy", "fastmath": False}
+#: the packages besides riskmpc's own modules whose code kernels are compiled from
+KERNEL_PACKAGES = ("riskmpc.envs", "riskmpc.agents")
+
+
+def source_hash(roots: list[Path] | None = None) -> str:
+    """sha256 (16 hex digits) over the relative path and content of every ``.py`` file of
+    riskmpc's own modules (the first root, not recursed) and of :data:`KERNEL_PACKAGES`
+    (found without importing them); ``roots``: other folders, for a test."""
+    if roots is None:
+        roots = [Path(__file__).resolve().parent]
+        for name in KERNEL_PACKAGES:
+            spec = importlib.util.find_spec(name)
+            roots += [Path(p).resolve() for p in (spec.submodule_search_locations or [])
+                      ] if spec else []
+    digest = hashlib.sha256()
+    for n, root in enumerate(roots):
+        files = sorted(root.glob("*.py")) if n == 0 else sorted(root.rglob("*.py"))
+        for path in files:
+            digest.update(f"{n}/{path.relative_to(root).as_posix()}".encode() + b"\0"
+                          + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+def _cache_dir() -> str:
+    """The folder numba caches riskmpc's kernels in (see the module docstring)."""
+    base = os.environ.get("NUMBA_CACHE_DIR")
+    if base:
+        return os.path.join(base, f"riskmpc-{source_hash()}")
+    user = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(user, "riskmpc", "numba", source_hash())
+
+
+numba.config.CACHE_DIR = _cache_dir()
 
 
 @dataclass(frozen=True)

@@ -46,3 +46,20 @@ def test_jit_registers_its_kernels():
     assert jit_module.KERNELS[before].name == f"{__name__}.{twice.__qualname__}"
     assert jit_module.KERNELS[before].name in jit_module.uncompiled()  # never called
     del jit_module.KERNELS[before:]  # the registry holds riskmpc's kernels only
+
+
+def test_the_cache_folder_is_named_by_the_kernel_sources(tmp_path):
+    import numba
+
+    from riskmpc import jit
+
+    assert numba.config.CACHE_DIR.endswith(jit.source_hash())
+    top, package = tmp_path / "top", tmp_path / "pkg" / "sub"
+    package.mkdir(parents=True)
+    top.mkdir()
+    (top / "kernels.py").write_text("x = 1\n")
+    (package / "callee.py").write_text("y = 2\n")
+    before = jit.source_hash([top, tmp_path / "pkg"])
+    assert jit.source_hash([top, tmp_path / "pkg"]) == before
+    (package / "callee.py").write_text("y = 3\n")  # a callee in another file changes
+    assert jit.source_hash([top, tmp_path / "pkg"]) != before

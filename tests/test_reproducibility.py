@@ -67,6 +67,7 @@ def _cold(tmp_path: Path) -> tuple[Path, dict]:
     return cache, cold
 
 
+@pytest.mark.slow  # two cold compiles beside the session's: the default suite's longest test
 @pytest.mark.own_numba_cache  # its runs compile into a cache of their own
 def test_cold_cache_and_warm_cache_are_bit_identical(tmp_path):
     cache, cold = _cold(tmp_path)
