@@ -78,7 +78,7 @@ def _cache_dir() -> str:
     return os.path.join(user, "riskmpc", "numba", source_hash())
 
 
-numba.config.CACHE_DIR = _cache_dir()
+numba.config.CACHE_DIR = _cache_dir()  # type: ignore[attr-defined]  # set from the environment at import
 
 
 @dataclass(frozen=True)
