@@ -1,6 +1,9 @@
 """Run configurations: the shipped presets (``paper``, ``default``) and users' TOML files.
 
-A preset is a TOML file; every key is optional and defaults to the paper's setting::
+A preset is a TOML file; every key is optional. An absent env key takes the paper's plant
+(Section 7: theta* = (0.2, 0.5), sigma_w = 0.01, the prior box below); an absent agent key
+takes that agent's own ``Config`` default, this project's settings, not the paper's (e.g.
+``horizon = 15`` where the paper plans 5 steps; the ``paper`` preset states the paper's)::
 
     description = "free text"
     episodes = 50                 # Monte Carlo episodes per agent
@@ -23,7 +26,7 @@ A preset is a TOML file; every key is optional and defaults to the paper's setti
     horizon = 5
     [agent.ra-99]                 # a variant: another configuration of an agent, own name
     agent = "risk-averse"
-    level = 0.99
+    coverage = 0.99
 
 ``agents`` may name installed agents, the preset's variants and unpackaged classes as
 ``"my_module:MyAgent"``; :mod:`riskmpc.evaluation.config.preset_agents` says how names, variants
