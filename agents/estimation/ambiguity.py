@@ -28,7 +28,14 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskmpc.agents.estimation.regions import REGION_KINDS, BoxRegion, CredibleRegion, credible_region
+from riskmpc.agents.estimation.regions import (
+    DEFAULT_LEVEL,
+    REGION_KINDS,
+    BoxRegion,
+    CredibleRegion,
+    check_level,
+    credible_region,
+)
 
 SHRINKING_RULES = ("paper", "intersect")
 #: every rule of the risk-averse agent: eq. 14 on particles, or the grid confidence sequence
@@ -46,13 +53,12 @@ class AmbiguitySet:
         rule: ``"paper"`` (eq. (14) as written) or ``"intersect"`` (see the module docstring).
     """
 
-    def __init__(self, level: float = 0.9, kind: str = "eti", n_scenarios: int = 9, *,
+    def __init__(self, level: float = DEFAULT_LEVEL, kind: str = "eti", n_scenarios: int = 9, *,
                  support: tuple[ArrayLike, ArrayLike] | None = None,
                  rule: str = "paper") -> None:
         if rule not in SHRINKING_RULES:
             raise ValueError(f"unknown shrinking rule {rule!r}; choose one of {SHRINKING_RULES}")
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"level must lie in (0, 1), got {level!r}")
+        check_level(level)
         if kind not in REGION_KINDS:
             raise ValueError(f"unknown credible-region kind {kind!r}; choose one of {REGION_KINDS}")
         if int(n_scenarios) != n_scenarios or n_scenarios < 1:

@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from riskmpc.agents.estimation import kernels
-from riskmpc.agents.estimation.regions import BoxRegion
+from riskmpc.agents.estimation.regions import DEFAULT_LEVEL, BoxRegion, check_level
 from riskmpc.envs.model import CartPoleModel
 
 _NO_Z = np.array([-np.inf])  # accumulate_loglik without a slack update
@@ -76,15 +76,14 @@ class GridPosterior:
         max_regrids: box moves per update at most.
     """
 
-    def __init__(self, model: CartPoleModel, *, level: float = 0.9, n_nodes: int = 33,
+    def __init__(self, model: CartPoleModel, *, level: float = DEFAULT_LEVEL, n_nodes: int = 33,
                  bulk: float = 12.0, max_regrids: int = 4) -> None:
         if not isinstance(model, CartPoleModel):
             raise ValueError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
         if model.noise_std == 0.0:
             raise ValueError("model.noise_std is 0: the likelihood is a Dirac; the grid "
                              "posterior needs noise_std > 0")
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"level must lie in (0, 1), got {level!r}")
+        check_level(level)
         if int(n_nodes) != n_nodes or n_nodes < 9 or n_nodes % 2 == 0:
             raise ValueError(f"n_nodes must be an odd integer >= 9, got {n_nodes!r}")
         if not (math.isfinite(bulk) and bulk > 0.0):

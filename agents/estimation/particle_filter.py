@@ -311,7 +311,8 @@ class ParticleFilter:
         return np.stack([regions.weighted_quantile(self._particles[:, d], self._weights, q)
                          for d in range(2)], axis=-1)
 
-    def credible_region(self, level: float = 0.9, kind: str = "eti") -> regions.CredibleRegion:
+    def credible_region(self, level: float = regions.DEFAULT_LEVEL,
+                        kind: str = "eti") -> regions.CredibleRegion:
         """:func:`~riskmpc.agents.estimation.credible_region` of the current cloud."""
         return regions.credible_region(self._particles, self._weights, level, kind,
                                        support=(self._low, self._high))

@@ -323,6 +323,18 @@ class HPDRegion(CredibleRegion):
         return distinct[np.sort(first)]
 
 
+#: the default probability of the library's regions and sets (the agents' own defaults are
+#: their config fields, ``FilterConfig.credible_level`` and ``AmbiguityConfig.coverage``)
+DEFAULT_LEVEL = 0.9
+
+
+def check_level(level: float) -> float:
+    """``level`` as a float in (0, 1); else ValueError naming it."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1), got {level!r}")
+    return float(level)
+
+
 def _positive_int(n: int) -> int:
     if int(n) != n or n < 1:
         raise ValueError(f"the number of scenarios must be a positive integer, got {n!r}")
@@ -364,7 +376,7 @@ def _hpd_region(particles: NDArray[np.float64], weights: NDArray[np.float64], le
     return HPDRegion(lo, cell, density >= threshold, density, threshold, level)
 
 
-def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9,
+def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = DEFAULT_LEVEL,
                     kind: str = "eti", *, support: tuple[ArrayLike, ArrayLike] | None = None,
                     bins: int = 32) -> CredibleRegion:
     """The level-``level`` credible region of the weighted cloud (paper Section 6.2).
@@ -383,8 +395,7 @@ def credible_region(particles: ArrayLike, weights: ArrayLike, level: float = 0.9
         raise ValueError(f"particles must have shape (N, 2) with N >= 1, got {pts.shape}")
     if w.shape != pts.shape[:1]:
         raise ValueError(f"weights must have shape ({pts.shape[0]},), got {w.shape}")
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must lie in (0, 1), got {level!r}")
+    check_level(level)
     if kind == "eti":
         box = np.empty((2, 2))
         total = eti_box(pts, w, float(level), box)  # validates the cloud as it goes
