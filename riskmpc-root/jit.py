@@ -21,8 +21,9 @@ whose callee (in another file) changed is loaded stale from the cache, with the 
 old code compiled into it. So this module points numba's cache at a folder named by a
 hash of every ``.py`` file of riskmpc's kernel code (:func:`source_hash`: the ``riskmpc``
 modules, ``riskmpc.envs`` and ``riskmpc.agents``): ``$NUMBA_CACHE_DIR/riskmpc-<hash>``, or
-``<user cache>/riskmpc/numba/<hash>`` when ``NUMBA_CACHE_DIR`` is unset. Any edit of that
-code gives a new folder, compiled afresh once.
+``<user cache>/riskmpc/numba/riskmpc-<hash>`` when ``NUMBA_CACHE_DIR`` is unset (importing
+``riskmpc.jit`` sets ``NUMBA_CACHE_DIR`` to that folder). Any edit of that code gives a new
+folder, compiled afresh once.
 
 Every kernel :func:`jit` makes is registered in :data:`KERNELS` (of the modules imported so
 far), and :func:`uncompiled` names those this process has not compiled or loaded from the
@@ -70,15 +71,20 @@ def source_hash(roots: list[Path] | None = None) -> str:
 
 
 def _cache_dir() -> str:
-    """The folder numba caches riskmpc's kernels in (see the module docstring)."""
-    base = os.environ.get("NUMBA_CACHE_DIR")
-    if base:
-        return os.path.join(base, f"riskmpc-{source_hash()}")
-    user = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(user, "riskmpc", "numba", source_hash())
+    """The folder numba caches riskmpc's kernels in (see the module docstring):
+    ``<base>/riskmpc-<hash>``, or ``NUMBA_CACHE_DIR`` itself when it is that folder already
+    (a child process of one that set it)."""
+    name = f"riskmpc-{source_hash()}"
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"),
+        "riskmpc", "numba")
+    return base if os.path.basename(os.path.normpath(base)) == name else os.path.join(base, name)
 
 
-numba.config.CACHE_DIR = _cache_dir()  # type: ignore[attr-defined]  # set from the environment at import
+# numba re-reads its settings from the environment whenever the environment changes, so the
+# folder goes into NUMBA_CACHE_DIR itself (child processes inherit it) and into its config
+os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
+numba.config.reload_config()
 
 
 @dataclass(frozen=True)

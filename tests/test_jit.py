@@ -4,6 +4,7 @@ the warm-up, and the warm-up compiles every kernel they make."""
 from __future__ import annotations
 
 import ast
+import os
 from pathlib import Path
 
 from riskmpc import jit as jit_module
@@ -53,7 +54,11 @@ def test_the_cache_folder_is_named_by_the_kernel_sources(tmp_path):
 
     from riskmpc import jit
 
-    assert numba.config.CACHE_DIR.endswith(jit.source_hash())
+    folder = f"riskmpc-{jit.source_hash()}"
+    numba.core.config.reload_config()  # as numba does when the environment changes
+    assert os.path.basename(numba.config.CACHE_DIR) == folder
+    assert os.path.basename(os.environ["NUMBA_CACHE_DIR"]) == folder
+    assert jit._cache_dir() == os.environ["NUMBA_CACHE_DIR"]  # a child process: the same folder
     top, package = tmp_path / "top", tmp_path / "pkg" / "sub"
     package.mkdir(parents=True)
     top.mkdir()
