@@ -22,7 +22,11 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import os
+import pickle
 import re
+import secrets
+import signal
+import subprocess
 import sys
 from dataclasses import dataclass
 from importlib import metadata
@@ -40,7 +44,12 @@ class UnknownAgentError(ValueError):
 
 
 class AgentLoadError(ImportError):
-    """An agent's entry point could not be imported (a broken plug-in)."""
+    """An agent's entry point could not be imported (a broken plug-in); :attr:`reason` is
+    what went wrong, without the agent's name (``"SystemExit: ..."``)."""
+
+    def __init__(self, message: str, reason: str | None = None) -> None:
+        super().__init__(message)
+        self.reason = message if reason is None else reason
 
 
 class DuplicateAgentError(ValueError):
@@ -72,9 +81,17 @@ class AgentSpec:
 
 def is_interrupt(exc: BaseException) -> bool:
     """Whether ``exc``, raised by plug-in code, must stop the caller rather than fail the
-    plug-in: only a ``KeyboardInterrupt`` in the main process (Ctrl-C). In a worker
-    process (which ignores Ctrl-C) it is the plug-in's own failure, like ``SystemExit``."""
-    return isinstance(exc, KeyboardInterrupt) and multiprocessing.parent_process() is None
+    plug-in: only a ``KeyboardInterrupt`` in the main process that a signal raised (Ctrl-C).
+    In a worker process (which ignores Ctrl-C) it is the plug-in's own failure, like
+    ``SystemExit``; so it is in the main process when a SIGINT handler of riskmpc's command
+    line is in place (its signals raise ``KeyboardInterrupt`` subclasses with a ``signum``,
+    :mod:`riskmpc.evaluation.run.interrupts`): a plain ``KeyboardInterrupt`` is then the
+    plug-in's own. Under Python's default handler the two cannot be told apart, and any
+    ``KeyboardInterrupt`` stops the caller."""
+    if not isinstance(exc, KeyboardInterrupt) or multiprocessing.parent_process() is not None:
+        return False
+    return (hasattr(exc, "signum")
+            or signal.getsignal(signal.SIGINT) in (signal.default_int_handler, None))
 
 
 def _specs() -> list[AgentSpec]:
@@ -218,8 +235,14 @@ def _check_agent_class(obj: Any, name: str) -> Any:
 
 def _import(target: str, what: str) -> Any:
     """The object at ``target = "module:attr"``; any failure is an :class:`AgentLoadError`
-    naming ``what``."""
+    naming ``what``. A plug-in's module is imported in a probe process first
+    (:func:`probe`), so an import that ends its process, hangs or raises costs only
+    this agent."""
     module, _, attr = target.partition(":")
+    if needs_probe(target) and module not in sys.modules:
+        failure = probe(_IMPORT_PROBE, (target,), f"importing {target}")
+        if failure is not None:
+            raise AgentLoadError(f"{what} failed to load: {failure}", failure)
     try:
         obj: Any = __import__(module, fromlist=["_"])
         for part in attr.split(".") if attr else ():
@@ -227,8 +250,91 @@ def _import(target: str, what: str) -> Any:
     except BaseException as exc:  # a broken plug-in must fail alone, with its name
         if is_interrupt(exc):
             raise
-        raise AgentLoadError(f"{what} failed to load: {type(exc).__name__}: {exc}") from exc
+        reason = f"{type(exc).__name__}: {exc}"
+        raise AgentLoadError(f"{what} failed to load: {reason}", reason) from exc
     return obj
+
+
+#: How long a plug-in's probe process (:func:`probe`) may take [s]: importing the
+#: plug-in, or building it once.
+PROBE_TIMEOUT = 300.0
+#: Set in a probe process: the plug-in is imported there directly, not probed again.
+PROBE_VARIABLE = "RISKMPC_AGENT_PROBE"
+
+#: A probe's code, run by :func:`probe`: import ``module:attr`` (Python's standard
+#: library only, so a small plug-in's probe costs its own import).
+_IMPORT_PROBE = """
+module, _, attr = ARGS[0].partition(":")
+obj = __import__(module, fromlist=["_"])
+for part in attr.split(".") if attr else ():
+    obj = getattr(obj, part)
+"""
+
+#: The probe process: runs ``CODE`` (argv[2]) with ``ARGS`` (argv[3:]) and ``STDIN`` (its
+#: input's bytes), then writes ``<token> ok`` or ``<token> failed <reason>`` on its own
+#: copy of stdout; the plug-in's prints go to stderr, which the parent drops.
+_PROBE_MAIN = r"""
+import os, sys
+token = sys.argv[1]
+report = os.fdopen(os.dup(1), "w")
+os.dup2(2, 1)
+try:
+    exec(compile(sys.argv[2], "<riskmpc probe>", "exec"),
+         {"ARGS": sys.argv[3:], "STDIN": sys.stdin.buffer.read()})
+except BaseException as exc:
+    text = " ".join(f"{type(exc).__name__}: {exc}"[:100_000].split()).rstrip(":")  # one line
+    report.write(f"{token} failed {text}\n")
+else:
+    report.write(f"{token} ok\n")
+report.flush()
+"""
+
+
+def is_builtin(target: str) -> bool:
+    """Whether ``target`` (``module:attr``) is one of riskmpc's own agents (a plug-in's
+    otherwise, a ``module:Class`` included)."""
+    module = target.partition(":")[0]
+    return module == "riskmpc" or module.startswith("riskmpc.")
+
+
+def needs_probe(target: str) -> bool:
+    """Whether ``target`` (``module:attr``) is to be tried in a probe process before this
+    process imports or builds it: a plug-in's (not :func:`is_builtin`), when this is the
+    main process (a worker's failure costs only that worker) and not a probe itself."""
+    return (not is_builtin(target) and multiprocessing.parent_process() is None
+            and PROBE_VARIABLE not in os.environ)
+
+
+def probe(code: str, args: tuple[str, ...], what: str, payload: Any = None) -> str | None:
+    """Run ``code`` in a fresh Python process (this one's interpreter, working folder and
+    environment) and say how it failed: None if it finished, else its reason, one line,
+    e.g. ``"SystemExit: bye"``, ``"the process ended (exit code 3) while importing m:A"``
+    or ``"importing m:A did not finish in 300 s"`` (``what`` says what the code does).
+    ``code`` sees ``ARGS`` (``args``) and ``STDIN`` (``payload`` pickled). What ends the
+    probe (``os._exit``, a crash, a hang, a ``KeyboardInterrupt``) ends only the probe;
+    Ctrl-C here stops the probe and raises."""
+    token = secrets.token_hex(8)
+    stdin = pickle.dumps(payload)
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE_MAIN, token, code, *args], input=stdin,
+                              capture_output=True, timeout=PROBE_TIMEOUT,
+                              env={**os.environ, PROBE_VARIABLE: "1"})
+    except subprocess.TimeoutExpired:
+        return f"{what} did not finish in {PROBE_TIMEOUT:.0f} s"
+    for line in done.stdout.decode(errors="replace").splitlines():
+        if line == f"{token} ok":
+            return None
+        if line.startswith(f"{token} failed "):
+            return line[len(token) + 8:]
+    ended = (f"signal {-done.returncode}" if done.returncode < 0
+             else f"exit code {done.returncode}")
+    return f"the process ended ({ended}) while {what}"
+
+
+def agent_target(name: str) -> str:
+    """The ``module:attr`` behind agent ``name`` (itself for an import path)."""
+    return name if is_import_path(name) else get_agent_spec(name).target
+
 
 
 def config_keys(agent: Any) -> set[str] | None:

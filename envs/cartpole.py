@@ -11,7 +11,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from riskmpc.envs.dynamics import load_step, rk4_step_scalar
+from riskmpc.envs.dynamics import load_step
 from riskmpc.envs.inputs import as_params, as_seed, reset_options
 from riskmpc.envs.model import CartPoleModel, CartPoleParams, ParamSchedule, check_positive
 
@@ -215,7 +215,7 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         m, l = self._params.mass, self._params.length
         model = self.model
         cost = model.stage_cost_scalar(self._state, u)  # reward -c(x_k, u_k): state before the step
-        nxt = rk4_step_scalar(self._state, u, m, l, model.dt, model.cart_mass, model.gravity)
+        nxt = model.step_scalar(self._state, u, m, l)
         obs = np.array(nxt, dtype=np.float64)
         if model.noise_std > 0.0:
             obs = obs + model.noise_std * self.np_random.standard_normal(4)

@@ -207,6 +207,12 @@ class CartPoleModel:
         return dynamics.rk4_step(x, u, theta, self.dt, cart_mass=self.cart_mass,
                                  gravity=self.gravity)
 
+    def step_scalar(self, x: tuple[float, float, float, float], u: float, mass: float,
+                    length: float) -> tuple[float, float, float, float]:
+        """:meth:`step` for one state in Python floats: the compiled, CPU-independent
+        :func:`riskmpc.envs.dynamics.rk4_step_scalar` (the environment's plant)."""
+        return dynamics.rk4_step_scalar(x, u, mass, length, self.dt, self.cart_mass, self.gravity)
+
     def _cost(self, p, p_dot, q, q_dot, u):
         return stage_cost_terms(p, p_dot, q, q_dot, u, self.state_weights, self.target,
                                 self.control_weight)

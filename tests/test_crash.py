@@ -119,6 +119,80 @@ def test_system_exit_at_import_fails_the_plugin_alone(site):
     assert recs["zero", 0]["status"] == "ok"
 
 
+#: plug-ins that end their process (``os._exit``) or raise ``KeyboardInterrupt`` when
+#: imported, built or acting
+HOSTILE = {"p_exit_import": "import os\nos._exit(7)\n",
+           "p_kbd_import": "raise KeyboardInterrupt\n",
+           "p_hostile": """
+import os
+from test_harness_agents import ZeroForce
+
+class ExitsWhenBuilt(ZeroForce):
+    def __init__(self, model, **config):
+        os._exit(5)
+
+class InterruptsInAct(ZeroForce):
+    def _act(self, observation):
+        raise KeyboardInterrupt
+"""}
+
+
+@pytest.fixture()
+def hostile_site(site):
+    install_distribution(site, "riskmpc-hostile", {"exit-import": "p_exit_import:A",
+                                                   "kbd-import": "p_kbd_import:A",
+                                                   "exit-build": "p_hostile:ExitsWhenBuilt",
+                                                   "kbd-act": "p_hostile:InterruptsInAct"},
+                         HOSTILE)
+    (site / "riskmpc_exits_on_import-0.0.dist-info" / "entry_points.txt").unlink()  # its name
+    return site
+
+
+def test_riskmpc_agents_lists_plugins_that_end_or_interrupt_their_import_as_broken(hostile_site):
+    res = riskmpc(hostile_site, "agents")
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    status = {line.split()[0]: line for line in res.stdout.splitlines()[1:]}
+    assert status["exit-import"].endswith(
+        "BROKEN: the process ended (exit code 7) while importing p_exit_import:A")
+    assert status["kbd-import"].endswith("BROKEN: KeyboardInterrupt")
+    for name in ("random", "zero", "exit-build", "kbd-act"):  # importing them is fine
+        assert status[name].endswith("ok"), status[name]
+
+
+@pytest.mark.parametrize("backend", ["serial", "process", pytest.param("dask", marks=pytest.mark.slow)])
+def test_a_plugin_that_ends_or_interrupts_its_process_fails_alone(hostile_site, backend):
+    """``os._exit`` and ``KeyboardInterrupt`` at import, ``os._exit`` when built, and
+    ``KeyboardInterrupt`` in ``act``: each fails its own episodes, with its reason, on
+    every backend; the other agent runs and the command ends with exit code 1."""
+    if backend == "dask":
+        pytest.importorskip("distributed")
+    res = riskmpc(hostile_site, "evaluate", "tiny.toml", "--agents",
+                  "zero,exit-import,kbd-import,exit-build,kbd-act", "--out", "run",
+                  "--backend", backend, "--no-figures", "--no-progress")
+    assert res.returncode == 1, res.stderr
+    assert "Traceback" not in res.stderr and "interrupted" not in res.stderr, res.stderr
+    recs = records(hostile_site / "run")
+    assert len(recs) == 10 and (hostile_site / "run" / "report.md").is_file()
+    assert all(recs["zero", e]["status"] == "ok" for e in range(2))
+    reasons = {"exit-import": "the process ended (exit code 7) while importing p_exit_import:A",
+               "kbd-import": "failed to load: KeyboardInterrupt",
+               "exit-build": "the process ended (exit code 5) while building agent 'exit-build'",
+               "kbd-act": "KeyboardInterrupt"}
+    for agent, reason in reasons.items():
+        for e in range(2):
+            assert recs[agent, e]["status"] == "error" and reason in recs[agent, e]["error"]
+
+
+def test_a_plain_keyboard_interrupt_under_the_command_line_is_the_plugins_own():
+    from riskmpc.agents.registry import is_interrupt
+    from riskmpc.evaluation.run.interrupts import Interrupted, handling_signals
+
+    with handling_signals():  # what riskmpc's main() runs under
+        assert not is_interrupt(KeyboardInterrupt())  # raised by code, not by a signal
+        assert is_interrupt(Interrupted(signal.SIGINT)) and is_interrupt(Interrupted(signal.SIGTERM))
+    assert is_interrupt(KeyboardInterrupt())  # Python's own handler: it may be Ctrl-C
+
+
 def test_keyboard_interrupt_of_a_plugin_fails_it_only_in_a_worker(monkeypatch):
     from riskmpc.agents.registry import is_interrupt
     from riskmpc.evaluation.run import workers

@@ -592,7 +592,10 @@ def _line_search(state, z, direction, problem, maxls, first):
             stpmax = 1.0
         else:
             for i in range(n):
-                stpmax = _box_step(x[i], direction[i], low[i], high[i], stpmax)
+                # a move within rounding of 0 (an iterate an ulp inside the bound it is held
+                # at) bounds nothing: the trial points are clipped to the box below
+                if abs(direction[i]) > 4.0 * EPS * abs(x[i]):
+                    stpmax = _box_step(x[i], direction[i], low[i], high[i], stpmax)
         if 1.0 - 1e-12 <= stpmax < 1.0:
             stpmax = 1.0  # z lies in the box: a bound at 1 - rounding along d is at 1
     boxed = True

@@ -337,11 +337,12 @@ class OracleMPC(MPCAgent):
     def _simulated_cost(self, agent: OracleMPC, x0: NDArray[np.float64], seed: int | None) -> float:
         """Total stage cost of ``agent`` over ``selection_steps`` noise-free steps from ``x0``."""
         agent.reset(x0, seed=seed)
-        x, total = x0, 0.0
+        x, total = tuple(np.asarray(x0, dtype=float).tolist()), 0.0
+        mass, length = self._theta[0].tolist()
         for _ in range(self.config.selection_steps):
-            u = float(agent.act(x)[0])
-            total += self.model.stage_cost_scalar(tuple(x.tolist()), u)
-            x = self.model.step(x, u, self._theta[0])
+            u = float(agent.act(np.array(x))[0])
+            total += self.model.stage_cost_scalar(x, u)
+            x = self.model.step_scalar(x, u, mass, length)
         return total
 
     def _act(self, observation: NDArray[np.float64]) -> float:

@@ -16,6 +16,7 @@ from riskmpc.agents.registry import (
     load_agent_class,
     missing_extras,
 )
+from riskmpc.evaluation.config.bounded_text import shorten
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,8 +44,7 @@ def run(args: argparse.Namespace) -> int:
                 try:
                     load_agent_class(name)
                 except AgentLoadError as exc:
-                    cause = exc.__cause__ or exc
-                    status = f"BROKEN: {type(cause).__name__}: {cause}"
+                    status = f"BROKEN: {shorten(exc.reason)}"
                     problems += 1
                 else:
                     status = "; ".join(f"needs extra {e}: {install_command(e, spec.distribution)}"

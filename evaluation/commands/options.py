@@ -71,7 +71,7 @@ def add_folder_options(parser: argparse.ArgumentParser, folder: str, default: st
                        missing: str, own_config: bool = False) -> None:
     """``--out DIR`` (``folder`` holds the results, ``default`` when not given) and
     ``--resume`` (runs exactly the ``missing`` ones); ``own_config``: resume reads the
-    folder's config.json (and ``--force`` is offered)."""
+    folder's config.json; and ``--force`` (resume across a code change)."""
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help=f"{folder} (default: {default})")
     if own_config:
@@ -80,10 +80,10 @@ def add_folder_options(parser: argparse.ArgumentParser, folder: str, default: st
                                  f"config.json: run exactly the missing {missing}; options "
                                  "that contradict the run are errors, but a larger "
                                  "--episodes extends it")
-        parser.add_argument("--force", action="store_true",
-                            help="with --resume: resume even if riskmpc's version or git "
-                                 "commit differs from the one the run recorded")
     else:
         parser.add_argument("--resume", action="store_true",
                             help=f"complete the {folder.split()[0]} in --out (same command): "
                                  f"run exactly the missing {missing}")
+    parser.add_argument("--force", action="store_true",
+                        help="with --resume: resume even if riskmpc's version or git commit, or "
+                             "an agent's code, differs from what the folder recorded")

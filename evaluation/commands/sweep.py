@@ -91,7 +91,7 @@ def _sweep(args: argparse.Namespace) -> int:
                           scheduler=args.scheduler, resume=args.resume,
                           progress=not args.no_progress, command=command,
                           connect_timeout=args.connect_timeout,
-                          episode_timeout=args.episode_timeout),
+                          episode_timeout=args.episode_timeout, force=args.force),
         lambda: write_sweep_report(out, figures=not args.no_figures))
     if code is not None:
         return code

@@ -19,12 +19,30 @@ from riskmpc.agents.base import ConfigError
 from riskmpc.agents.registry import (
     AgentLoadError,
     DuplicateAgentError,
+    agent_target,
     agent_traits,
     is_interrupt,
     load_agent_class,
+    needs_probe,
+    probe,
 )
 from riskmpc.envs.model import CartPoleModel
 from riskmpc.evaluation.config.presets import PresetError, RunConfig
+
+#: The build probe's code (:func:`riskmpc.agents.registry.probe`): build agent ``ARGS[0]``
+#: from the pickled ``(model, config, theta)``; a bad config passes (the caller's own
+#: build raises it, as bad input).
+_BUILD_PROBE = """
+import pickle
+from riskmpc.agents.base import ConfigError
+from riskmpc.agents.registry import load_agent_class
+from riskmpc.evaluation.config.agent_builder import build_agent
+model, config, theta = pickle.loads(STDIN)
+try:
+    build_agent(load_agent_class(ARGS[0]), model, config, theta)
+except ConfigError:
+    pass
+"""
 
 
 @functools.cache
@@ -67,7 +85,9 @@ def check_agents(config: RunConfig) -> dict[str, str]:
 
     Returns ``{agent: error}`` for agents that cannot be loaded (a broken plug-in or a
     name registered twice) or built (a constructor that crashes): they fail alone, their
-    episodes are recorded with this error.
+    episodes are recorded with this error. A plug-in is built in a probe process first
+    (:func:`riskmpc.agents.registry.probe`): a constructor that ends its process or hangs
+    breaks that agent alone, not this process.
 
     Raises:
         PresetError: an agent's config is invalid (unknown key or bad value).
@@ -80,9 +100,15 @@ def check_agents(config: RunConfig) -> dict[str, str]:
         except (AgentLoadError, DuplicateAgentError) as exc:
             broken[name] = str(exc)
             continue
+        agent_config = dict(config.agent_configs.get(name, {}))
+        if needs_probe(agent_target(config.agent_class(name))):
+            failure = probe(_BUILD_PROBE, (config.agent_class(name),), f"building agent {name!r}",
+                            (model, agent_config, stand_in_theta(model)))
+            if failure is not None:
+                broken[name] = f"agent {name!r} could not be built: {failure}"
+                continue
         try:
-            build_agent(cls, model, dict(config.agent_configs.get(name, {})),
-                        stand_in_theta(model))
+            build_agent(cls, model, agent_config, stand_in_theta(model))
         except ConfigError as exc:
             raise PresetError(f"[agent.{name}]: {exc}") from None
         except BaseException as exc:  # a plug-in whose constructor crashes fails alone too

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 import riskmpc.envs  # noqa: F401  (registers the environment in this process)
 from riskmpc.agents.base import Agent
 from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
-from riskmpc.agents.registry import agent_traits, is_interrupt
+from riskmpc.agents.registry import agent_target, agent_traits, is_builtin, is_interrupt
 from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
 from riskmpc.evaluation.analysis.metrics import episode_metrics
 from riskmpc.evaluation.config.agent_builder import agent_class, build_agent
@@ -60,7 +60,9 @@ class Task:
     (:mod:`riskmpc.evaluation.studies.sweep`); when set it is copied into the record as ``cell``.
     ``timeout`` is the episode's wall-time limit [s] (``--episode-timeout``; None: none):
     an episode over it is recorded as failed, "timed out after N s"
-    (:mod:`riskmpc.evaluation.run.time_limit`).
+    (:mod:`riskmpc.evaluation.run.time_limit`). ``broken`` is why the agent cannot run
+    (:func:`~riskmpc.evaluation.config.agent_builder.check_agents`): the episode is then
+    recorded as failed with it, and nothing of the agent is loaded or called.
     """
 
     agent: str
@@ -72,6 +74,7 @@ class Task:
     implementation: str | None = None
     cell: str | None = None
     timeout: float | None = None
+    broken: str | None = None
 
     @property
     def agent_class(self) -> str:
@@ -88,13 +91,17 @@ class Outcome:
 
 
 def iter_tasks(config: RunConfig, keys: Iterable[tuple[str, int]],
-               timeout: float | None = None) -> Iterator[Task]:
+               timeout: float | None = None,
+               broken: dict[str, str] | None = None) -> Iterator[Task]:
     """Tasks of the ``(agent, episode)`` pairs ``keys`` of ``config``, made one at a time
-    (a long run never holds all of them), each limited to ``timeout`` seconds."""
+    (a long run never holds all of them), each limited to ``timeout`` seconds; the agents
+    of ``broken`` (agent -> why) are not run (see :class:`Task`)."""
+    broken = broken or {}
     for a, e in keys:
         yield Task(agent=a, episode=e, seed=config.seed, max_steps=config.max_steps,
                    env=config.env, agent_config=dict(config.agent_configs.get(a, {})),
-                   implementation=config.variants.get(a), timeout=timeout)
+                   implementation=config.variants.get(a), timeout=timeout,
+                   broken=broken.get(a))
 
 
 def tasks_for(config: RunConfig, keys: Iterable[tuple[str, int]]) -> list[Task]:
@@ -154,6 +161,8 @@ def run_task(task: Task) -> Outcome:
     """Run one episode; an exception of the agent becomes an error record."""
     start = time.perf_counter()
     record, env, obs, theta_true = _start(task)
+    if task.broken is not None:
+        return _failed(record, task.broken, None, start)
     model = cast(HiddenCartPoleEnv, env.unwrapped).model
 
     def episode() -> tuple[Trajectory, bool, float]:
@@ -183,7 +192,8 @@ def failed_outcome(task: Task, error: str) -> Outcome:
     start = time.perf_counter()
     record, _, _, _ = _start(task)
     try:
-        record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
+        if is_builtin(agent_target(task.agent_class)):  # a plug-in is not imported here
+            record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
     except Exception:  # the class loaded in the worker; here it need not
         pass
     return _failed(record, error, None, start)

@@ -171,7 +171,7 @@ def evaluate(config: RunConfig, out: Path, *, backend: str = "process",
             if backend == "serial":  # the process backend's fork server warmed up
                 warmup.warm_up(first, quiet)
             return _run(config, store, notes, backend, workers, dask, progress, log,
-                        episode_timeout)
+                        episode_timeout, broken)
         except OSError as exc:
             raise RunAborted(f"{os_error_message(exc, store.root)}; the finished episodes "
                              f"are kept in {store.root}: fix that, then complete the run with "
@@ -197,11 +197,12 @@ def _environment(values: dict[str, str | None]) -> Iterator[None]:
 
 def _run(config: RunConfig, store: ResultsStore, notes: list[str], backend: str,
          workers: int | None, dask: DaskConnection | None, progress: bool,
-         log: Callable[[str], None], timeout: float | None) -> RunResult:
+         log: Callable[[str], None], timeout: float | None,
+         broken: dict[str, str]) -> RunResult:
     for note in notes:
         log(note)
     done = store.done()
-    ran, failed = drain(iter_tasks(config, missing_pairs(config, done), timeout),
+    ran, failed = drain(iter_tasks(config, missing_pairs(config, done), timeout, broken),
                         sum(1 for _ in missing_pairs(config, done)),
                         lambda record: (store, record), backend, workers, dask, progress, log)
     return RunResult(out=store.root, ran=ran, failed=failed, skipped=len(done),

@@ -43,6 +43,7 @@ import numpy as np
 
 from riskmpc import jit
 from riskmpc.agents.base import Agent
+from riskmpc.agents.registry import agent_target, is_builtin
 from riskmpc.envs.vector import HiddenCartPoleVectorEnv
 from riskmpc.evaluation.config.agent_builder import agent_class
 from riskmpc.evaluation.config.presets import load_run_config
@@ -99,12 +100,12 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
     """Run the agent of each task (the run's config and env, its episode's start) in the
     episode loop for :data:`WARMUP_STEPS` steps, or a whole episode when they compile,
     untimed and discarded, inside :func:`compile_notice`. Only riskmpc's own agent classes
-    are warmed up: a plug-in's code runs only in the workers, where a plug-in that ends its
-    process fails alone. An agent that fails is skipped (it fails in its own episodes)."""
+    are warmed up (:func:`~riskmpc.agents.registry.is_builtin`): a plug-in's code runs only
+    in its episodes. An agent that fails is skipped (it fails in its own episodes)."""
     with compile_notice(quiet) as clock:
         for task in tasks:
             try:
-                if not agent_class(task.agent_class).__module__.startswith("riskmpc."):
+                if not is_builtin(agent_target(task.agent_class)):
                     continue
                 env, obs, theta, _ = start_episode(task)
                 agent = build_task_agent(task, env.unwrapped.model, theta)  # type: ignore[attr-defined]
@@ -164,11 +165,13 @@ def encode_tasks(tasks: list[Task]) -> str:
 
 
 def preload(names: list[str]) -> None:
-    """Load the agent classes ``names`` and warm up the tasks of :data:`TASKS_VARIABLE`,
-    ignoring every failure."""
+    """Load riskmpc's own agent classes of ``names`` and warm up the tasks of
+    :data:`TASKS_VARIABLE`, ignoring every failure. A plug-in is left to the workers, where
+    an import that ends its process costs only that worker."""
     for name in names:
         try:
-            agent_class(name)  # cached for the episodes of every worker forked later
+            if is_builtin(agent_target(name)):
+                agent_class(name)  # cached for the episodes of every worker forked later
         except BaseException:  # even SystemExit or KeyboardInterrupt: the server must live
             pass
     encoded = os.environ.pop(TASKS_VARIABLE, None)

@@ -70,6 +70,7 @@ from riskmpc.evaluation.run.backends import (
 from riskmpc.evaluation.run.episode import Task, iter_tasks
 from riskmpc.evaluation.run.runner import (
     RunAborted,
+    check_same_code,
     drain,
     missing_pairs,
     os_error_message,
@@ -243,13 +244,15 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False,
               progress: bool = True, command: str = "", connect_timeout: float = 10.0,
               log: Callable[[str], None] | None = None,
-              episode_timeout: float | None = DEFAULT_TIMEOUT) -> SweepResult:
+              episode_timeout: float | None = DEFAULT_TIMEOUT, force: bool = False) -> SweepResult:
     """Run every (cell, agent, episode) of ``plan`` that ``out`` does not hold yet.
 
     Without ``resume``, ``out`` must not hold a sweep; with it, ``out`` must hold this
-    sweep (the same ``sweep.json``). An episode over ``episode_timeout`` seconds is
-    recorded as failed, as in :func:`~riskmpc.evaluation.run.runner.evaluate`. A Dask
-    scheduler is connected to (within ``connect_timeout`` seconds) before ``out`` is made. Raises what
+    sweep (the same ``sweep.json``), written by the same code (riskmpc's and every agent's,
+    :func:`~riskmpc.evaluation.run.runner.check_same_code`) unless ``force``. An episode
+    over ``episode_timeout`` seconds is recorded as failed, as in
+    :func:`~riskmpc.evaluation.run.runner.evaluate`. A Dask scheduler is connected to
+    (within ``connect_timeout`` seconds) before ``out`` is made. Raises what
     :func:`riskmpc.evaluation.run.runner.evaluate` raises (``PresetError``, ``StoreError``,
     ``OSError``, ``RunAborted``, ``KeyboardInterrupt``), with the same meaning.
     """
@@ -260,7 +263,9 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
     if backend == "process":
         start_fork_server(sorted({c.config.agent_class(a) for c in plan.cells
                                   for a in c.config.agents}))
-    broken = _check_cells(plan)
+    broken, notes = _check_cells(plan)
+    if resume and not force:
+        check_same_code(Path(out), plan.cells[0].config)
     dask = connect_dask(scheduler, workers, connect_timeout) if backend == "dask" else None
     with ExitStack() as stack:
         if dask is not None:
@@ -273,33 +278,36 @@ def run_sweep(plan: SweepPlan, out: Path, *, backend: str = "process",
             stack.callback(stores[cell.name].close)
         recorder = SessionRecorder(out, plan.cells[0].config.to_json(), write_atomic)
         stack.callback(recorder.finish)
-        for note in [n for s in stores.values() for n in s.notes] + broken:
+        for note in [n for s in stores.values() for n in s.notes] + notes:
             log(note)
         try:
             append_command(Path(out), command)  # before the first episode: a kill keeps it
             return _run(plan, Path(out), stores, backend, workers, dask, progress, log,
-                        episode_timeout)
+                        episode_timeout, broken)
         except OSError as exc:
             raise RunAborted(f"{os_error_message(exc, Path(out))}; the finished episodes are "
                              f"kept in {out}: fix that, then complete the sweep with --resume"
                              ) from exc
 
 
-def _check_cells(plan: SweepPlan) -> list[str]:
-    """Build each distinct agent setup once (:func:`check_agents`); notes on broken agents."""
-    notes, checked = [], set()
+def _check_cells(plan: SweepPlan) -> tuple[dict[str, dict[str, str]], list[str]]:
+    """Build each distinct agent setup once (:func:`check_agents`): ``(cell -> {broken
+    agent: why}, notes on them)``."""
+    notes: list[str] = []
+    checked: dict[str, dict[str, str]] = {}
+    broken = {}
     for cell in plan.cells:
         key = repr(cell.config.env.model()) + json.dumps(
             [cell.config.agents, cell.config.agent_configs, cell.config.variants],
             sort_keys=True, default=repr)
-        if key in checked:
-            continue
-        checked.add(key)
-        for name, msg in check_agents(cell.config).items():
+        if key not in checked:
+            checked[key] = check_agents(cell.config)
+        broken[cell.name] = checked[key]
+        for name, msg in checked[key].items():
             note = f"agent {name!r} cannot run; its episodes fail: {msg}"
             if note not in notes:
                 notes.append(note)
-    return notes
+    return broken, notes
 
 
 def _open_index(plan: SweepPlan, out: Path, resume: bool) -> None:
@@ -332,18 +340,19 @@ def _cell_store(root: Path, config: RunConfig, resume: bool) -> ResultsStore:
     return ResultsStore.create(root, config.to_json())
 
 
-def _cell_tasks(plan: SweepPlan, stores: dict[str, ResultsStore],
-                timeout: float | None) -> Iterator[Task]:
+def _cell_tasks(plan: SweepPlan, stores: dict[str, ResultsStore], timeout: float | None,
+                broken: dict[str, dict[str, str]]) -> Iterator[Task]:
     """The missing tasks, cell by cell, each marked with its cell."""
     for cell in plan.cells:
         keys = missing_pairs(cell.config, stores[cell.name].done())
-        for task in iter_tasks(cell.config, keys, timeout):
+        for task in iter_tasks(cell.config, keys, timeout, broken.get(cell.name)):
             yield dataclasses.replace(task, cell=cell.name)
 
 
 def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: str,
          workers: int | None, dask: DaskConnection | None, progress: bool,
-         log: Callable[[str], None], timeout: float | None) -> SweepResult:
+         log: Callable[[str], None], timeout: float | None,
+         broken: dict[str, dict[str, str]]) -> SweepResult:
     skipped = sum(len(s.done()) for s in stores.values())
     total = sum(1 for c in plan.cells for _ in missing_pairs(c.config, stores[c.name].done()))
 
@@ -351,7 +360,7 @@ def _run(plan: SweepPlan, out: Path, stores: dict[str, ResultsStore], backend: s
         record = dict(record)
         return stores[record.pop("cell")], record
 
-    ran, _ = drain(_cell_tasks(plan, stores, timeout), total, route, backend, workers, dask,
+    ran, _ = drain(_cell_tasks(plan, stores, timeout, broken), total, route, backend, workers, dask,
                    progress, log)
     failed_total = sum(r["status"] != "ok" for s in stores.values() for r in s.records())
     return SweepResult(out=out, ran=ran, skipped=skipped, failed_total=failed_total)
