@@ -119,3 +119,30 @@ def test_replay_draws_the_pole_of_each_step_under_a_schedule(tmp_path, monkeypat
     monkeypatch.setattr(CartPoleRenderer, "draw", recorded)
     assert main(["replay", str(run), "--agent", "random", "--out", str(tmp_path / "e.gif")]) == 0
     assert lengths == [0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 1.0]  # x_0 .. x_6; the change at step 3
+
+
+def test_the_replay_writer_streams_frames_that_read_back_exactly(tmp_path):
+    """The GIF is written frame by frame (a generator is consumed once, lazily); it reads
+    back with every frame's pixels, the frame time and the loop."""
+    Image = pytest.importorskip("PIL.Image")
+    from riskmpc.evaluation.report import replay
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, size=(40, 60, 3), dtype=np.uint8) for _ in range(5)]
+    frames[2][:] = 255  # a plain frame among noisy ones
+    made = []
+
+    def generate():
+        for frame in frames:
+            made.append(len(made))
+            yield frame
+
+    out = tmp_path / "x.gif"
+    assert replay.write(generate(), out, fps=20) == 5 and made == [0, 1, 2, 3, 4]
+    with Image.open(out) as gif:
+        assert gif.n_frames == 5 and gif.info["loop"] == 0
+        for k, frame in enumerate(frames):
+            gif.seek(k)
+            assert gif.info["duration"] == 50
+            want = Image.fromarray(frame).convert("P", palette=Image.Palette.ADAPTIVE)
+            assert np.array_equal(np.asarray(gif.convert("RGB")), np.asarray(want.convert("RGB")))

@@ -282,3 +282,50 @@ def test_report_rebuilds_everything_from_a_saved_run(tmp_path):
     assert rows[0] == "agent,metric,n,mean,median,std,ci95_low,ci95_high,ci_method"
     success = next(r for r in rows if r.startswith("nominal,success,"))
     assert success.split(",")[2] == "6"  # over the common episodes
+
+
+def test_figure_series_keep_the_first_episodes_and_count_all():
+    from riskmpc.evaluation.report import plots
+
+    series = plots.AgentSeries()
+    for k in range(plots.FIGURE_EPISODES + 5):
+        q = np.r_[np.zeros(99), 4.0 if k % 2 else 0.0]  # every other episode: one violation
+        series.add(trajectory(q))
+    assert series.episodes == plots.FIGURE_EPISODES + 5
+    assert len(series.angle) == len(series.error) == len(series.radius) == plots.FIGURE_EPISODES
+    assert series.violation_steps == (plots.FIGURE_EPISODES + 5) // 2  # over all, not the kept
+    assert series.drawn == f"n = {plots.FIGURE_EPISODES + 5}, the first {plots.FIGURE_EPISODES} drawn"
+    assert series.angle[0] is not series.angle[1] and series.angle[1][-1] == 4.0
+
+
+def test_a_report_past_the_figure_cap_draws_the_first_episodes(tmp_path, monkeypatch):
+    from riskmpc.evaluation.report import plots
+
+    root = saved_run(tmp_path / "run", episodes=8)
+    assert main(["report", str(root)]) == 0
+    tables = {n: (root / n).read_bytes() for n in ("summary.csv", "episodes.csv")}
+    monkeypatch.setattr(plots, "FIGURE_EPISODES", 3)
+    seen = []
+    monkeypatch.setattr(plots, "save", lambda fig, path: seen.append(
+        (path.name, [t.get_text() for ax in fig.axes for t in (ax.title,)] + [fig.get_suptitle()])))
+    assert main(["report", str(root)]) == 0
+    titles = dict(seen)
+    assert any(t.startswith("risk-averse\nn = 8, the first 3 drawn, ") for t in titles["angle.png"])
+    assert "each agent's first 3" in " ".join(titles["estimation_error.png"])
+    for name, data in tables.items():  # the tables are over every episode, as before
+        assert (root / name).read_bytes() == data, name
+
+
+@pytest.mark.parametrize("n", [21, 50, 1001])
+def test_the_bootstrap_in_batches_gives_the_one_batch_interval(n, monkeypatch):
+    from scipy.stats import bootstrap
+
+    from riskmpc.evaluation.analysis import statistics as S
+
+    x = np.random.default_rng(n).lognormal(size=n)
+    monkeypatch.setattr(S, "BOOTSTRAP_BATCH_VALUES", 7 * n)  # 7 resamples a batch
+    got = S.mean_interval(x, "cost")
+    whole = bootstrap((x,), np.mean, confidence_level=S.LEVEL, method="BCa",
+                      n_resamples=S.BOOTSTRAP_RESAMPLES, vectorized=True,
+                      rng=np.random.default_rng(S.BOOTSTRAP_SEED)).confidence_interval
+    assert (got.low, got.high, got.method) == (whole.low, whole.high, "BCa bootstrap")

@@ -27,6 +27,9 @@ LEVEL = 0.95
 ALPHA = 0.05
 MIN_BOOTSTRAP = 10      # values; below this the mean's interval is Student t
 BOOTSTRAP_RESAMPLES = 9999
+#: values the bootstrap holds at once (resamples x episodes; SciPy's ``batch``): memory
+#: about 8 MB whatever the run's size, the same intervals as one batch (same random stream)
+BOOTSTRAP_BATCH_VALUES = 2**20
 BOOTSTRAP_SEED = 0      # the same data always give the same interval
 MIN_PAIRS = 6           # below this a two-sided signed-rank test cannot reach p < 0.05
 
@@ -89,6 +92,7 @@ def _bootstrap_mean(x: np.ndarray) -> tuple[float, float]:
             warnings.simplefilter("ignore")  # BCa on near-degenerate data: NaN, handled below
             res = bootstrap((x,), np.mean, confidence_level=LEVEL, method=method,
                             n_resamples=BOOTSTRAP_RESAMPLES, vectorized=True,
+                            batch=max(1, BOOTSTRAP_BATCH_VALUES // x.size),
                             rng=np.random.default_rng(BOOTSTRAP_SEED))
         return float(res.confidence_interval.low), float(res.confidence_interval.high)
 

@@ -1,8 +1,10 @@
 """The report's figures (PNG, matplotlib from the ``report`` extra).
 
 Each function takes ready data and a path and writes one figure; nothing here reads the
-results folder. ``trajectories`` arguments map an agent name to its episodes'
-:class:`~riskmpc.evaluation.results.trajectory.Trajectory` objects, in episode order. Agents keep
+results folder. The time-series figures take an :class:`AgentSeries` per agent, made one
+trajectory at a time (:meth:`AgentSeries.add`), which keeps the series of an agent's first
+:data:`FIGURE_EPISODES` episodes and counts over all of them: a report's memory does not
+grow with the run's size. Agents keep
 one colour and order in every figure (:mod:`riskmpc.evaluation.report.style`); the floor agent
 (``random``) is drawn but does not set the scale; an axis is logarithmic when its values
 span more than :data:`LOG_SPAN` (a factor of 100).
@@ -12,10 +14,12 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from riskmpc.evaluation.analysis.metrics import METRICS
 from riskmpc.evaluation.analysis.summary import Stat
@@ -164,6 +168,45 @@ def plot_outcomes(summary: dict[str, dict[str, Stat]], path: Path,
     save(fig, path)
 
 
+#: episodes per agent the time-series figures draw (or take their bands over): the first
+#: ones by episode index (the episodes' theta and noise are drawn independently, so these
+#: are a random sample of the run's); the figures say when an agent has more
+FIGURE_EPISODES = 1000
+
+
+@dataclass
+class AgentSeries:
+    """What the time-series figures draw of one agent, built episode by episode: per
+    episode (the first :data:`FIGURE_EPISODES` added) the pole angle ``q_k`` (T + 1,) [rad],
+    the relative estimation error ``|theta_hat_k - theta_k| / theta_k`` (T, 2) and the
+    ambiguity radius ``eps_k`` (T,); and over every episode added, their count and the
+    states with ``|q| > pi``."""
+
+    angle: list[NDArray[np.float64]] = field(default_factory=list)
+    error: list[NDArray[np.float64]] = field(default_factory=list)
+    radius: list[NDArray[np.float64]] = field(default_factory=list)
+    episodes: int = 0
+    violation_steps: int = 0
+
+    def add(self, traj: Trajectory) -> None:
+        """Count ``traj`` and, while fewer than :data:`FIGURE_EPISODES` are kept, keep its
+        series (copies: the trajectory itself is not held)."""
+        q = np.asarray(traj.states[:, 2], dtype=float)
+        self.episodes += 1
+        self.violation_steps += int((np.abs(q) > math.pi).sum())
+        if len(self.angle) < FIGURE_EPISODES:
+            with np.errstate(all="ignore"):
+                self.error.append(np.abs(traj.estimate - traj.theta_path) / traj.theta_path)
+            self.angle.append(q.copy())
+            self.radius.append(np.array(traj.radius, dtype=float))
+
+    @property
+    def drawn(self) -> str:
+        """``"n = N"``, or ``"n = N, the first M drawn"`` when not all are drawn."""
+        cut = len(self.angle) < self.episodes
+        return f"n = {self.episodes}" + (f", the first {len(self.angle)} drawn" if cut else "")
+
+
 def _band(series: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median and 10/90% quantiles over axis 0 of ``series (episodes, T)``, NaN-aware."""
     with np.errstate(all="ignore"):
@@ -171,42 +214,44 @@ def _band(series: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 np.nanpercentile(series, 90, axis=0))
 
 
-def _stack(trajs: list[Trajectory], values: Any) -> np.ndarray:
-    length = min(len(values(t)) for t in trajs)
-    return np.array([values(t)[:length] for t in trajs], dtype=float)
+def _stack(rows: list[NDArray[np.float64]]) -> np.ndarray:
+    """``rows`` cut to the shortest, as one ``(episodes, T)`` array."""
+    length = min(len(r) for r in rows)
+    return np.array([r[:length] for r in rows], dtype=float)
 
 
 #: episodes drawn bold in :func:`plot_angle` (the others thin): these, where they exist
 HIGHLIGHTED = 3
 
 
-def plot_angle(trajectories: dict[str, list[Trajectory]], path: Path, dt: float) -> None:
-    """q(t) of every episode per agent, thin, with the first :data:`HIGHLIGHTED` episodes
-    bold (a median of two-peaked runs is nobody's trajectory); the region of the angle
-    constraint's violations (|q| > pi) shaded and their steps counted in the title; upright
-    (pi) dashed; step k at t = k dt."""
-    agents = ordered(list(trajectories))
+def plot_angle(series: dict[str, AgentSeries], path: Path, dt: float) -> None:
+    """q(t) of every episode per agent (up to :data:`FIGURE_EPISODES`), thin, with the
+    first :data:`HIGHLIGHTED` episodes bold (a median of two-peaked runs is nobody's
+    trajectory); the region of the angle constraint's violations (|q| > pi) shaded and
+    their steps counted in the title (over every episode); upright (pi) dashed; step k at
+    t = k dt."""
+    agents = ordered(list(series))
     tint = colors(agents)
     cols = min(3, len(agents))
     rows = math.ceil(len(agents) / cols)
     fig, subplots = figure(figsize=(4.2 * cols, 3.0 * rows))
     axes = subplots(rows, cols, sharey=True, squeeze=False).ravel()
     for ax, agent in zip(axes, agents, strict=False):
-        q = _stack(trajectories[agent], lambda t: t.states[:, 2])
+        q = _stack(series[agent].angle)
         t = dt * np.arange(q.shape[1])
         for n, row in enumerate(q):
             bold = n < HIGHLIGHTED
             ax.plot(t, row, color=tint[agent], lw=1.3 if bold else 0.5,
                     alpha=0.95 if bold else 0.25, zorder=3 if bold else 2,
-                    label="episodes 0-2 (bold), all (thin)" if n == 0 else None)
-        steps = int((np.abs(q) > math.pi).sum())
+                    label="episodes 0-2 (bold), the others (thin)" if n == 0 else None)
         ax.axhspan(math.pi, max(math.pi, float(np.nanmax(q))) + 1.0, color="r", alpha=0.07,
                    lw=0, label="|q| > pi: a violation")
         ax.axhspan(min(-math.pi, float(np.nanmin(q))) - 1.0, -math.pi, color="r", alpha=0.07,
                    lw=0)
         ax.axhline(math.pi, color="k", ls="--", lw=0.8, label="pi (upright)")
         ax.axhline(-math.pi, color="k", ls=":", lw=0.8)
-        ax.set_title(f"{agent} (n = {q.shape[0]}, {steps} violation steps)", fontsize=9)
+        ax.set_title(f"{agent}\n{series[agent].drawn}, {series[agent].violation_steps} "
+                     "violation steps", fontsize=9)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("q [rad]")
         ax.grid(alpha=0.3)
@@ -252,15 +297,14 @@ def plot_estimates(trajectories: dict[str, Trajectory], path: Path, dt: float,
     save(fig, path)
 
 
-def _band_panel(ax: Any, trajectories: dict[str, list[Trajectory]], dt: float,
-                values: Any) -> bool:
-    """Median and 10-90% band over episodes of ``values(trajectory) (T,)`` per agent that
-    reports one, step k at t = k dt, on a log axis when the values span decades; whether
-    anything was drawn."""
-    tint = colors(list(trajectories))
+def _band_panel(ax: Any, rows: dict[str, list[NDArray[np.float64]]], dt: float) -> bool:
+    """Median and 10-90% band over episodes of ``rows[agent]`` (one ``(T,)`` series per
+    episode) per agent that reports one, step k at t = k dt, on a log axis when the values
+    span decades; whether anything was drawn."""
+    tint = colors(list(rows))
     drawn = []
-    for agent in ordered(list(trajectories)):
-        series = _stack(trajectories[agent], values)
+    for agent in ordered(list(rows)):
+        series = _stack(rows[agent])
         if not np.isfinite(series).any() or not np.nanmax(series) > 0:
             continue  # nothing to draw (an oracle's zero error has no place on a log axis)
         med, lo, hi = _band(series)
@@ -277,34 +321,38 @@ def _band_panel(ax: Any, trajectories: dict[str, list[Trajectory]], dt: float,
     return bool(drawn)
 
 
-def plot_radius(trajectories: dict[str, list[Trajectory]], path: Path, dt: float) -> None:
+def _over(series: dict[str, AgentSeries]) -> str:
+    """"episodes", or which of them a band is taken over when an agent's are cut."""
+    if all(len(s.angle) == s.episodes for s in series.values()):
+        return "episodes"
+    return f"episodes (each agent's first {FIGURE_EPISODES})"
+
+
+def plot_radius(series: dict[str, AgentSeries], path: Path, dt: float) -> None:
     """The ambiguity radius eps_k over time: median and 10-90% band over episodes."""
     fig, subplots = figure(figsize=(8, 4.2))
     ax = subplots()
-    if not _band_panel(ax, trajectories, dt, lambda t: t.radius):
+    if not _band_panel(ax, {a: s.radius for a, s in series.items()}, dt):
         ax.text(0.5, 0.5, "no agent in this run plans over an ambiguity set",
                 transform=ax.transAxes, ha="center")
     ax.set_ylabel("ambiguity radius eps_k")
-    ax.set_title("ambiguity radius eps_k: median and 10-90% band over episodes")
+    ax.set_title(f"ambiguity radius eps_k: median and 10-90% band over {_over(series)}")
     save(fig, path)
 
 
-def plot_estimation_error(trajectories: dict[str, list[Trajectory]], path: Path,
-                          dt: float) -> None:
+def plot_estimation_error(series: dict[str, AgentSeries], path: Path, dt: float) -> None:
     """Relative estimation error of each parameter, ``|m_hat_k - m_k| / m_k`` and
     ``|l_hat_k - l_k| / l_k`` (the estimate step k acted on, against the true theta of step
     k), median and 10-90% band over episodes, one panel each, log axis."""
     fig, subplots = figure(figsize=(11, 4.2))
     axes = subplots(1, 2, sharey=True, squeeze=False)[0]
     for col, (ax, name) in enumerate(zip(axes, ("pole mass m", "pole length l"), strict=True)):
-        def relative(t: Trajectory, col: int = col) -> np.ndarray:
-            return np.abs(t.estimate[:, col] - t.theta_path[:, col]) / t.theta_path[:, col]
-
-        if not _band_panel(ax, trajectories, dt, relative):
+        rows = {a: [e[:, col] for e in s.error] for a, s in series.items()}
+        if not _band_panel(ax, rows, dt):
             ax.text(0.5, 0.5, "no agent reports an estimate", transform=ax.transAxes,
                     ha="center")
         ax.set_title(f"{name}: relative error", fontsize=10)
     axes[0].set_ylabel("|estimate - true| / true")
     fig.suptitle("relative estimation error per parameter: median and 10-90% band over "
-                 "episodes", fontsize=10)
+                 f"{_over(series)}", fontsize=10)
     save(fig, path)

@@ -99,22 +99,52 @@ def _panel(draw: Any, x0: int, height: int, low: NDArray[np.float64], high: NDAr
 
 
 def write(images: Iterator[NDArray[np.uint8]], out: Path, fps: float) -> int:
-    """Write ``images`` to ``out`` (``.gif`` with Pillow, ``.mp4`` with moviepy) at
-    ``fps`` frames per second; returns the number of frames."""
+    """Write ``images`` to ``out`` (``.gif`` with Pillow, ``.mp4`` with moviepy's ffmpeg
+    writer) at ``fps`` frames per second, one frame at a time as they come (memory does
+    not grow with the episode's length); returns the number of frames."""
     out = Path(out)
     if out.suffix.lower() not in FORMATS:
         raise ValueError(f"--out must end in {' or '.join(FORMATS)}, got {out.name!r}")
     if out.suffix.lower() == ".mp4":
-        try:
-            from moviepy import ImageSequenceClip
-        except ImportError as exc:
-            raise ImportError("an .mp4 replay needs moviepy: pip install 'riskmpc[render]' "
-                              "(or write a .gif)") from exc
-        frames_ = list(images)
-        ImageSequenceClip(frames_, fps=fps).write_videofile(str(out), logger=None)
-        return len(frames_)
+        return _write_mp4(images, out, fps)
+    return _write_gif(images, out, fps)
+
+
+def _write_mp4(images: Iterator[NDArray[np.uint8]], out: Path, fps: float) -> int:
+    try:
+        from moviepy.video.io.ffmpeg_writer import FFMPEG_VideoWriter
+    except ImportError as exc:
+        raise ImportError("an .mp4 replay needs moviepy: pip install 'riskmpc[render]' "
+                          "(or write a .gif)") from exc
+    count, writer = 0, None
+    try:
+        for frame in images:
+            if writer is None:
+                writer = FFMPEG_VideoWriter(str(out), (frame.shape[1], frame.shape[0]), fps)
+            writer.write_frame(frame)
+            count += 1
+    finally:
+        if writer is not None:
+            writer.close()
+    return count
+
+
+def _write_gif(images: Iterator[NDArray[np.uint8]], out: Path, fps: float) -> int:
+    """A looping GIF, each frame with its own adaptive palette (Pillow's documented
+    frame-by-frame writer: ``GifImagePlugin.getheader`` and ``getdata``)."""
     Image, _ = _pillow()
-    pictures = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE) for f in images]
-    pictures[0].save(out, save_all=True, append_images=pictures[1:], loop=0,
-                     duration=round(1000 / fps))
-    return len(pictures)
+    from PIL import GifImagePlugin
+
+    duration, count = round(1000 / fps), 0
+    with open(out, "wb") as fp:
+        for frame in images:
+            picture = Image.fromarray(frame).convert("P", palette=Image.Palette.ADAPTIVE)
+            if count == 0:
+                header, _ = GifImagePlugin.getheader(picture, info={"loop": 0,
+                                                                   "duration": duration})
+                fp.writelines(header)
+            fp.writelines(GifImagePlugin.getdata(picture, duration=duration,
+                                                 include_color_table=True))
+            count += 1
+        fp.write(b";")  # the trailer
+    return count

@@ -250,34 +250,37 @@ def _write_figures(store: ResultsStore, values: Values, summary: dict[str, dict[
         from riskmpc.evaluation.report import plots
     except ImportError:
         return "figures skipped: install the 'report' extra (pip install 'riskmpc[report]')"
-    trajs: dict[str, list[Any]] = {a: [] for a in agents}
-    episodes: dict[str, dict[int, Any]] = {a: {} for a in agents}
-    hedging = set()  # agents that plan over an ambiguity set (their records say so)
-    for rec in records:
-        if rec["status"] == "ok" and rec["agent"] in trajs:
-            try:
-                traj = store.trajectory(rec)
-            except TrajectoryError as exc:  # the record's metrics still count
-                store.notes.append(f"{rec['agent']} episode {rec['episode']}: left out of "
-                                   f"the figures, its trajectory does not open ({exc})")
-                continue
-            trajs[rec["agent"]].append(traj)
-            episodes[rec["agent"]][rec["episode"]] = traj
-            if rec.get("ambiguity_set"):
-                hedging.add(rec["agent"])
-    trajs = {a: t for a, t in trajs.items() if t}
-    if not trajs:
+    oks = sorted((r for r in records if r["status"] == "ok" and r["agent"] in agents),
+                 key=lambda r: r["episode"])  # the figures keep each agent's first episodes
+    if not oks:
         return "figures skipped: no episode finished"
+    first = min(common) if common else oks[0]["episode"]  # the episode of estimates.png
+    series: dict[str, plots.AgentSeries] = {}
+    estimates = {}
+    hedging = set()  # agents that plan over an ambiguity set (their records say so)
+    for rec in oks:  # one trajectory in memory at a time
+        try:
+            traj = store.trajectory(rec)
+        except TrajectoryError as exc:  # the record's metrics still count
+            store.notes.append(f"{rec['agent']} episode {rec['episode']}: left out of "
+                               f"the figures, its trajectory does not open ({exc})")
+            continue
+        series.setdefault(rec["agent"], plots.AgentSeries()).add(traj)
+        if rec["episode"] == first:
+            estimates[rec["agent"]] = traj
+        if rec.get("ambiguity_set"):
+            hedging.add(rec["agent"])
+    if not series:
+        return "figures skipped: no trajectory opens"
+    series = {a: series[a] for a in agents if a in series}
     dt = EnvSpec(**config["env"]).model().dt
     root = store.root
-    plots.plot_distributions({a: values[a] for a in trajs}, root / "metrics.png", common)
-    plots.plot_outcomes({a: summary[a] for a in trajs}, root / "outcomes.png")
-    plots.plot_angle(trajs, root / "angle.png", dt)
-    first = min(common) if common else min(min(e) for e in episodes.values() if e)
+    plots.plot_distributions({a: values[a] for a in series}, root / "metrics.png", common)
+    plots.plot_outcomes({a: summary[a] for a in series}, root / "outcomes.png")
+    plots.plot_angle(series, root / "angle.png", dt)
     oracles = {r["agent"] for r in records if r.get("oracle")}  # estimate = the truth
-    plots.plot_estimates({a: e[first] for a, e in episodes.items()
-                          if first in e and a not in oracles},
+    plots.plot_estimates({a: t for a, t in estimates.items() if a not in oracles},
                          root / "estimates.png", dt, first)
-    plots.plot_estimation_error(trajs, root / "estimation_error.png", dt)
-    plots.plot_radius({a: t for a, t in trajs.items() if a in hedging}, root / "radius.png", dt)
+    plots.plot_estimation_error(series, root / "estimation_error.png", dt)
+    plots.plot_radius({a: s for a, s in series.items() if a in hedging}, root / "radius.png", dt)
     return None
