@@ -82,7 +82,7 @@ def coverage(episodes: int, level: float, seed: int) -> dict:
                     steps = episode(theta, seed + e, "random")
                     pf = ParticleFilter(MODEL, 1000, rng=np.random.default_rng(seed + e),
                                         ess_threshold=0.5)
-                    grid = GridPosterior(MODEL, level=level) if rule == "confidence-sequence" else None
+                    grid = GridPosterior(MODEL, coverage=level) if rule == "confidence-sequence" else None
                     amb = None if grid else AmbiguitySet(level, support=(MODEL.prior_low, MODEL.prior_high))
                     ok = True
                     for x, u, y in steps:

@@ -19,6 +19,8 @@ from riskmpc.agents import (
 from riskmpc.agents.base import build_config
 from riskmpc.envs import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 
 def test_random_is_registered_through_the_entry_point_group():
     agents = list_agents()

@@ -10,6 +10,8 @@ import pytest
 from riskmpc.agents.rl import archive_bombs
 from riskmpc.agents.rl.policy_archive import MAX_WEIGHTS_BYTES, read_policy_arrays
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 WHY = {"inflate": "policy.pth declares 67108864 bytes, more than the 33554432",
        "storage": "storage '0' declares 16777216 elements, more than its entry holds",
        "stride": "a zero stride on a dimension longer than 1",

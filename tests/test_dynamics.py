@@ -16,6 +16,8 @@ from riskmpc.envs import (
     upright_linearization,
 )
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 THETA = np.array([0.2, 0.5])
 
 

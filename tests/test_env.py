@@ -11,6 +11,8 @@ from scipy import stats
 import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.envs import ENV_ID, CartPoleModel, CartPoleParams, HiddenCartPoleEnv
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 
 def rollout(env, seed, actions, options=None):
     obs, _ = env.reset(seed=seed, options=options)

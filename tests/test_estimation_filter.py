@@ -13,6 +13,8 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import ParticleFilter, kernels
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 
 

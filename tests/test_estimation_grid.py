@@ -16,6 +16,8 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import GridPosterior, ParticleFilter
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 CORNERS = [(0.05, 0.25), (0.05, 1.0), (0.5, 0.25), (0.5, 1.0)]
 
@@ -66,7 +68,7 @@ def brute_log_z(transitions, points: int = 150, rounds: int = 4) -> float:
 def test_set_equals_a_brute_force_evaluation_of_its_definition(params):
     steps = record(params, 10, seed=3)
     level = 0.9
-    grid = GridPosterior(MODEL, level=level)
+    grid = GridPosterior(MODEL, coverage=level)
     brute_z = []
     for k, step in enumerate(steps, start=1):
         grid.update(*step)
@@ -92,7 +94,7 @@ def test_set_equals_a_brute_force_evaluation_of_its_definition(params):
 
 @pytest.mark.parametrize("params", CORNERS)
 def test_a_corner_theta_stays_in_nested_sets_that_reach_the_corner(params):
-    grid = GridPosterior(MODEL, level=0.99)
+    grid = GridPosterior(MODEL, coverage=0.99)
     box = grid.ambiguity_box()
     assert np.array_equal(box.low, MODEL.prior_low) and np.array_equal(box.high, MODEL.prior_high)
     for step in record(params, 60, seed=11):
@@ -140,7 +142,7 @@ def test_before_any_data_the_set_is_the_prior_and_never_leaves_it():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"level": 1.0}, "level"), ({"n_nodes": 32}, "odd"), ({"n_nodes": 7}, "odd"),
+    ({"coverage": 1.0}, "coverage"), ({"n_nodes": 32}, "odd"), ({"n_nodes": 7}, "odd"),
     ({"bulk": 0.0}, "bulk"), ({"max_regrids": -1}, "max_regrids")])
 def test_bad_settings_raise_value_error(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -162,7 +164,7 @@ def test_time_uniform_coverage_under_random_forcing():
     rng = np.random.default_rng(2026)
     kept = 0
     for e, theta in enumerate(MODEL.sample_prior(rng, episodes)):
-        grid = GridPosterior(MODEL, level=level)
+        grid = GridPosterior(MODEL, coverage=level)
         ok = True
         for step in record(tuple(theta), 100, seed=100 + e, amplitude=10.0):
             grid.update(*step)
@@ -204,7 +206,7 @@ def test_the_planning_box_covers_every_point_of_the_exact_set(params, x0, amplit
     """Over a widened prior (m in [0.05, 2] kg, l in [0.1, 2] m), the planner's box holds
     every point that the exact set (``contains``, by replay) holds, at every step: on a
     dense sample of the prior, around the box and along each axis through theta*."""
-    grid = GridPosterior(WIDE, level=0.9)
+    grid = GridPosterior(WIDE, coverage=0.9)
     rng = np.random.default_rng(11)
     low, high = WIDE.prior_low, WIDE.prior_high
     for k, step in enumerate(record(params, 12, 5, amplitude, x0, WIDE)):

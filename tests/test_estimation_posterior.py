@@ -17,6 +17,8 @@ import riskmpc.envs  # noqa: F401  (registers the environment)
 from riskmpc.agents.estimation import AmbiguitySet, FisherInformation, ParticleFilter, credible_region
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 TRUTH = (0.2, 0.5)
 
 

@@ -9,6 +9,8 @@ from scipy.stats import chi2
 from riskmpc.agents.estimation import AmbiguitySet, BoxRegion, HPDRegion, credible_region
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 SUPPORT = (MODEL.prior_low, MODEL.prior_high)
 

@@ -8,6 +8,8 @@ import pytest
 from riskmpc.agents.estimation import RESAMPLING_SCHEMES, resample
 from riskmpc.agents.estimation.resampling import invert_cdf
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 SCHEMES = sorted(RESAMPLING_SCHEMES)
 
 

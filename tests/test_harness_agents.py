@@ -17,9 +17,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from riskmpc.agents.base import BaseAgent, ConfigError
 from riskmpc.agents.diagnostics import AgentTraits
+
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
 
 
 class Box:

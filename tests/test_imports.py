@@ -13,6 +13,8 @@ import pytest
 
 from tests.test_layering import PACKAGES, ROOT, imported_modules
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 FOLDERS = {**PACKAGES, "riskmpc-root": "riskmpc"}
 
 

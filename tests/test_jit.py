@@ -7,8 +7,12 @@ import ast
 import os
 from pathlib import Path
 
+import pytest
+
 from riskmpc import jit as jit_module
 from riskmpc.evaluation.run.warmup import KERNEL_MODULES
+
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: source folder -> its package, as mapped in pyproject.toml

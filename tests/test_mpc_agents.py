@@ -15,6 +15,8 @@ from riskmpc.agents import ConfigError, agent_traits, config_keys, load_agent_cl
 from riskmpc.envs.cartpole import HiddenCartPoleEnv
 from riskmpc.envs.model import CartPoleModel, CartPoleParams
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 LEARNERS = ("nominal", "tube", "stochastic", "risk-averse", "cvar")
 ALL = LEARNERS + ("oracle",)
 MODEL = CartPoleModel()

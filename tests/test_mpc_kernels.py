@@ -14,6 +14,8 @@ from riskmpc.agents.mpc.lqr import discrete_lqr
 from riskmpc.agents.mpc.solver import PlanningCost
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel(track_limit=0.2)  # a track the random plans leave: its penalty is tested
 NO_GRAD = np.zeros((0, 0))
 

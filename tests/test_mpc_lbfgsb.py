@@ -11,6 +11,8 @@ from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.solver import PlanningCost, PlanSolver
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 
 

@@ -13,6 +13,8 @@ from riskmpc.agents.mpc.lqr import discrete_lqr, lqr_table
 from riskmpc.agents.mpc.solver import PlanningCost, PlanSolver
 from riskmpc.envs.model import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 THETA = np.array([[0.2, 0.5]])
 TARGET = np.array(MODEL.target)

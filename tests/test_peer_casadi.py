@@ -15,6 +15,8 @@ from riskmpc.agents.mpc import Aggregator, PlanningCost, PlanSolver, kernels, lq
 from riskmpc.agents.mpc.peer_casadi import HESSIANS, IpoptPlanSolver, build_epigraph_nlp, pack_parameters  # noqa: E402
 from riskmpc.envs.model import CartPoleModel  # noqa: E402
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 COSTS = {
     "energy+limit": PlanningCost("energy", 3000.0, cart_weight=300.0, angle_margin=0.4,

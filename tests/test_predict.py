@@ -14,6 +14,8 @@ from riskmpc.agents import BaseAgent, make_agent
 from riskmpc.agents.base import predict_seed
 from riskmpc.envs import CartPoleModel
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 MODEL = CartPoleModel()
 
 

@@ -27,6 +27,8 @@ from riskmpc.evaluation.results import provenance
 from riskmpc.evaluation.results.store import ResultsStore, write_atomic
 from riskmpc.evaluation.results.trajectory import TrajectoryRecorder
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 
 # --- intervals ---------------------------------------------------------------------------
 @pytest.mark.parametrize("k, n", [(50, 50), (0, 50), (1, 1), (0, 1), (25, 50)])

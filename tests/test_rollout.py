@@ -10,6 +10,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 import riskmpc.envs
 from riskmpc.agents import make_agent
@@ -18,6 +19,8 @@ from riskmpc.evaluation.run.bench import timed_episode
 from riskmpc.evaluation.run.episode import build_task_agent, run_task, start_episode, tasks_for
 from riskmpc.evaluation.run.policy_episodes import evaluate_episodes
 from riskmpc.evaluation.run.rollout import PolicyAgent, Transitions, run_episode
+
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 

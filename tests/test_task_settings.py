@@ -17,6 +17,8 @@ from riskmpc.agents.estimation.misspecification import threshold
 from riskmpc.envs import ENV_ID, CartPoleModel
 from riskmpc.evaluation.config.presets import PresetError, parse_run_config
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 
 def make(**kwargs) -> gym.Env:
     return gym.make(ENV_ID, disable_env_checker=True, **kwargs)

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from riskmpc import trig
 from riskmpc.jit import jit
+
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
 
 
 def test_sin_cos_are_accurate_and_not_finite_for_non_finite_input():

@@ -19,6 +19,8 @@ from riskmpc.envs import ENV_ID, MAX_EPISODE_STEPS, CartPoleModel, CartPoleParam
 from riskmpc.envs.dynamics import rk4_step_scalar
 from riskmpc.envs.vector import HiddenCartPoleVectorEnv
 
+pytestmark = pytest.mark.in_process  # runs riskmpc in this process only (conftest.py)
+
 INFO_KEYS = {"stage_cost", "constraint_violation", "track_violation", "action_clipped",
              "applied_force"}
 SETTINGS = {

@@ -30,10 +30,15 @@ from numpy.typing import NDArray
 from riskmpc.agents.config import ConfigSection, check, check_choice, check_int, check_number
 from riskmpc.agents.diagnostics import Diagnostics
 from riskmpc.agents.estimation.ambiguity import AMBIGUITY_RULES, AmbiguitySet
-from riskmpc.agents.estimation.grid import GridPosterior
+from riskmpc.agents.estimation.grid import DEFAULT_COVERAGE, GridPosterior
 from riskmpc.agents.estimation.misspecification import MisspecificationTest
 from riskmpc.agents.estimation.particle_filter import FilterStep, ParticleFilter
-from riskmpc.agents.estimation.regions import REGION_KINDS, BoxRegion, CredibleRegion
+from riskmpc.agents.estimation.regions import (
+    DEFAULT_LEVEL,
+    REGION_KINDS,
+    BoxRegion,
+    CredibleRegion,
+)
 from riskmpc.envs.model import CartPoleModel
 
 MISSPECIFICATION = ("recover", "detect", "off")
@@ -60,7 +65,7 @@ class FilterConfig(ConfigSection):
     n_particles: int = 1000
     resample_ess: float = 0.5
     region: str = "eti"
-    credible_level: float = 0.9
+    credible_level: float = DEFAULT_LEVEL
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -115,7 +120,7 @@ class AmbiguityConfig(ConfigSection):
     """
 
     rule: str = "confidence-sequence"
-    coverage: float = 0.9
+    coverage: float = DEFAULT_COVERAGE
     grid_nodes: int = 33
 
     def __post_init__(self) -> None:
@@ -170,7 +175,7 @@ class Estimator:
             return
         c, support = self.config, self.support
         if c.rule == "confidence-sequence":
-            self.grid = GridPosterior(support, level=c.coverage, n_nodes=c.grid_nodes)
+            self.grid = GridPosterior(support, coverage=c.coverage, n_nodes=c.grid_nodes)
         else:
             self.shrinking = AmbiguitySet(c.credible_level, c.region, rule=c.rule,
                                           support=(support.prior_low, support.prior_high))

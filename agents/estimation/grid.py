@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from riskmpc.agents.estimation import kernels
-from riskmpc.agents.estimation.regions import DEFAULT_LEVEL, BoxRegion, check_level
+from riskmpc.agents.estimation.regions import BoxRegion
 from riskmpc.envs.model import CartPoleModel
 
 _NO_Z = np.array([-np.inf])  # accumulate_loglik without a slack update
@@ -65,34 +65,42 @@ _PEAK_ITERATIONS = 20
 _RESOLVED_NODES = 9
 
 
+#: the default promise of the time-uniform set (:class:`GridPosterior`'s ``coverage``, and
+#: ``AmbiguityConfig.coverage``'s default)
+DEFAULT_COVERAGE = 0.9
+
+
 class GridPosterior:
     """Posterior of ``theta`` on an adaptive grid, and the time-uniform ambiguity set ``A_k``.
 
     Args:
         model: the public model (dynamics, ``noise_std > 0``, the prior box ``Theta``).
-        level: ``l`` of ``A_k``: ``P(theta* in A_k for all k) >= l``.
+        coverage: the promise of ``A_k``: ``P(theta* in A_k for all k) >= coverage``, in (0, 1)
+            (Ville's inequality).
         n_nodes: nodes per axis (odd, >= 9; the quadrature check uses every second node).
         bulk: nodes within ``bulk`` nats of the peak log-likelihood define the box.
         max_regrids: box moves per update at most.
     """
 
-    def __init__(self, model: CartPoleModel, *, level: float = DEFAULT_LEVEL, n_nodes: int = 33,
+    def __init__(self, model: CartPoleModel, *, coverage: float = DEFAULT_COVERAGE,
+                 n_nodes: int = 33,
                  bulk: float = 12.0, max_regrids: int = 4) -> None:
         if not isinstance(model, CartPoleModel):
             raise ValueError(f"model must be a riskmpc.envs.CartPoleModel, got {type(model).__name__}")
         if model.noise_std == 0.0:
             raise ValueError("model.noise_std is 0: the likelihood is a Dirac; the grid "
                              "posterior needs noise_std > 0")
-        check_level(level)
+        if not 0.0 < coverage < 1.0:
+            raise ValueError(f"coverage must lie in (0, 1), got {coverage!r}")
         if int(n_nodes) != n_nodes or n_nodes < 9 or n_nodes % 2 == 0:
             raise ValueError(f"n_nodes must be an odd integer >= 9, got {n_nodes!r}")
         if not (math.isfinite(bulk) and bulk > 0.0):
             raise ValueError(f"bulk must be a positive number of nats, got {bulk!r}")
         if int(max_regrids) != max_regrids or max_regrids < 0:
             raise ValueError(f"max_regrids must be an integer >= 0, got {max_regrids!r}")
-        self.model, self.level = model, float(level)
+        self.model, self.coverage = model, float(coverage)
         self.n_nodes, self.bulk, self.max_regrids = int(n_nodes), float(bulk), int(max_regrids)
-        self._threshold = math.log(1.0 - self.level)
+        self._threshold = math.log(1.0 - self.coverage)
         self._params = kernels.move_params(model, 1.0, np.zeros(2))
         self._low, self._high = model.prior_low, model.prior_high
         self._min_width = 1e-9 * (self._high - self._low)
@@ -110,7 +118,7 @@ class GridPosterior:
         self._peak: NDArray[np.float64] | None = None
         self._peak_value = -np.inf
         self._set_grid(self._low.copy(), self._high.copy())
-        self._box = BoxRegion(self._low, self._high, self.level)
+        self._box = BoxRegion(self._low, self._high, self.coverage)
 
     def _set_grid(self, low: NDArray[np.float64], high: NDArray[np.float64]) -> None:
         """Nodes over ``[low, high]``, their log-likelihood and slack replayed from scratch."""
@@ -276,7 +284,7 @@ class GridPosterior:
         if np.all(set_box[:2] >= self._box.low) and np.all(set_box[2:] <= self._box.high):
             low, high = np.maximum(low, self._box.low), np.minimum(high, self._box.high)
         if low[0] <= high[0] and low[1] <= high[1]:
-            self._box = BoxRegion._from_box(np.array([low, high]), self.level)
+            self._box = BoxRegion._from_box(np.array([low, high]), self.coverage)
 
     # --- the ambiguity set ---------------------------------------------------------------
     def ambiguity_box(self) -> BoxRegion:

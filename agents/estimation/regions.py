@@ -314,8 +314,8 @@ class HPDRegion(CredibleRegion):
             corners = self._hull_candidates(inset=1e-6)
             low, high = self.bounding_box()
             scaled = (corners - 0.5 * (low + high)) / np.maximum(high - low, 1e-300)
-            angles = 2.0 * np.pi * np.arange(n - 1) / (n - 1)
-            dirs = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+            angles = 2.0 * np.pi * np.arange(n - 1) / (n - 1)  # libm's cos / sin, not SIMD
+            dirs = np.array([[math.cos(a), math.sin(a)] for a in angles.tolist()]).reshape(-1, 2)
             along = scaled[:, 0, None] * dirs[:, 0] + scaled[:, 1, None] * dirs[:, 1]  # no BLAS
             points += list(corners[np.argmax(along, axis=0)])
         distinct = np.array(points)
@@ -323,8 +323,9 @@ class HPDRegion(CredibleRegion):
         return distinct[np.sort(first)]
 
 
-#: the default probability of the library's regions and sets (the agents' own defaults are
-#: their config fields, ``FilterConfig.credible_level`` and ``AmbiguityConfig.coverage``)
+#: the default credible level of the library's regions and of eq. 14's sets (and of
+#: ``FilterConfig.credible_level``); the time-uniform set's promise is another number,
+#: :data:`riskmpc.agents.estimation.grid.DEFAULT_COVERAGE`
 DEFAULT_LEVEL = 0.9
 
 

@@ -10,6 +10,7 @@ interpolation, clamped to the box) instead of solving one Riccati equation per s
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -283,19 +284,22 @@ class LazyLqrTable:
     def __init__(self, model: CartPoleModel, ratio: float = 1.02) -> None:
         if not ratio > 1.0:
             raise ValueError(f"ratio must be > 1, got {ratio!r}")
-        self.model, self._log_ratio = model, float(np.log(ratio))
+        self.model, self._log_ratio = model, math.log(ratio)
         self._nodes: dict[tuple[int, int], tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
 
     def lookup(self, thetas: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(P (S, 4, 4), K (S, 4))`` for ``thetas (S, 2)`` (positive), bilinear in
         ``log theta`` between the four nodes around each."""
-        pos = np.log(np.asarray(thetas, dtype=float)) / self._log_ratio
+        # libm's scalar log / exp, not NumPy's (which dispatches SIMD loops by CPU)
+        given = np.asarray(thetas, dtype=float)
+        pos = np.array([math.log(v) for v in given.ravel()]).reshape(given.shape) / self._log_ratio
         base = np.floor(pos).astype(int)
         frac = pos - base
         corners = [(int(i) + a, int(j) + b) for i, j in base for a in (0, 1) for b in (0, 1)]
         missing = sorted({c for c in corners if c not in self._nodes})
         if missing:
-            at = np.exp(np.array(missing, dtype=float) * self._log_ratio)
+            at = np.array([[math.exp(i * self._log_ratio), math.exp(j * self._log_ratio)]
+                           for i, j in missing])
             p, k = discrete_lqr_batch(self.model, at)
             self._nodes.update({c: (p[n], k[n]) for n, c in enumerate(missing)})
         fm, fl = frac[:, 0, None], frac[:, 1, None]
