@@ -276,6 +276,24 @@ def test_a_huge_bad_value_is_quoted_cut(folder, capsys):
     assert "region must be one of" in line and "characters cut" in line and len(line) < 3000
 
 
+
+@pytest.mark.parametrize("key", ["agent", "episode", "status", "trajectory"])
+def test_a_huge_value_in_a_results_line_is_quoted_cut(folder, capsys, key):
+    import json
+
+    assert evaluate("--out", "run") == 0
+    results = folder / "run" / "results.jsonl"
+    record = json.loads(results.read_text().splitlines()[0])
+    record[key] = "a" * 1_000_000
+    results.write_text(results.read_text() + json.dumps(record) + "\n")
+    capsys.readouterr()
+    assert main(["report", "run", "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert "line 3 skipped" in err and "characters cut" in err and len(err) < 3000
+    assert (folder / "run" / "report.md").stat().st_size < 50_000
+    assert evaluate("--out", "run", "--resume") == 2
+    assert "characters cut" in one_line_error(capsys)
+
 # --- item 2: a folder knows what made it ----------------------------------------------------
 def test_evaluate_sweep_and_report_refuse_each_others_folders(folder, capsys):
     assert main(["sweep", "tiny.toml", "--values", "env.noise_std=0.01,0.02", "--episodes", "1",

@@ -13,6 +13,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
+from riskmpc.evaluation.config.bounded_text import quote
 from riskmpc.evaluation.config.seeding import episode_seeds
 
 TRAJECTORIES = "trajectories"
@@ -23,25 +24,26 @@ _JSON_TYPES = {list: "array", str: "string", type(None): "null", int: "number",
 
 def check_record(record: Any, config: dict[str, Any]) -> str | None:
     """Why ``record`` (a parsed line of ``results.jsonl``) is not a record of the run
-    ``config``, or None if it is one."""
+    ``config``, or None if it is one. A value of the line is quoted cut (a line can be
+    100 MB: the report's problems and the error line stay short)."""
     if not isinstance(record, dict):
         return f"not a record (a JSON {_JSON_TYPES.get(type(record), 'value')})"
     agent, episode = record.get("agent"), record.get("episode")
     if not isinstance(agent, str) or agent not in config["agents"]:
-        return f"agent {agent!r} is not one of the run's agents {list(config['agents'])}"
+        return f"agent {quote(agent)} is not one of the run's agents {list(config['agents'])}"
     if type(episode) is not int or not 0 <= episode < config["episodes"]:
-        return f"episode {episode!r} is not an integer in [0, {config['episodes']})"
+        return f"episode {quote(episode)} is not an integer in [0, {config['episodes']})"
     seeds = episode_seeds(int(config["seed"]), episode)
     if record.get("seeds") != {"env": seeds.env, "theta": seeds.theta, "agent": seeds.agent}:
         return f"its seeds are not those of episode {episode} with root seed {config['seed']}"
     status = record.get("status")
     if status not in STATUSES:
-        return f"status {status!r} is not one of {list(STATUSES)}"
+        return f"status {quote(status)} is not one of {list(STATUSES)}"
     if status == "ok":
         if not isinstance(record.get("metrics"), dict):
             return "an ok record without metrics"
         if record.get("trajectory") != trajectory_path(agent, episode):
-            return (f"trajectory {record.get('trajectory')!r} is not the store's path "
+            return (f"trajectory {quote(record.get('trajectory'))} is not the store's path "
                     f"{trajectory_path(agent, episode)!r}")
     elif record.get("trajectory") is not None or not isinstance(record.get("error"), str):
         return "a failed record needs an error message and no trajectory"
