@@ -276,6 +276,28 @@ def test_ctrl_c_during_start_up_is_one_line(site):
     assert session_processes(proc.pid) == []
 
 
+def test_two_signals_at_once_are_one_interrupt_without_a_race_message(monkeypatch):
+    """SIGINT and SIGTERM caught together (a SIGTERM 1 ms after Ctrl-C): the first raises,
+    the second does nothing, and Python prints no "Signal 15 ignored due to race condition"
+    (its handler was ``SIG_IGN``)."""
+    from riskmpc.evaluation.run.interrupts import SIGNALS, Interrupted, handling_signals
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: unraisable.append(str(u.exc_value)))
+    before = {sig: signal.getsignal(sig) for sig in SIGNALS}
+    try:
+        with pytest.raises(Interrupted) as stopped, handling_signals():
+            signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGTERM)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)  # both caught at once
+            time.sleep(5)
+        time.sleep(0.05)  # the second signal's handler runs here
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+    assert stopped.value.signum == signal.SIGINT and unraisable == []
+
 def test_lifeline_exits_a_process_whose_parent_is_already_gone():
     code = ("from riskmpc.evaluation.run.lifeline import die_with_parent; die_with_parent(1); "
             "print('alive')")

@@ -4,8 +4,9 @@
 so SIGTERM (what ``timeout``, Slurm, systemd and ``docker stop`` send) runs the same
 clean-up as Ctrl-C: the workers are stopped, the finished episodes stay, and the exit
 code is 128 + the signal number (130, 143). The first signal makes the process ignore
-both from then on, to its exit, so a second Ctrl-C can break neither the clean-up, which
-is bounded (:data:`riskmpc.evaluation.run.workers.GRACE`), nor the exit.
+both from then on (a handler that does nothing, :func:`_ignore`), to its exit, so a
+second Ctrl-C or a SIGTERM can break neither the clean-up, which is bounded
+(:data:`riskmpc.evaluation.run.workers.GRACE`), nor the exit.
 """
 
 from __future__ import annotations
@@ -53,5 +54,12 @@ def handling_signals() -> Iterator[None]:
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:
     for sig in SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)  # one clean-up, not interrupted again
+        signal.signal(sig, _ignore)  # one clean-up, not interrupted again
     raise Interrupted(signum)
+
+
+def _ignore(signum: int, frame: FrameType | None) -> None:
+    """Every signal after the first. Not ``SIG_IGN``: a second signal that came with the
+    first (a SIGTERM a millisecond after Ctrl-C) is already caught by Python's C handler,
+    and its Python handler runs after the first one's; finding ``SIG_IGN`` there, Python
+    prints ``OSError: Signal 15 ignored due to race condition`` with a traceback."""
