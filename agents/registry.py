@@ -20,6 +20,7 @@ working directory or ``PYTHONPATH``, and the object must be a class with the
 from __future__ import annotations
 
 import functools
+import json
 import multiprocessing
 import os
 import pickle
@@ -270,17 +271,20 @@ for part in attr.split(".") if attr else ():
     obj = getattr(obj, part)
 """
 
-#: The probe process: runs ``CODE`` (argv[2]) with ``ARGS`` (argv[3:]) and ``STDIN`` (its
-#: input's bytes), then writes ``<token> ok`` or ``<token> failed <reason>`` on its own
-#: copy of stdout; the plug-in's prints go to stderr, which the parent drops.
+#: The probe process: on the parent's import path (argv[2], JSON: a folder a program or a
+#: test put on ``sys.path`` holds a ``module:Class`` as much as ``PYTHONPATH`` does), runs
+#: ``CODE`` (argv[3]) with ``ARGS`` (argv[4:]) and ``STDIN`` (its input's bytes), then
+#: writes ``<token> ok`` or ``<token> failed <reason>`` on its own copy of stdout; the
+#: plug-in's prints go to stderr, which the parent drops.
 _PROBE_MAIN = r"""
-import os, sys
+import json, os, sys
 token = sys.argv[1]
+sys.path[:] = json.loads(sys.argv[2])
 report = os.fdopen(os.dup(1), "w")
 os.dup2(2, 1)
 try:
-    exec(compile(sys.argv[2], "<riskmpc probe>", "exec"),
-         {"ARGS": sys.argv[3:], "STDIN": sys.stdin.buffer.read()})
+    exec(compile(sys.argv[3], "<riskmpc probe>", "exec"),
+         {"ARGS": sys.argv[4:], "STDIN": sys.stdin.buffer.read()})
 except BaseException as exc:
     text = " ".join(f"{type(exc).__name__}: {exc}"[:100_000].split()).rstrip(":")  # one line
     report.write(f"{token} failed {text}\n")
@@ -306,8 +310,8 @@ def needs_probe(target: str) -> bool:
 
 
 def probe(code: str, args: tuple[str, ...], what: str, payload: Any = None) -> str | None:
-    """Run ``code`` in a fresh Python process (this one's interpreter, working folder and
-    environment) and say how it failed: None if it finished, else its reason, one line,
+    """Run ``code`` in a fresh Python process (this one's interpreter, working folder,
+    environment and ``sys.path``) and say how it failed: None if it finished, else its reason, one line,
     e.g. ``"SystemExit: bye"``, ``"the process ended (exit code 3) while importing m:A"``
     or ``"importing m:A did not finish in 300 s"`` (``what`` says what the code does).
     ``code`` sees ``ARGS`` (``args``) and ``STDIN`` (``payload`` pickled). What ends the
@@ -316,7 +320,8 @@ def probe(code: str, args: tuple[str, ...], what: str, payload: Any = None) -> s
     token = secrets.token_hex(8)
     stdin = pickle.dumps(payload)
     try:
-        done = subprocess.run([sys.executable, "-c", _PROBE_MAIN, token, code, *args], input=stdin,
+        done = subprocess.run([sys.executable, "-c", _PROBE_MAIN, token, json.dumps(sys.path),
+                               code, *args], input=stdin,
                               capture_output=True, timeout=PROBE_TIMEOUT,
                               env={**os.environ, PROBE_VARIABLE: "1"})
     except subprocess.TimeoutExpired:

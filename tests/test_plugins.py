@@ -72,3 +72,14 @@ def test_a_broken_plugin_fails_alone_with_its_name(site):
         assert "AgentLoadError: agent 'broken'" in status["broken", e]["error"]
         assert "riskmpc-twin-a" in status["twin", e]["error"]
         assert "riskmpc-twin-b" in status["twin", e]["error"]
+
+
+def test_the_probe_imports_from_this_process_sys_path(tmp_path, monkeypatch):
+    """A folder put on ``sys.path`` by a program (or a test), not on ``PYTHONPATH``, holds a
+    ``module:Class`` for the probe process too."""
+    from riskmpc.agents.registry import _IMPORT_PROBE, probe
+
+    (tmp_path / "only_on_sys_path.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert probe(_IMPORT_PROBE, ("only_on_sys_path:X",), "importing it") is None
+    assert "ModuleNotFoundError" in probe(_IMPORT_PROBE, ("not_anywhere:X",), "importing it")
