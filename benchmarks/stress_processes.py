@@ -24,15 +24,31 @@ hits it at a random moment:
   line, no traceback. A SIGINT that ends the process by the signal itself, silently
   (return code -2, which a shell shows as 130), is counted apart.
 
+- signal pairs (``--signal-pairs N``, default 12): SIGINT then SIGTERM, SIGTERM then
+  SIGINT, SIGINT then SIGINT, 0-5 ms apart, at a random moment from :data:`EARLIEST` on,
+  to the group and to the parent, on ``evaluate`` (the first six trials) and on ``riskmpc
+  sweep default --agents random,nominal --values env.noise_std=0.01,0.02 --episodes 2``
+  (the next six): exit 130 or 143 within 2 s of the first, at most one line, no
+  traceback, no process left, and ``--resume`` completes the folder to the uninterrupted
+  run's records (every cell's, for the sweep).
+- ``kill -9`` of a running sweep (``--sweep-kills N``, default 2): its ``command.txt``
+  holds the command line, no process is left, and ``--resume`` completes the folder.
+
 ``--memory-episodes N`` adds a run of N ``random`` episodes, sampling the parent's VmRSS
 from its first stored record to its last. ``--inputs`` and ``--archives`` add the cases
 of :mod:`stress_inputs` (every hostile input and OS failure with its exit code and
 stderr line; every hostile SB3 archive with its peak RSS). Linux only (``/proc``).
-Trials run one at a time; the whole default set takes about 5 minutes on 2 cores. The
+Trials run one at a time; the whole default set takes about 8 minutes on 2 cores. The
 issue's figures::
 
-    python benchmarks/stress_processes.py --parent-kills 20 --worker-kills 10 \
+    python benchmarks/stress_processes.py --parent-kills 20 --worker-kills 10 \\
         --sigterms 5 --sigints 20 --memory-episodes 10000 --inputs --archives
+
+Issue 27's (``benchmarks/results/stress-issue27.txt``; the last line counts the input
+cases and their failures by kind)::
+
+    python benchmarks/stress_processes.py --parent-kills 4 --worker-kills 2 \\
+        --sigterms 2 --sigints 4 --signal-pairs 12 --sweep-kills 2 --inputs --archives
 """
 
 from __future__ import annotations
@@ -95,12 +111,24 @@ class Tally:
         return "\n".join(lines + [f"  FAILED {f}" for f in self.failures])
 
 
-def start(out: Path, *extra: str) -> subprocess.Popen:
-    """``riskmpc evaluate`` of :data:`RUN` into ``out``, in a new session, on pipes."""
-    return subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", "evaluate", *RUN,
-                             "--out", str(out), *extra], start_new_session=True,
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+#: The sweep of the signal-pair and sweep-kill trials: 2 cells x 2 agents x 2 episodes.
+SWEEP = ["default", "--agents", "random,nominal", "--values", "env.noise_std=0.01,0.02",
+         "--episodes", "2", "--reference", "nominal", "--workers", "2", "--no-figures",
+         "--no-progress"]
+#: The command each kind of trial runs.
+COMMANDS = {"evaluate": RUN, "sweep": SWEEP}
+#: The signal pairs: a second signal 0-5 ms after the first.
+PAIRS = ((signal.SIGINT, signal.SIGTERM), (signal.SIGTERM, signal.SIGINT),
+         (signal.SIGINT, signal.SIGINT))
+
+
+def start(out: Path, *extra: str, command: str = "evaluate") -> subprocess.Popen:
+    """``riskmpc evaluate`` of :data:`RUN` (or ``riskmpc sweep`` of :data:`SWEEP`) into
+    ``out``, in a new session, on pipes."""
+    return subprocess.Popen([sys.executable, "-m", "riskmpc.evaluation.cli", command,
+                             *COMMANDS[command], "--out", str(out), *extra],
+                            start_new_session=True, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def alive_in_session(sid: int) -> list[int]:
@@ -181,14 +209,23 @@ def wait_for_records(out: Path, count: int, proc: subprocess.Popen) -> None:
         time.sleep(0.01)
 
 
-def run_reference(work: Path) -> tuple[dict[tuple[str, int], str], float]:
-    out = work / "reference"
+def folder_fingerprint(folder: Path, command: str) -> dict[tuple, str]:
+    """:func:`fingerprint` of a run folder, or of every cell of a sweep folder (keyed by
+    cell, agent and episode)."""
+    if command == "evaluate":
+        return dict(fingerprint(folder))
+    return {(cell.name, *key): d for cell in sorted((folder / "cells").iterdir())
+            for key, d in fingerprint(cell).items()}
+
+
+def run_reference(work: Path, command: str = "evaluate") -> tuple[dict[tuple, str], float]:
+    out = work / f"reference-{command}"
     t0 = time.monotonic()
-    proc = start(out)
+    proc = start(out, command=command)
     _, err = proc.communicate()
     if proc.returncode != 0:
-        sys.exit(f"the reference run failed ({proc.returncode}):\n{err}")
-    return fingerprint(out), time.monotonic() - t0
+        sys.exit(f"the reference {command} failed ({proc.returncode}):\n{err}")
+    return folder_fingerprint(out, command), time.monotonic() - t0
 
 
 def parent_kills(tally: Tally, work: Path, n: int, duration: float,
@@ -255,6 +292,26 @@ def worker_kills(tally: Tally, work: Path, n: int, reference: dict[tuple[str, in
             tally.fail(trial, f"{tally.left[-1]} processes left")
 
 
+def send_again(send, pid: int, signum: int) -> None:
+    """``send(pid, signum)`` unless the process (or group) is gone."""
+    try:
+        send(pid, signum)
+    except ProcessLookupError:
+        pass
+
+
+def settle(tally: Tally, proc: subprocess.Popen, sent: float, trial: int
+           ) -> tuple[str, list[int]]:
+    """A signalled trial's end: (stderr, processes of its session alive 1 s later)."""
+    took, err = finish(proc, sent, tally, trial)
+    tally.times.append(took)
+    time.sleep(1.0)
+    left = alive_in_session(proc.pid)
+    tally.left.append(len(left))
+    tally.trials += 1
+    return err, left
+
+
 def signals(tally: Tally, work: Path, n: int, signum: int, duration: float, earliest: float,
             rng: random.Random) -> None:
     code = 128 + signum
@@ -266,17 +323,9 @@ def signals(tally: Tally, work: Path, n: int, signum: int, duration: float, earl
         (os.killpg if group else os.kill)(proc.pid, signum)
         if signum == signal.SIGINT and trial % 4 in (1, 2):  # a second Ctrl-C
             time.sleep(rng.uniform(0.1, 0.4))
-            try:
-                (os.killpg if group else os.kill)(proc.pid, signum)
-            except ProcessLookupError:
-                pass
+            send_again(os.killpg if group else os.kill, proc.pid, signum)
             tally.note("with a second SIGINT")
-        took, err = finish(proc, sent, tally, trial)
-        tally.times.append(took)
-        time.sleep(1.0)
-        left = alive_in_session(proc.pid)
-        tally.left.append(len(left))
-        tally.trials += 1
+        err, left = settle(tally, proc, sent, trial)
         lines = err.strip().splitlines()
         if proc.returncode == 0:
             tally.note("finished before the signal")
@@ -289,6 +338,86 @@ def signals(tally: Tally, work: Path, n: int, signum: int, duration: float, earl
         if left:
             tally.fail(trial, f"{len(left)} processes left: {left}")
         tally.note("to the process group" if group else "to the parent only")
+
+
+def resumed_to(tally: Tally, trial: int, out: Path, command: str,
+               reference: dict) -> None:
+    """``--resume`` of an interrupted folder must complete it to ``reference``'s records."""
+    if not (out / ("config.json" if command == "evaluate" else "sweep.json")).exists():
+        tally.note("stopped before the folder existed")
+        return
+    resumed = start(out, "--resume", command=command)
+    _, err = resumed.communicate()
+    if resumed.returncode != 0:
+        tally.fail(trial, f"--resume exited {resumed.returncode}: {err.strip()[-300:]}")
+    elif folder_fingerprint(out, command) != reference:
+        tally.fail(trial, "resumed records differ from the uninterrupted run (data lost)")
+    else:
+        tally.note("resumed to the uninterrupted run's records")
+
+
+def signal_pairs(tally: Tally, work: Path, n: int, durations: dict[str, float],
+                 references: dict[str, dict], rng: random.Random) -> None:
+    """Two signals 0-5 ms apart (:data:`PAIRS`) at a random moment, to the parent or the
+    group, on ``evaluate`` and on ``sweep``: exit 130 or 143 within :data:`EXIT_WITHIN`
+    of the first, at most one line, no traceback, no process left; then ``--resume``."""
+    for trial in range(n):
+        first, second = PAIRS[trial % len(PAIRS)]
+        group = (trial // len(PAIRS)) % 2 == 0
+        command = ("evaluate", "sweep")[(trial // (2 * len(PAIRS))) % 2]
+        out = work / f"pair-{trial}"
+        proc = start(out, command=command)
+        time.sleep(rng.uniform(EARLIEST, 0.9 * durations[command]))
+        send = os.killpg if group else os.kill
+        sent = time.monotonic()
+        send(proc.pid, first)
+        time.sleep(rng.uniform(0.0, 0.005))
+        send_again(send, proc.pid, second)
+        err, left = settle(tally, proc, sent, trial)
+        tally.note(f"{first.name}+{second.name} to the {'group' if group else 'parent'}, "
+                   f"{command}")
+        lines = err.strip().splitlines()
+        if proc.returncode == 0:
+            tally.note("finished before the signals")
+        elif proc.returncode in (-first, -second) and not err.strip():
+            tally.note("ended by the signal itself (before Python's handlers)")
+        elif proc.returncode not in (130, 143):
+            tally.fail(trial, f"{command}, {first.name}+{second.name}: exit "
+                              f"{proc.returncode}: {err.strip()[-300:]}")
+        if len(lines) > 1 or "Traceback" in err:
+            tally.fail(trial, f"{command}, {first.name}+{second.name}: {len(lines)} lines on "
+                              f"stderr: {err.strip()[-300:]}")
+        if left:
+            tally.fail(trial, f"{len(left)} processes left: {left}")
+        resumed_to(tally, trial, out, command, references[command])
+
+
+def sweep_kills(tally: Tally, work: Path, n: int, duration: float, reference: dict,
+                rng: random.Random) -> None:
+    """``kill -9`` of a running sweep: its ``command.txt`` holds the command; ``--resume``
+    completes the folder."""
+    for trial in range(n):
+        out = work / f"sweep-kill-{trial}"
+        proc = start(out, command="sweep")
+        while proc.poll() is None and not (out / "command.txt").exists():
+            time.sleep(0.01)
+        time.sleep(rng.uniform(0.0, 0.8 * duration))
+        proc.kill()
+        sent = time.monotonic()
+        closed, _ = finish(proc, sent)
+        tally.times.append(closed)
+        time.sleep(1.0)
+        tally.left.append(len(alive_in_session(proc.pid)))
+        tally.trials += 1
+        want = " ".join(["riskmpc sweep", *SWEEP, "--out", str(out)])
+        text = (out / "command.txt").read_text() if (out / "command.txt").exists() else ""
+        if text.splitlines()[:1] != [want]:
+            tally.fail(trial, f"command.txt holds {text[:300]!r}, not {want!r}")
+        else:
+            tally.note("command.txt held the command")
+        if tally.left[-1]:
+            tally.fail(trial, f"{tally.left[-1]} processes left")
+        resumed_to(tally, trial, out, "sweep", reference)
 
 
 def memory(work: Path, episodes: int) -> str:
@@ -327,6 +456,9 @@ def main() -> None:
     parser.add_argument("--worker-kills", type=int, default=5)
     parser.add_argument("--sigterms", type=int, default=5)
     parser.add_argument("--sigints", type=int, default=10)
+    parser.add_argument("--signal-pairs", type=int, default=12,
+                        help="trials of two signals 0-5 ms apart (evaluate, then sweep)")
+    parser.add_argument("--sweep-kills", type=int, default=2)
     parser.add_argument("--memory-episodes", type=int, default=0)
     parser.add_argument("--inputs", action="store_true",
                         help="also every hostile input and OS failure (stress_inputs.py)")
@@ -353,12 +485,26 @@ def main() -> None:
         sigint = Tally("SIGINT")
         signals(sigint, work, args.sigints, signal.SIGINT, duration, EARLIEST, rng)
         print(sigint.report("exit after the (first) signal"), flush=True)
+        if args.signal_pairs or args.sweep_kills:
+            sweep_reference, sweep_duration = run_reference(work, "sweep")
+            print(f"reference sweep: {len(sweep_reference)} records in {sweep_duration:.1f} s "
+                  f"({' '.join(SWEEP)})", flush=True)
+            pairs = Tally("signal pairs")
+            signal_pairs(pairs, work, args.signal_pairs,
+                         {"evaluate": duration, "sweep": sweep_duration},
+                         {"evaluate": reference, "sweep": sweep_reference}, rng)
+            print(pairs.report("exit after the first signal"), flush=True)
+            sweep_kill = Tally("kill -9 of a sweep")
+            sweep_kills(sweep_kill, work, args.sweep_kills, sweep_duration, sweep_reference,
+                        rng)
+            print(sweep_kill.report("pipes closed after the kill"), flush=True)
         if args.memory_episodes:
             print(memory(work, args.memory_episodes), flush=True)
         failed = ((stress_inputs.input_cases(work / "inputs") if args.inputs else [])
                   + (stress_inputs.archive_cases(work) if args.archives else []))
         if args.inputs or args.archives:
             print(f"inputs/archives: {len(failed)} case(s) failed {failed}", flush=True)
+            print(f"inputs: {stress_inputs.summary(failed)}", flush=True)
     finally:
         if args.keep:
             print(f"run folders kept in {work}")

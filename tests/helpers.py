@@ -1,9 +1,11 @@
-"""What several test modules share: the test agents' entry points, a writer of throw-away
-distributions, the serial ``evaluate`` command line, a plug-in's source, and the comparison
+"""What several test modules share (and ``benchmarks/stress_inputs.py``): the test agents'
+entry points, a writer of throw-away distributions, an ``.npy`` member that may lie about its
+shape, the serial ``evaluate`` command line, a plug-in's source, and the comparison
 of two runs' records bit for bit. Fixtures are in ``conftest.py``."""
 
 from __future__ import annotations
 
+import io
 import subprocess
 import time
 from pathlib import Path
@@ -39,6 +41,20 @@ def install_distribution(root: Path, name: str, entry_points: dict[str, str],
     for module, source in (modules or {}).items():
         (Path(root) / f"{module}.py").write_text(source)
     return info
+
+
+def npy_bytes(array: np.ndarray, shape: tuple[int, ...] | None = None) -> bytes:
+    """``array`` as an ``.npy`` file's bytes; with ``shape``, a header that lies about it."""
+    buffer = io.BytesIO()
+    np.lib.format.write_array(buffer, array)
+    data = buffer.getvalue()
+    if shape is not None:
+        header = np.lib.format.header_data_from_array_1_0(array)
+        header["shape"] = shape
+        out = io.BytesIO()
+        np.lib.format.write_array_header_1_0(out, header)
+        data = out.getvalue() + data[len(data) - array.nbytes:]
+    return data
 
 
 #: ``riskmpc evaluate`` on the serial backend, without progress bars or figures

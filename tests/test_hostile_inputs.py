@@ -5,7 +5,6 @@ on stderr with exit code 2 and nothing of the run lost."""
 
 from __future__ import annotations
 
-import io
 import os
 import subprocess
 import sys
@@ -19,6 +18,8 @@ from riskmpc.evaluation.cli import main
 from riskmpc.evaluation.config.presets import PresetError, parse_run_config
 from riskmpc.evaluation.results.store import ResultsStore, TrajectoryError, lock_folder
 from riskmpc.evaluation.run.time_limit import EpisodeTimeout, call_with_limit
+
+from .helpers import npy_bytes
 
 TESTS = Path(__file__).parent
 TINY = 'episodes = 2\nmax_steps = 5\nagents = ["random"]\n'
@@ -172,19 +173,6 @@ def test_one_step_beyond_its_budget_is_refused_naming_the_keys():
 
 
 # --- item 3: files checked before they take memory -----------------------------------------
-def _npy(array: np.ndarray, shape=None) -> bytes:
-    buffer = io.BytesIO()
-    np.lib.format.write_array(buffer, array)
-    data = buffer.getvalue()
-    if shape is not None:  # a header that lies about the shape
-        header = np.lib.format.header_data_from_array_1_0(array)
-        header["shape"] = shape
-        out = io.BytesIO()
-        np.lib.format.write_array_header_1_0(out, header)
-        data = out.getvalue() + data[len(data) - array.nbytes:]
-    return data
-
-
 def _rewrite(path: Path, change) -> None:
     """Rewrite the .npz ``path`` with ``change(members) -> members`` applied."""
     with zipfile.ZipFile(path) as archive:
@@ -197,13 +185,13 @@ def _rewrite(path: Path, change) -> None:
 
 HOSTILE = {
     "a header declaring 10^9 rows": (
-        lambda m: {**m, "actions.npy": _npy(np.zeros(5), shape=(10**9,))},
+        lambda m: {**m, "actions.npy": npy_bytes(np.zeros(5), shape=(10**9,))},
         "actions.npy has shape (1000000000,), not (T,) with T <= max_steps 5"),
     "a stray member": (lambda m: {**m, "payload.bin": b"x"},
                        "members that are no trajectory array: ['payload.bin']"),
-    "an integer array": (lambda m: {**m, "stage_costs.npy": _npy(np.zeros(5, dtype=np.int64))},
+    "an integer array": (lambda m: {**m, "stage_costs.npy": npy_bytes(np.zeros(5, dtype=np.int64))},
                          "stage_costs.npy is int64 (5,), not float64 (5,)"),
-    "a zip bomb": (lambda m: {**m, "radius.npy": _npy(np.zeros(5)) + bytes(2**24)},
+    "a zip bomb": (lambda m: {**m, "radius.npy": npy_bytes(np.zeros(5)) + bytes(2**24)},
                    "radius.npy declares 16777384 bytes, more than an episode of 5 steps has"),
     "no zip": (None, "BadZipFile"),
 }
