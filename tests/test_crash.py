@@ -292,11 +292,15 @@ def test_two_signals_at_once_are_one_interrupt_without_a_race_message(monkeypatc
             os.kill(os.getpid(), signal.SIGTERM)
             signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)  # both caught at once
             time.sleep(5)
-        time.sleep(0.05)  # the second signal's handler runs here
+        ignored = [signal.getsignal(sig) for sig in SIGNALS]
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
     assert stopped.value.signum == signal.SIGINT and unraisable == []
+    # SIG_IGN to the exit: Python's finalization resets a Python handler to SIG_DFL, so a
+    # no-op handler left in place let a late signal kill the exiting process (exit -15)
+    assert ignored == [signal.SIG_IGN] * 2
+
 
 def test_lifeline_exits_a_process_whose_parent_is_already_gone():
     code = ("from riskmpc.evaluation.run.lifeline import die_with_parent; die_with_parent(1); "

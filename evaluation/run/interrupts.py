@@ -42,7 +42,7 @@ def signal_name(exc: KeyboardInterrupt) -> str:
 def handling_signals() -> Iterator[None]:
     """Within the block, SIGINT and SIGTERM raise :class:`Interrupted` (see the module
     docstring). At its end the previous handlers are restored, unless a signal came:
-    then both stay ignored (the process is on its way out)."""
+    then both are ``SIG_IGN`` from there on (the process is on its way out)."""
     previous = {sig: signal.signal(sig, _interrupt) for sig in SIGNALS}
     try:
         yield
@@ -50,6 +50,10 @@ def handling_signals() -> Iterator[None]:
         if signal.getsignal(signal.SIGINT) is _interrupt:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+        elif signal.getsignal(signal.SIGINT) is _ignore:  # a signal came: SIG_IGN to the
+            for sig in SIGNALS:  # exit (Python's finalization resets a Python handler to
+                signal.signal(sig, signal.SIG_IGN)  # SIG_DFL: a late signal would kill);
+                # signal.signal first runs the handlers of signals caught but not yet run
 
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:
@@ -59,7 +63,8 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
 
 
 def _ignore(signum: int, frame: FrameType | None) -> None:
-    """Every signal after the first. Not ``SIG_IGN``: a second signal that came with the
-    first (a SIGTERM a millisecond after Ctrl-C) is already caught by Python's C handler,
-    and its Python handler runs after the first one's; finding ``SIG_IGN`` there, Python
-    prints ``OSError: Signal 15 ignored due to race condition`` with a traceback."""
+    """Every signal after the first, within the block. Not yet ``SIG_IGN``: a second signal
+    that came with the first (a SIGTERM a millisecond after Ctrl-C) is already caught by
+    Python's C handler, and its Python handler runs after the first one's; finding
+    ``SIG_IGN`` there, Python prints ``OSError: Signal 15 ignored due to race condition``
+    with a traceback. :func:`handling_signals` sets ``SIG_IGN`` at its end."""
