@@ -426,7 +426,7 @@ def _foreign_folders(c: Cases) -> None:
       says=("is a sweep folder made by `riskmpc sweep`",))
     c("evaluate --resume a sweep folder", 2, "evaluate", "--out", "a-sweep", "--resume",
       says=("is a sweep folder",))
-    (c.work / "slow.toml").write_text('episodes = 4\nmax_steps = 30\n'
+    (c.work / "slow.toml").write_text('episodes = 4\nmax_steps = 80\n'
                                       'agents = ["hostile:Slow"]\n')
     slow_sweep = ("sweep", "slow.toml", "--values", "env.noise_std=0.01,0.02", "--reference",
                   "hostile:Slow", "--backend", "serial", "--no-progress", "--no-figures")
@@ -450,6 +450,7 @@ def _second_writer(c: Cases, command: str, args: tuple[str, ...], out: str,
     c(name, 2, *args, "--out", out, "--resume", says=(f"pid {first.pid}",))
     c(f"second writer: {command} --resume --force", 2, *args, "--out", out, "--resume",
       "--force", says=(f"pid {first.pid}",))
+    c.expect(name, first.poll() is None, "the first had ended before the second writers came")
     _, err = first.communicate(timeout=300)
     cells = [results.parent] if command == "evaluate" else sorted(
         (c.work / out / "cells").iterdir())

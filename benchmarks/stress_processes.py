@@ -272,7 +272,7 @@ def worker_kills(tally: Tally, work: Path, n: int, reference: dict[tuple[str, in
         deadline = time.monotonic() + 60
         while not workers_of(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(rng.uniform(0.0, 2.0))
+        time.sleep(rng.uniform(0.0, 0.5))  # the workers live for the last seconds only
         victims = workers_of(proc.pid)
         tally.trials += 1
         if not victims:
