@@ -69,7 +69,8 @@ def test_a_broken_plugin_fails_alone_with_its_name(site):
     assert len(status) == 6
     assert all(status["zero", e]["status"] == "ok" for e in range(2))
     for e in range(2):
-        assert "AgentLoadError: agent 'broken'" in status["broken", e]["error"]
+        assert status["broken", e]["error"].startswith(
+            "agent 'broken' (riskmpc_broken:Agent from riskmpc-broken) failed to load: ")
         assert "riskmpc-twin-a" in status["twin", e]["error"]
         assert "riskmpc-twin-b" in status["twin", e]["error"]
 
