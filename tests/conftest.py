@@ -81,6 +81,8 @@ def _start_warm_up() -> subprocess.Popen | None:
 
 
 _WARMING = _start_warm_up()
+if not _MADE_HERE:  # a worker: the warm-up (the session's critical path) gets the CPU first
+    os.nice(10)
 
 
 def _check_warm_up() -> None:

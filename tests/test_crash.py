@@ -381,3 +381,35 @@ def test_exit_codes_are_documented(capsys):
     for code in ("0 every episode ran", "1 some episode failed", "2 invalid input",
                  "3 stopped by an OS error", "130 Ctrl-C (SIGINT), 143 SIGTERM"):
         assert code in text
+
+
+def test_a_signal_that_breaks_a_clean_up_is_still_the_signal(tmp_path, capsys):
+    """SIGTERM inside ``np.savez``'s ZIP writer: closing the archive then raises
+    ``ValueError`` ("Can't close the ZIP file while there is an open writing handle"),
+    which must stop the run as the signal (143, one line), not as bad input (2)."""
+    import argparse
+    import zipfile
+
+    from riskmpc.evaluation.commands.evaluate import run_and_report
+    from riskmpc.evaluation.run.interrupts import Interrupted, interrupt_behind
+
+    held = []  # the members being written when the signal comes, closed at the end
+
+    def run():
+        with zipfile.ZipFile(tmp_path / "t.npz", "w") as archive:
+            held.append((archive, archive.open("x", "w")))
+            raise Interrupted(signal.SIGTERM)
+
+    with pytest.raises(ValueError) as broken:
+        run()
+    assert isinstance(interrupt_behind(broken.value), Interrupted)
+    assert interrupt_behind(ValueError("plain")) is None
+    args = argparse.Namespace(debug=False)
+    result, code = run_and_report("evaluate", "run", args, tmp_path, "config.json", run,
+                                  lambda: "")
+    assert (result, code) == (None, 143)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "interrupted (SIGTERM); nothing ran" in err
+    for archive, member in held:
+        member.close()
+        archive.close()

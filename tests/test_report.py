@@ -304,7 +304,7 @@ def test_a_report_past_the_figure_cap_draws_the_first_episodes(tmp_path, monkeyp
     from riskmpc.evaluation.report import plots
 
     root = saved_run(tmp_path / "run", episodes=8)
-    assert main(["report", str(root)]) == 0
+    assert main(["report", str(root), "--no-figures"]) == 0
     tables = {n: (root / n).read_bytes() for n in ("summary.csv", "episodes.csv")}
     monkeypatch.setattr(plots, "FIGURE_EPISODES", 3)
     seen = []

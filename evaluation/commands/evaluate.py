@@ -21,7 +21,7 @@ from riskmpc.evaluation.commands.options import (
 )
 from riskmpc.evaluation.config.presets import PresetError, RunConfig, load_run_config
 from riskmpc.evaluation.results.store import StoreError
-from riskmpc.evaluation.run.interrupts import exit_code, signal_name
+from riskmpc.evaluation.run.interrupts import exit_code, interrupt_behind, signal_name
 from riskmpc.evaluation.run.logs import LOGGER
 
 EXIT_FAILED_EPISODES = 1
@@ -120,11 +120,15 @@ def run_and_report(command: str, noun: str, args: argparse.Namespace, out: Path,
             raise
         print(f"riskmpc {command}: error: {exc}", file=sys.stderr)
         return None, EXIT_ABORTED
-    except KeyboardInterrupt as exc:
+    except BaseException as exc:  # Ctrl-C or SIGTERM, also one that broke a clean-up
+        interrupt = interrupt_behind(exc)
+        if interrupt is None:
+            raise
         kept = (f"the finished episodes are kept in {out}/: the same command with `--out {out} "
                 f"--resume` completes the {noun}") if (out / marker).exists() else "nothing ran"
-        print(f"riskmpc {command}: interrupted ({signal_name(exc)}); {kept}", file=sys.stderr)
-        return None, exit_code(exc)
+        print(f"riskmpc {command}: interrupted ({signal_name(interrupt)}); {kept}",
+              file=sys.stderr)
+        return None, exit_code(interrupt)
     try:
         print(report())
     except OSError as exc:

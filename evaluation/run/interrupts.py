@@ -33,6 +33,21 @@ def exit_code(exc: KeyboardInterrupt) -> int:
     return 128 + getattr(exc, "signum", signal.SIGINT)
 
 
+def interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The ``KeyboardInterrupt`` that ``exc`` is, or that it was raised while handling (its
+    ``__context__`` chain): a signal that came inside a ``with`` block whose clean-up then
+    failed (a ZIP archive closed while a member was being written raises ``ValueError``)
+    is still the signal. None if there is none."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt):
+            return current
+        seen.add(id(current))
+        current = current.__context__
+    return None
+
+
 def signal_name(exc: KeyboardInterrupt) -> str:
     """``SIGINT`` or ``SIGTERM``."""
     return signal.Signals(getattr(exc, "signum", signal.SIGINT)).name
