@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from riskmpc.agents.mpc.peer_casadi import HESSIANS, RiskAverseIpoptMPC
+from riskmpc.agents.registry import config_keys
 from riskmpc.evaluation.analysis.summary import metric_values, paired_tests, summarise
 from riskmpc.evaluation.config.presets import RunConfig, load_run_config
 from riskmpc.evaluation.report.report import format_table
@@ -42,16 +43,16 @@ METRICS = ("total_cost", "tracking_error", "violations", "success", "solver_fail
 
 
 def paired_config(preset: str, episodes: int, seed: int, theta: str, hessian: str) -> RunConfig:
-    """The preset's run with both agents on the ``risk-averse`` config (the peer without the
-    L-BFGS-B keys it refuses, with IPOPT's ``hessian``); ``theta`` "prior" draws the true
-    theta per episode."""
+    """The preset's run with both agents on the ``risk-averse`` config (the peer with the keys
+    it takes, :func:`~riskmpc.agents.registry.config_keys`, and IPOPT's ``hessian``);
+    ``theta`` "prior" draws the true theta per episode."""
     config, _ = load_run_config(preset, agents=list(AGENTS), episodes=episodes, seed=seed)
     ours = dict(config.agent_configs.get(AGENTS[0], {}))
+    peer_keys = config_keys(RiskAverseIpoptMPC) or set()
     env = dataclasses.replace(config.env, params=None) if theta == "prior" else config.env
     return dataclasses.replace(config, env=env, agent_configs={
         AGENTS[0]: ours,
-        AGENTS[1]: {**{k: v for k, v in ours.items() if k not in RiskAverseIpoptMPC.ignored_keys},
-                    "ipopt_hessian": hessian}})
+        AGENTS[1]: {**{k: v for k, v in ours.items() if k in peer_keys}, "ipopt_hessian": hessian}})
 
 
 def summary(records: list[dict[str, Any]], act_times: dict[str, list[float]], dt: float) -> dict:
