@@ -56,7 +56,7 @@ from pathlib import Path
 from riskmpc.agents.rl import archive_bombs
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout: its tests
-from tests.helpers import install_distribution, npy_bytes  # noqa: E402
+from tests.helpers import HOSTILE_MODULES, HOSTILE_PLUGINS, install_distribution, npy_bytes  # noqa: E402
 
 TINY = 'episodes = 3\nmax_steps = 5\nagents = ["random"]\n'
 LINE = "{case:44s} exit {code:>3} (want {want:>3}), {lines} line(s){tb}: {last}"
@@ -289,23 +289,9 @@ class Agent(BaseAgent):
     def _act(self, observation):
         return FORCE
 '''
-#: hostile plug-ins (entry point -> module:attr, module -> source), as ``test_crash`` has them
-PLUGINS = {"exit-import": "p_exit_import:A", "kbd-import": "p_kbd_import:A",
-           "exit-build": "p_hostile:ExitsWhenBuilt", "kbd-act": "p_hostile:InterruptsInAct"}
-PLUGIN_MODULES = {"p_exit_import": "import os\nos._exit(7)\n",
-                  "p_kbd_import": "raise KeyboardInterrupt\n",
-                  "p_hostile": EDITABLE.format(force=0.0) + '''
-
-class ExitsWhenBuilt(Agent):
-    def __init__(self, model, **config):
-        import os
-        os._exit(5)
-
-
-class InterruptsInAct(Agent):
-    def _act(self, observation):
-        raise KeyboardInterrupt
-''', "p_zero": EDITABLE.format(force=0.0)}
+#: hostile plug-ins (``tests/helpers.py``) and the agent that pushes with 0 N beside them
+PLUGINS = HOSTILE_PLUGINS
+PLUGIN_MODULES = {**HOSTILE_MODULES, "p_zero": EDITABLE.format(force=0.0)}
 #: why each hostile plug-in's episodes fail
 PLUGIN_REASONS = {
     "exit-import": "the process ended (exit code 7) while importing p_exit_import:A",

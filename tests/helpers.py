@@ -77,6 +77,27 @@ class ZeroForce(BaseAgent):
 '''
 
 
+#: plug-ins that end their process (``os._exit``) or raise ``KeyboardInterrupt`` when
+#: imported, built or acting (entry point -> ``module:attr``; ``test_crash`` and
+#: ``benchmarks/stress_inputs.py``), with their modules' sources
+HOSTILE_PLUGINS = {"exit-import": "p_exit_import:A", "kbd-import": "p_kbd_import:A",
+                   "exit-build": "p_hostile:ExitsWhenBuilt", "kbd-act": "p_hostile:InterruptsInAct"}
+HOSTILE_MODULES = {"p_exit_import": "import os\nos._exit(7)\n",
+                   "p_kbd_import": "raise KeyboardInterrupt\n",
+                   "p_hostile": GOOD + '''
+
+class ExitsWhenBuilt(ZeroForce):
+    def __init__(self, model, **config):
+        import os
+        os._exit(5)
+
+
+class InterruptsInAct(ZeroForce):
+    def _act(self, observation):
+        raise KeyboardInterrupt
+'''}
+
+
 def comparable(store):
     """Records and trajectories without wall-clock fields: what must be bit-identical."""
     out = {}

@@ -20,7 +20,15 @@ import pytest
 
 from riskmpc.evaluation.cli import main
 
-from .helpers import CRASHING_AGENTS, TEST_AGENTS, TESTS, install_distribution, wait_for_lines
+from .helpers import (
+    CRASHING_AGENTS,
+    HOSTILE_MODULES,
+    HOSTILE_PLUGINS,
+    TEST_AGENTS,
+    TESTS,
+    install_distribution,
+    wait_for_lines,
+)
 
 TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
 
@@ -119,31 +127,9 @@ def test_system_exit_at_import_fails_the_plugin_alone(site):
     assert recs["zero", 0]["status"] == "ok"
 
 
-#: plug-ins that end their process (``os._exit``) or raise ``KeyboardInterrupt`` when
-#: imported, built or acting
-HOSTILE = {"p_exit_import": "import os\nos._exit(7)\n",
-           "p_kbd_import": "raise KeyboardInterrupt\n",
-           "p_hostile": """
-import os
-from test_harness_agents import ZeroForce
-
-class ExitsWhenBuilt(ZeroForce):
-    def __init__(self, model, **config):
-        os._exit(5)
-
-class InterruptsInAct(ZeroForce):
-    def _act(self, observation):
-        raise KeyboardInterrupt
-"""}
-
-
 @pytest.fixture()
 def hostile_site(site):
-    install_distribution(site, "riskmpc-hostile", {"exit-import": "p_exit_import:A",
-                                                   "kbd-import": "p_kbd_import:A",
-                                                   "exit-build": "p_hostile:ExitsWhenBuilt",
-                                                   "kbd-act": "p_hostile:InterruptsInAct"},
-                         HOSTILE)
+    install_distribution(site, "riskmpc-hostile", HOSTILE_PLUGINS, HOSTILE_MODULES)
     (site / "riskmpc_exits_on_import-0.0.dist-info" / "entry_points.txt").unlink()  # its name
     return site
 

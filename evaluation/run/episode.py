@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 import riskmpc.envs  # noqa: F401  (registers the environment in this process)
 from riskmpc.agents.base import Agent
 from riskmpc.agents.diagnostics import AgentTraits, Diagnostics
-from riskmpc.agents.registry import agent_target, agent_traits, is_builtin, is_interrupt
+from riskmpc.agents.registry import agent_traits, is_interrupt
 from riskmpc.envs import ENV_ID, HiddenCartPoleEnv
 from riskmpc.evaluation.analysis.metrics import episode_metrics
 from riskmpc.evaluation.config.agent_builder import agent_class, build_agent
@@ -191,9 +191,8 @@ def failed_outcome(task: Task, error: str) -> Outcome:
     ``oracle`` is set as :func:`run_task` sets it, if the agent's class loads here."""
     start = time.perf_counter()
     record, _, _, _ = _start(task)
-    try:
-        if is_builtin(agent_target(task.agent_class)):  # a plug-in is not imported here
-            record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
+    try:  # a plug-in's module is loaded here already, or probed first (the registry)
+        record["oracle"] = agent_traits(agent_class(task.agent_class)).requires_true_params
     except Exception:  # the class loaded in the worker; here it need not
         pass
     return _failed(record, error, None, start)
