@@ -7,14 +7,17 @@ addopts) every worker of the run uses the same folder, which the pytest process 
 started them removes at the end.
 
 The kernels are compiled once, by a warm-up process the session starts at once
-(:func:`riskmpc.evaluation.run.warmup.warm_kernels`, into that folder), while the tests
-that compile nothing run beside it: a test waits for the warm-up (:func:`session_kernels`)
-when it first calls a kernel numba has not loaded (the hook on numba's
-``Dispatcher.compile`` below), and before it starts if its module runs riskmpc in other
-processes (subprocesses, process pools), which would compile on their own; a module
-marked ``pytestmark = pytest.mark.in_process`` runs everything in the test's process
-and starts at once. A test marked ``own_numba_cache`` (the cold-versus-warm
-reproducibility test: its runs compile into an empty folder of their own) never waits.
+(:func:`riskmpc.evaluation.run.warmup.warm_kernels`, into that folder, run by
+``tests/numba_warm_up.py``), while the tests run beside it. Every process of the session
+compiles under one lock per kernel (:func:`tests.numba_warm_up.compile_once`): a test
+that calls a kernel nobody has compiled yet compiles it itself (on the other core), one
+that calls a kernel the warm-up is compiling waits for it and loads it from the cache.
+A test whose module runs riskmpc in other processes (subprocesses, process pools), which
+would compile on their own, waits for the whole warm-up before it starts
+(:func:`session_kernels`); a module marked ``pytestmark = pytest.mark.in_process`` runs
+everything in the test's process and starts at once. A test marked ``own_numba_cache``
+(the cold-versus-warm reproducibility test: its runs compile into an empty folder of
+their own) never waits.
 """
 
 from __future__ import annotations
@@ -50,102 +53,90 @@ assert "numba" not in sys.modules, "numba was imported before the session's cach
 SESSION_CACHE, _MADE_HERE = _session_cache()
 os.environ["NUMBA_CACHE_DIR"] = str(SESSION_CACHE)
 
-from numba.core import dispatcher as _numba_dispatcher  # noqa: E402
-from numba.core import sigutils  # noqa: E402
-from numba.core.compiler_lock import global_compiler_lock  # noqa: E402
-
 from .helpers import EVALUATE, TINY_RUN  # noqa: E402  (imports riskmpc, hence numba)
+from .numba_warm_up import compile_once  # noqa: E402
 
-#: what the warm-up process writes when it is done: the kernels it did not reach (JSON)
-_DONE = SESSION_CACHE / "warm-kernels.json"
-#: its pid (a worker checks that it still runs while it waits)
+#: the two warm-up processes: the order each compiles in (``tests/numba_warm_up.py``)
+_ORDERS = ("agents-first", "estimators-first")
+#: what each writes when it is done: the kernels nobody compiled (JSON)
+_DONE = [SESSION_CACHE / f"warm-kernels-{order}.json" for order in _ORDERS]
+#: their pids (a worker checks that they still run while it waits)
 _PID = SESSION_CACHE / "warm-kernels.pid"
-_WARM_UP = """
-import json, os, sys
-from riskmpc.evaluation.run.warmup import warm_kernels
-done = sys.argv[1]
-with open(done + ".tmp", "w") as f:
-    json.dump(warm_kernels(), f)
-os.replace(done + ".tmp", done)
-"""
+#: the compile locks of the session's processes (``tests/numba_warm_up.py``)
+_LOCKS = SESSION_CACHE / "compile-locks"
+_LOCKS.mkdir(exist_ok=True)
 
 
-def _start_warm_up() -> subprocess.Popen | None:
-    """The warm-up process, started by the process that made the session's folder."""
+def _start_warm_up() -> list[subprocess.Popen]:
+    """The warm-up processes, started by the process that made the session's folder."""
     if not _MADE_HERE:
-        return None
-    proc = subprocess.Popen([sys.executable, "-c", _WARM_UP, str(_DONE)],
-                            stderr=open(SESSION_CACHE / "warm-kernels.err", "wb"))
-    _PID.write_text(str(proc.pid))
-    return proc
+        return []
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.numba_warm_up", str(done),
+                               str(_LOCKS), order], cwd=Path(__file__).resolve().parents[1],
+                              stderr=open(done.with_suffix(".err"), "wb"))
+             for order, done in zip(_ORDERS, _DONE, strict=True)]
+    _PID.write_text(" ".join(str(p.pid) for p in procs))
+    return procs
 
 
 _WARMING = _start_warm_up()
-if not _MADE_HERE:  # a worker: the warm-up (the session's critical path) gets the CPU first
-    os.nice(10)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """A worker, done collecting, yields the CPU to the warm-up (the session's critical
+    path): nice 10 from here (collecting first at the same priority: a worker that
+    collects late starts every test late)."""
+    if not _MADE_HERE:
+        os.nice(10)
 
 
 def _check_warm_up() -> None:
-    """Stop the session if the warm-up process ended without finishing."""
-    pid = int(_PID.read_text())
-    try:
-        os.kill(pid, 0)
-        stat = Path(f"/proc/{pid}/stat")  # ended but not yet reaped by its parent: "Z"
-        ended = stat.exists() and stat.read_text().rpartition(")")[2].split()[0] == "Z"
-    except (ProcessLookupError, FileNotFoundError):
-        ended = True
-    if ended:
-        if not _DONE.exists():
-            err = (SESSION_CACHE / "warm-kernels.err").read_text(errors="replace")
-            pytest.exit(f"the numba warm-up process failed: {err[-2000:]}", returncode=3)
+    """Stop the session if a warm-up process ended without finishing."""
+    for pid, done in zip(map(int, _PID.read_text().split()), _DONE, strict=True):
+        try:
+            os.kill(pid, 0)
+            stat = Path(f"/proc/{pid}/stat")  # ended but not yet reaped by its parent: "Z"
+            ended = stat.exists() and stat.read_text().rpartition(")")[2].split()[0] == "Z"
+        except (ProcessLookupError, FileNotFoundError):
+            ended = True
+        if ended and not done.exists():
+            err = done.with_suffix(".err").read_text(errors="replace")
+            pytest.exit(f"a numba warm-up process failed: {err[-2000:]}", returncode=3)
 
 
 def _wait_for_warm_up() -> list[str]:
-    """Block until the warm-up process is done; its unreached kernels."""
-    while not _DONE.exists():
+    """Block until the warm-up processes are done; the kernels none of them reached."""
+    while not all(done.exists() for done in _DONE):
         _check_warm_up()
         time.sleep(0.1)
-    return json.loads(_DONE.read_text())
+    unreached = [set(json.loads(done.read_text())) for done in _DONE]
+    return sorted(set.intersection(*unreached))
 
 
-_compile = _numba_dispatcher.Dispatcher.compile
-
-
-def _compile_after_the_warm_up(self, sig):  # type: ignore[no-untyped-def]
-    """numba's ``Dispatcher.compile``; while the session's warm-up runs, a kernel that is
-    not in the cache yet waits for it (then loads from the cache what it compiled)."""
-    args, _ = sigutils.normalize_signature(sig)
-    while not _DONE.exists():  # until the warm-up has cached this kernel, or is done
-        with global_compiler_lock:
-            if (tuple(args) in self.overloads
-                    or self._cache.load_overload(sig, self.targetctx) is not None):
-                break
-        _check_warm_up()
-        time.sleep(0.2)
-    return _compile(self, sig)
-
-
-_numba_dispatcher.Dispatcher.compile = _compile_after_the_warm_up
+compile_once(_LOCKS, _check_warm_up)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The process that made the session's folder removes it (its workers end first),
     the warm-up process ended."""
-    if _WARMING is not None and _WARMING.poll() is None:
-        _WARMING.kill()
-        _WARMING.wait()
+    for proc in _WARMING:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     if _MADE_HERE:
         shutil.rmtree(SESSION_CACHE, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The tests with a numba cache of their own first, then those marked ``in_process``
-    (they run while the warm-up compiles), then the rest (a stable sort: each group keeps
-    its order)."""
+    """The tests with a numba cache of their own first, then those marked ``toy_agents``
+    (they need only the env's kernels, which the warm-up compiles first), then those
+    marked ``in_process`` (they run while the warm-up compiles the rest), then the others
+    (a stable sort: each group keeps its order)."""
     def group(item: pytest.Item) -> int:
-        if item.get_closest_marker("own_numba_cache") is not None:
-            return 0
-        return 1 if item.get_closest_marker("in_process") is not None else 2
+        for rank, marker in enumerate(("own_numba_cache", "toy_agents", "in_process")):
+            if item.get_closest_marker(marker) is not None:
+                return rank
+        return 3
 
     items.sort(key=group)
 
@@ -158,13 +149,32 @@ def session_kernels() -> list[str]:
     return _wait_for_warm_up()
 
 
+@pytest.fixture(scope="session")
+def env_kernels() -> None:
+    """The kernels of the registered environment's step in the session's cache: this
+    process steps it once (compiling them under the session's locks, or loading them)."""
+    import gymnasium as gym
+
+    import riskmpc.envs  # noqa: F401  (registers the environment)
+
+    env = gym.make("riskmpc/HiddenCartPole-v0")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    env.close()
+
+
 @pytest.fixture(autouse=True)
 def compiled_kernels(request: pytest.FixtureRequest) -> None:
-    """:func:`session_kernels` before every test that may run riskmpc in another process:
-    all but those marked ``own_numba_cache`` or ``in_process``."""
-    if (request.node.get_closest_marker("own_numba_cache") is None
-            and request.node.get_closest_marker("in_process") is None):
-        request.getfixturevalue("session_kernels")
+    """Before every test that may run riskmpc in another process (all but those marked
+    ``own_numba_cache`` or ``in_process``): :func:`env_kernels` for a module marked
+    ``toy_agents`` (its runs use only agents that call no kernel of riskmpc's agents:
+    ``random`` and the tests' own), else :func:`session_kernels`. A kernel a process
+    then lacks is compiled by that process, beside the warm-up: slower, never wrong."""
+    node = request.node
+    if node.get_closest_marker("own_numba_cache") or node.get_closest_marker("in_process"):
+        return
+    request.getfixturevalue("env_kernels" if node.get_closest_marker("toy_agents")
+                            else "session_kernels")
 
 
 @pytest.fixture()

@@ -14,6 +14,8 @@ from riskmpc.evaluation.cli import main
 
 from .helpers import TEST_AGENTS, TESTS, install_distribution
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 TINY = 'episodes = 2\nmax_steps = 20\nagents = ["random"]\n'
 
 

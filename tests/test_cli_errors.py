@@ -13,6 +13,8 @@ from riskmpc.evaluation.cli import main
 
 from .helpers import EVALUATE, GOOD, install_distribution
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 
 def test_dask_backend_without_the_cluster_extra_is_one_line_and_exit_2(tmp_path, monkeypatch,
                                                                         capsys):

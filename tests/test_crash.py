@@ -30,6 +30,8 @@ from .helpers import (
     wait_for_lines,
 )
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
 
 

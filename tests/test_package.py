@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

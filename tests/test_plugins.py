@@ -13,6 +13,8 @@ import pytest
 
 from .helpers import GOOD, install_distribution
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 BROKEN = "raise ImportError('this plug-in needs a package that is not installed')\n"
 TINY = 'episodes = 2\nmax_steps = 10\n[env]\nparams = "prior"\n'
 

@@ -12,6 +12,8 @@ import pytest
 
 import riskmpc.envs
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 pytest.importorskip("pygame")
 
 

@@ -70,6 +70,33 @@ def test_median_interval_is_the_sign_test_interval():
     assert math.isnan(median_interval(np.arange(5.0)).low)  # n < 6: no 95% interval
 
 
+def test_the_interval_and_test_shortcuts_give_scipy_s_numbers_bit_for_bit():
+    """Wilson, the sign-test interval and the signed-rank normal approximation are computed
+    without scipy.stats (its import, and its per-call cost in the claims' bootstrap);
+    they equal SciPy's, ties and zeros included."""
+    from scipy import stats
+
+    from riskmpc.evaluation.analysis.statistics import LEVEL, mean_interval, signed_rank
+
+    for n in (1, 2, 7, 40, 333):
+        for k in sorted({0, 1, n // 3, n - 1, n}):
+            ci = stats.binomtest(k, n).proportion_ci(confidence_level=LEVEL, method="wilson")
+            got = mean_interval([1.0] * k + [0.0] * (n - k), "fraction", 0.0, 1.0)
+            assert (got.low, got.high) == (float(ci.low), float(ci.high)), (k, n)
+    for n in (6, 9, 50, 201):
+        j = int(stats.binom.ppf((1 - LEVEL) / 2, n, 0.5))
+        j -= int(stats.binom.cdf(j, n, 0.5) > (1 - LEVEL) / 2)
+        d = np.arange(float(n))
+        assert (median_interval(d).low, median_interval(d).high) == (d[j], d[n - 1 - j])
+    rng = np.random.default_rng(5)
+    for d in (rng.normal(size=30), rng.integers(-3, 4, 25).astype(float),
+              np.round(rng.normal(size=60), 1), np.r_[np.zeros(4), 1.0, 2.0, 2.0, -1.0]):
+        for alternative in ("two-sided", "less", "greater"):
+            want = stats.wilcoxon(d, alternative=alternative, method="asymptotic")
+            got = signed_rank(d, alternative, method="approx")
+            assert (got.statistic, got.p_value) == (float(want.statistic), float(want.pvalue))
+
+
 def test_holm_against_a_hand_computed_example():
     # sorted: 0.005*4 = 0.02, 0.01*3 = 0.03, 0.03*2 = 0.06, max(0.04*1, 0.06) = 0.06
     assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])

@@ -17,6 +17,8 @@ from riskmpc.evaluation.results import provenance
 
 from .helpers import EVALUATE, GOOD, TINY_RUN
 
+pytestmark = pytest.mark.toy_agents  # its runs use toy agents only (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -71,10 +71,18 @@ def mean_interval(x: ArrayLike, kind: str, low: float = 0.0, high: float = math.
 
 
 def _wilson(k: int, n: int) -> tuple[float, float]:
-    from scipy.stats import binomtest
+    """The Wilson score interval of k successes in n trials, without continuity correction:
+    SciPy's ``binomtest(k, n).proportion_ci(method="wilson")`` (Newcombe 1998, the same
+    operations in the same order, hence the same bits), without importing ``scipy.stats``
+    (about 0.6 s per process)."""
+    from scipy.special import ndtri
 
-    ci = binomtest(k, n).proportion_ci(confidence_level=LEVEL, method="wilson")
-    return float(ci.low), float(ci.high)
+    p = k / n
+    z = float(ndtri(0.5 + 0.5 * LEVEL))
+    denom = 2 * (n + z**2)
+    center = (2 * n * p + z**2) / denom
+    delta = z / denom * math.sqrt(4 * n * p * (1 - p) + z**2)
+    return (0.0 if k == 0 else center - delta), (1.0 if k == n else center + delta)
 
 
 def _t_interval(x: np.ndarray) -> tuple[float, float]:
@@ -106,13 +114,13 @@ def median_interval(d: ArrayLike) -> Interval:
     """Distribution-free 95% interval of the median of ``d``: ``[d_(j), d_(n+1-j)]`` of the
     sorted values with the largest j such that P(Binomial(n, 1/2) <= j - 1) <= 2.5%
     (coverage >= 95% for any continuous distribution; none for n < 6)."""
-    from scipy.stats import binom
+    from scipy.special import bdtr  # the binomial cdf (scipy.stats.binom.cdf computes it)
 
     d = np.sort(np.asarray(d, dtype=float))
     n = d.size
-    j = int(binom.ppf((1 - LEVEL) / 2, n, 0.5)) if n else 0  # smallest j: cdf(j) >= 2.5%
-    if n and binom.cdf(j, n, 0.5) > (1 - LEVEL) / 2:
-        j -= 1  # now P(Bin <= j) <= 2.5%: the interval is [d_(j+1), d_(n-j)] (1-based)
+    # the largest j with P(Bin <= j) <= 2.5% (the cdf increases strictly): the interval is
+    # [d_(j+1), d_(n-j)] (1-based); -1 when even P(Bin = 0) is above 2.5%
+    j = int(np.count_nonzero(bdtr(np.arange(n + 1), n, 0.5) <= (1 - LEVEL) / 2)) - 1
     if j < 0:
         return NO_INTERVAL
     return Interval(float(d[j]), float(d[n - 1 - j]), "order statistics")
@@ -137,12 +145,45 @@ def signed_rank(d: ArrayLike, alternative: str = "two-sided", method: str = "aut
         return TestResult(None, None, f"not run: {d.size} paired episodes, need >= {MIN_PAIRS}")
     if np.all(d == 0):
         return TestResult(None, None, "not run: identical on every episode")
+    if method == "approx":
+        return _signed_rank_normal(d, alternative)
     from scipy import stats
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # ties and zeros: scipy falls back to the normal approx.
         res = stats.wilcoxon(d, alternative=alternative, method=method)
     return TestResult(float(res.statistic), float(res.pvalue))
+
+
+def _signed_rank_normal(d: np.ndarray, alternative: str) -> TestResult:
+    """The signed-rank test's normal approximation without continuity correction, zeros
+    dropped, ties by average ranks with the variance's tie correction: SciPy's
+    ``wilcoxon(d, method="asymptotic")`` (the same operations in the same order, hence the
+    same bits) at a fraction of its cost per call (the claims' bootstrap runs it thousands
+    of times). The ranks and their sums are exact in floating point (halves of integers)."""
+    from scipy.special import ndtr
+
+    a = np.sort(np.abs(d[d != 0]))
+    count = float(a.size)
+    starts = np.flatnonzero(np.r_[True, a[1:] != a[:-1]])
+    ties = np.diff(np.r_[starts, a.size]).astype(float)  # the sizes of the groups of equal |d|
+    average = np.repeat(starts + 1 + (ties - 1) / 2, ties.astype(int))  # the ranks of a
+    ranks = np.empty_like(average)
+    order = np.argsort(np.abs(d[d != 0]), kind="stable")
+    ranks[order] = average
+    positive = d[d != 0] > 0
+    r_plus, r_minus = float(ranks[positive].sum()), float(ranks[~positive].sum())
+    mean = count * (count + 1.0) * 0.25
+    var = count * (count + 1.0) * (2.0 * count + 1.0)
+    se = math.sqrt((var - float(np.sum(ties**3 - ties)) / 2) / 24)
+    z = (r_plus - mean) / se
+    if alternative == "less":
+        p = float(ndtr(z))
+    elif alternative == "greater":
+        p = float(ndtr(-z))
+    else:
+        p = 2 * float(ndtr(-abs(z)))
+    return TestResult(min(r_plus, r_minus) if alternative == "two-sided" else r_plus, p)
 
 
 def spread_greater_paired(x: ArrayLike, y: ArrayLike, method: str = "auto") -> TestResult:

@@ -42,6 +42,7 @@ import re
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -186,13 +187,20 @@ def _code_files(top: str) -> tuple[Path, ...]:
     return tuple(sorted(files))
 
 
+@functools.cache
+def _distributions() -> Mapping[str, list[str]]:
+    """``importlib.metadata.packages_distributions()``, read once per process (it reads the
+    metadata of every installed distribution: about 0.4 s, and a sweep asks per cell)."""
+    return metadata.packages_distributions()
+
+
 def agent_source(cls: type) -> dict[str, Any]:
     """The code agent class ``cls`` runs: its module, the count and sha256 of the ``.py``
     files of its top-level package (:func:`_code_files`), and the distribution that
     installed it ("name version", or None)."""
     top = cls.__module__.split(".")[0]
     files = _code_files(top)
-    dists = metadata.packages_distributions().get(top) or []
+    dists = _distributions().get(top) or []
     dist = None
     if dists:
         try:

@@ -37,7 +37,8 @@ import os
 import pickle
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -96,29 +97,39 @@ class _Enough(Exception):
     """Ends a warm-up episode once its steps compile nothing more."""
 
 
+def _each_agent(tasks: list[Task], use: Callable[[Task, Any, Any, Agent], None]) -> None:
+    """``use(task, env, observation, agent)`` for each task whose agent class is riskmpc's
+    own (:func:`~riskmpc.agents.registry.is_builtin`: a plug-in's code runs only in its
+    episodes), with the task's env at its episode's start and the agent built; an agent
+    that fails, and every exception out of ``use``, even SystemExit, is skipped (the agent
+    fails in its own episodes)."""
+    for task in tasks:
+        try:
+            if not is_builtin(agent_target(task.agent_class)):
+                continue
+            env, obs, theta, _ = start_episode(task)
+            use(task, env, obs, build_task_agent(task, env.unwrapped.model, theta))  # type: ignore[attr-defined]
+        except BaseException:
+            continue
+
+
 def warm_up(tasks: list[Task], quiet: bool = False) -> None:
     """Run the agent of each task (the run's config and env, its episode's start) in the
     episode loop for :data:`WARMUP_STEPS` steps, or a whole episode when they compile,
-    untimed and discarded, inside :func:`compile_notice`. Only riskmpc's own agent classes
-    are warmed up (:func:`~riskmpc.agents.registry.is_builtin`): a plug-in's code runs only
-    in its episodes. An agent that fails is skipped (it fails in its own episodes)."""
+    untimed and discarded, inside :func:`compile_notice`, riskmpc's own agents only
+    (:func:`_each_agent`)."""
     with compile_notice(quiet) as clock:
-        for task in tasks:
-            try:
-                if not is_builtin(agent_target(task.agent_class)):
-                    continue
-                env, obs, theta, _ = start_episode(task)
-                agent = build_task_agent(task, env.unwrapped.model, theta)  # type: ignore[attr-defined]
-                before = clock.compiles
+        def episode(task: Task, env: Any, obs: Any, agent: Agent) -> None:
+            before = clock.compiles
 
-                def enough(step: Step, agent: Agent = agent, before: int = before) -> None:
-                    agent.diagnostics()  # as the recorder reads them (credible regions, ...)
-                    if step.index + 1 >= WARMUP_STEPS and clock.compiles == before:
-                        raise _Enough
+            def enough(step: Step) -> None:
+                agent.diagnostics()  # as the recorder reads them (credible regions, ...)
+                if step.index + 1 >= WARMUP_STEPS and clock.compiles == before:
+                    raise _Enough
 
-                run_episode(env, agent, obs, seed=0, observers=[enough])
-            except BaseException:  # _Enough, an agent's failure, even SystemExit: go on
-                continue
+            run_episode(env, agent, obs, seed=0, observers=[enough])
+
+        _each_agent(tasks, episode)
 
 
 #: The modules that define kernels with :func:`riskmpc.jit.jit` (``tests/test_jit.py``
@@ -136,13 +147,43 @@ WARM_KERNEL_RUNS: tuple[tuple[str, list[str] | None, list[str]], ...] = (
 WARM_KERNEL_STEPS = 40
 
 
-def warm_kernels(quiet: bool = True) -> list[str]:
+def _warm_estimators(tasks: list[Task], quiet: bool) -> None:
+    """Step the estimator of each task's agent (an MPC agent's ``estimator``; others have
+    none) through :data:`WARM_KERNEL_STEPS` transitions of its episode under random
+    forces, with its regions and diagnostics: its kernels compile without the planner's."""
+    def estimate(task: Task, env: Any, obs: Any, agent: Agent) -> None:
+        estimator = getattr(agent, "estimator", None)
+        if estimator is None:
+            return
+        rng = np.random.default_rng(0)
+        estimator.reset(rng)
+        estimator.step(None)
+        space = env.action_space
+        for _ in range(WARM_KERNEL_STEPS):
+            force = rng.uniform(space.low, space.high).astype(space.dtype)
+            nxt, *_ = env.step(force)
+            estimator.step((obs, float(force[0]), nxt))
+            estimator.credible_region()
+            estimator.diagnostics()
+            obs = nxt
+
+    with compile_notice(quiet):
+        _each_agent(tasks, estimate)
+
+
+def warm_kernels(quiet: bool = True, estimators_first: bool = False) -> list[str]:
     """Compile (or load from numba's cache) every kernel of :data:`KERNEL_MODULES` in this
     process: :func:`warm_up` runs the agents of :data:`WARM_KERNEL_RUNS` for episodes of
     :data:`WARM_KERNEL_STEPS` steps, and a 2-env vector env takes 2 steps. Returns
     :func:`riskmpc.jit.uncompiled`, the kernels not reached. Only a compile registers a
     kernel's callees: with a warm cache the kernels called only by other kernels, and those
-    the first steps do not reach, are listed too."""
+    the first steps do not reach, are listed too.
+
+    ``estimators_first``: the vector env first, then the agents' estimators alone
+    (:func:`_warm_estimators`), then the agents in reverse order: the same kernels in an
+    order that starts far from the planner's, for a second process that compiles into
+    the same cache at once under a cross-process lock per kernel (the test session's
+    warm-up: ``tests/numba_warm_up.py``)."""
     for module in KERNEL_MODULES:
         importlib.import_module(module)
     tasks: list[Task] = []
@@ -150,11 +191,20 @@ def warm_kernels(quiet: bool = True) -> list[str]:
         config, _ = load_run_config(preset, agents=agents,
                                     overrides=[*overrides, f"max_steps={WARM_KERNEL_STEPS}"])
         tasks += tasks_for(config, [(a, 0) for a in config.agents])
-    warm_up(tasks, quiet)
-    env = HiddenCartPoleVectorEnv(num_envs=2, max_episode_steps=WARM_KERNEL_STEPS)
-    env.reset(seed=0)
-    for _ in range(2):
-        env.step(np.zeros(2))
+
+    def vector_env() -> None:
+        env = HiddenCartPoleVectorEnv(num_envs=2, max_episode_steps=WARM_KERNEL_STEPS)
+        env.reset(seed=0)
+        for _ in range(2):
+            env.step(np.zeros(2))
+
+    if estimators_first:
+        vector_env()
+        _warm_estimators(tasks, quiet)
+        warm_up(tasks[::-1], quiet)
+    else:
+        warm_up(tasks, quiet)
+        vector_env()
     return jit.uncompiled()
 
 
