@@ -52,6 +52,15 @@ def test_evaluate_then_report_end_to_end(tmp_path, monkeypatch, capsys):
     assert main(["report", str(runs[0]), "--no-figures"]) == 0
     assert "total cost" in capsys.readouterr().out
     assert (runs[0] / "summary.md").is_file()
+    # a folder kept without its results (docs/ keeps only the reports): refused, its
+    # report left as it is
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for name in ("config.json", "summary.md"):
+        (kept / name).write_bytes((runs[0] / name).read_bytes())
+    assert main(["report", str(kept)]) == 2
+    assert f"{kept} holds no results.jsonl: no episode to report" in capsys.readouterr().err
+    assert (kept / "summary.md").read_bytes() == (runs[0] / "summary.md").read_bytes()
     # resume of a finished run runs nothing; a larger --episodes extends it
     assert main(["evaluate", "tiny.toml", "--out", str(runs[0]), "--resume", "--no-figures"]) == 0
     assert "0 episode(s) run, 2 already done" in capsys.readouterr().out

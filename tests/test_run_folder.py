@@ -175,7 +175,8 @@ def test_default_folders_do_not_collide_within_a_second():
 
 
 def test_a_run_killed_before_its_results_file_resumes(run, capsys):
-    (run / "results.jsonl").unlink()  # killed between config.json and results.jsonl
+    for name in ("results.jsonl", "report.md", "summary.md"):  # killed between config.json
+        (run / name).unlink()                                  # and results.jsonl
     assert main(["report", str(run), "--no-figures"]) == 0
     assert resume() == 0
     assert "3 episode(s) run, 0 already done" in capsys.readouterr().out

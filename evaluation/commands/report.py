@@ -32,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report.report import write_report
     from riskmpc.evaluation.results.folder_kind import FolderKindError, check_single_kind
-    from riskmpc.evaluation.results.store import StoreError
+    from riskmpc.evaluation.results.store import CONFIG, RESULTS, StoreError
     from riskmpc.evaluation.run.runner import os_error_message
     from riskmpc.evaluation.studies.sweep_report import is_sweep, write_sweep_report
 
@@ -42,6 +42,11 @@ def run(args: argparse.Namespace) -> int:
         if sweep:
             table = write_sweep_report(args.dir, figures=not args.no_figures)
         else:
+            kept = [n for n in ("report.md", "summary.md") if (args.dir / n).exists()]
+            if kept and (args.dir / CONFIG).exists() and not (args.dir / RESULTS).exists():
+                raise StoreError(f"{args.dir} holds no {RESULTS}: no episode to report, and "
+                                 f"its {kept[0]} is left as it is (a folder kept without its "
+                                 "results is made again by the command in its command.txt)")
             table = write_report(args.dir, figures=not args.no_figures,
                                  warn=lambda note: print(f"warning: {note}", file=sys.stderr))
     except (StoreError, FolderKindError, OSError) as exc:
