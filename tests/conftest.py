@@ -6,18 +6,19 @@ session (its subprocesses inherit it); under pytest-xdist (``-n 2`` in pyproject
 addopts) every worker of the run uses the same folder, which the pytest process that
 started them removes at the end.
 
-The kernels are compiled once, by a warm-up process the session starts at once
-(:func:`riskmpc.evaluation.run.warmup.warm_kernels`, into that folder, run by
-``tests/numba_warm_up.py``), while the tests run beside it. Every process of the session
-compiles under one lock per kernel (:func:`tests.numba_warm_up.compile_once`): a test
-that calls a kernel nobody has compiled yet compiles it itself (on the other core), one
-that calls a kernel the warm-up is compiling waits for it and loads it from the cache.
-A test whose module runs riskmpc in other processes (subprocesses, process pools), which
-would compile on their own, waits for the whole warm-up before it starts
-(:func:`session_kernels`); a module marked ``pytestmark = pytest.mark.in_process`` runs
-everything in the test's process and starts at once. A test marked ``own_numba_cache``
-(the cold-versus-warm reproducibility test: its runs compile into an empty folder of
-their own) never waits.
+The kernels are compiled once, by two warm-up processes the session starts at once
+(:func:`riskmpc.evaluation.run.warmup.warm_kernels` in two orders, into that folder, run
+by ``tests/numba_warm_up.py``), while the tests run beside them. Every process of the
+session compiles under one lock per kernel (:func:`tests.numba_warm_up.compile_once`): a
+test that calls a kernel nobody has compiled yet compiles it itself (on the other core),
+one that calls a kernel another process is compiling waits for it and loads it from the
+cache. A test whose module runs riskmpc in other processes (subprocesses, process pools),
+which would compile on their own, waits for the whole warm-up before it starts
+(:func:`session_kernels`), or only for the env's kernels if the module is marked
+``toy_agents`` (its runs use no agent kernel: :func:`env_kernels`); a module marked
+``pytestmark = pytest.mark.in_process`` runs everything in the test's process and starts
+at once. A test marked ``own_numba_cache`` (the cold-versus-warm reproducibility test: its
+runs compile into an empty folder of their own) never waits.
 """
 
 from __future__ import annotations
