@@ -163,15 +163,15 @@ def _signed_rank_normal(d: np.ndarray, alternative: str) -> TestResult:
     of times). The ranks and their sums are exact in floating point (halves of integers)."""
     from scipy.special import ndtr
 
-    a = np.sort(np.abs(d[d != 0]))
+    nonzero = d[d != 0]
+    order = np.argsort(np.abs(nonzero), kind="stable")
+    a = np.abs(nonzero)[order]  # sorted |d|
     count = float(a.size)
     starts = np.flatnonzero(np.r_[True, a[1:] != a[:-1]])
     ties = np.diff(np.r_[starts, a.size]).astype(float)  # the sizes of the groups of equal |d|
-    average = np.repeat(starts + 1 + (ties - 1) / 2, ties.astype(int))  # the ranks of a
-    ranks = np.empty_like(average)
-    order = np.argsort(np.abs(d[d != 0]), kind="stable")
-    ranks[order] = average
-    positive = d[d != 0] > 0
+    ranks = np.empty(a.size)
+    ranks[order] = np.repeat(starts + 1 + (ties - 1) / 2, ties.astype(int))  # average ranks
+    positive = nonzero > 0
     r_plus, r_minus = float(ranks[positive].sum()), float(ranks[~positive].sum())
     mean = count * (count + 1.0) * 0.25
     var = count * (count + 1.0) * (2.0 * count + 1.0)

@@ -97,8 +97,8 @@ class _Enough(Exception):
     """Ends a warm-up episode once its steps compile nothing more."""
 
 
-def _each_agent(tasks: list[Task], use: Callable[[Task, Any, Any, Agent], None]) -> None:
-    """``use(task, env, observation, agent)`` for each task whose agent class is riskmpc's
+def _each_agent(tasks: list[Task], use: Callable[[Any, Any, Agent], None]) -> None:
+    """``use(env, observation, agent)`` for each task whose agent class is riskmpc's
     own (:func:`~riskmpc.agents.registry.is_builtin`: a plug-in's code runs only in its
     episodes), with the task's env at its episode's start and the agent built; an agent
     that fails, and every exception out of ``use``, even SystemExit, is skipped (the agent
@@ -108,7 +108,7 @@ def _each_agent(tasks: list[Task], use: Callable[[Task, Any, Any, Agent], None])
             if not is_builtin(agent_target(task.agent_class)):
                 continue
             env, obs, theta, _ = start_episode(task)
-            use(task, env, obs, build_task_agent(task, env.unwrapped.model, theta))  # type: ignore[attr-defined]
+            use(env, obs, build_task_agent(task, env.unwrapped.model, theta))  # type: ignore[attr-defined]
         except BaseException:
             continue
 
@@ -119,7 +119,7 @@ def warm_up(tasks: list[Task], quiet: bool = False) -> None:
     untimed and discarded, inside :func:`compile_notice`, riskmpc's own agents only
     (:func:`_each_agent`)."""
     with compile_notice(quiet) as clock:
-        def episode(task: Task, env: Any, obs: Any, agent: Agent) -> None:
+        def episode(env: Any, obs: Any, agent: Agent) -> None:
             before = clock.compiles
 
             def enough(step: Step) -> None:
@@ -151,7 +151,7 @@ def _warm_estimators(tasks: list[Task], quiet: bool) -> None:
     """Step the estimator of each task's agent (an MPC agent's ``estimator``; others have
     none) through :data:`WARM_KERNEL_STEPS` transitions of its episode under random
     forces, with its regions and diagnostics: its kernels compile without the planner's."""
-    def estimate(task: Task, env: Any, obs: Any, agent: Agent) -> None:
+    def estimate(env: Any, obs: Any, agent: Agent) -> None:
         estimator = getattr(agent, "estimator", None)
         if estimator is None:
             return
