@@ -69,90 +69,104 @@ def _acc_partials(a, b, u, s, c, qd, m, l, M, g):
     return a_q, a_qd, a_u, b_q, b_qd, b_u
 
 
-@jit
-def _rk4_forward(x, u, m, l, M, g, dt, stages, k, out):
-    """One RK4 step from ``x (4,)``; keeps the four stage states in ``stages (4, 8)``
-    (columns 4-7: sin q, cos q and the two accelerations of the stage, reused by the
-    adjoint).
+@jit(inline=True)
+def _stage(q, qd, u, m, l, M, g):
+    """One RK4 stage's ``(sin q, cos q, p_ddot, q_ddot)`` at ``(q, q_dot)``."""
+    sq = trig.sin(q)
+    cq = trig.cos(q)
+    pdd, qdd = _acc(u, sq, cq, qd, m, l, M, g)
+    return sq, cq, pdd, qdd
 
-    ``k (4, 4)`` is scratch for the stage rates; the next state goes to ``out (4,)``.
+
+@jit(inline=True)
+def _rk4_forward(xs, i, u, m, l, M, g, dt, stages):
+    """One RK4 step from ``xs[i] (4,)`` into ``xs[i + 1]``; keeps what the adjoint needs of
+    its four stages in ``stages[i] (4, 5)``: q_dot, sin q, cos q and the two accelerations.
+
+    Scalars and indexing only: an array view, or an array passed to a call, in these
+    loops makes numba count references to it atomically, which cost as much as the
+    arithmetic (about half of :func:`plan_costs`' time).
     """
     h = 0.5 * dt
-    for j in range(4):
-        if j == 0:
-            for n in range(4):
-                stages[0, n] = x[n]
-        else:
-            step = dt if j == 3 else h
-            for n in range(4):
-                stages[j, n] = x[n] + step * k[j - 1, n]
-        sq = trig.sin(stages[j, 2])
-        cq = trig.cos(stages[j, 2])
-        stages[j, 4] = sq
-        stages[j, 5] = cq
-        qd = stages[j, 3]
-        pdd, qdd = _acc(u, sq, cq, qd, m, l, M, g)
-        stages[j, 6] = pdd
-        stages[j, 7] = qdd
-        k[j, 0] = stages[j, 1]
-        k[j, 1] = pdd
-        k[j, 2] = qd
-        k[j, 3] = qdd
-    for n in range(4):
-        out[n] = x[n] + dt / 6.0 * (k[0, n] + 2.0 * k[1, n] + 2.0 * k[2, n] + k[3, n])
+    p, pd, q, qd = xs[i, 0], xs[i, 1], xs[i, 2], xs[i, 3]
+    s1, c1, a1, b1 = _stage(q, qd, u, m, l, M, g)
+    pd2, q2, qd2 = pd + h * a1, q + h * qd, qd + h * b1
+    s2, c2, a2, b2 = _stage(q2, qd2, u, m, l, M, g)
+    pd3, q3, qd3 = pd + h * a2, q + h * qd2, qd + h * b2
+    s3, c3, a3, b3 = _stage(q3, qd3, u, m, l, M, g)
+    pd4, q4, qd4 = pd + dt * a3, q + dt * qd3, qd + dt * b3
+    s4, c4, a4, b4 = _stage(q4, qd4, u, m, l, M, g)
+    stages[i, 0, 0], stages[i, 0, 1], stages[i, 0, 2] = qd, s1, c1
+    stages[i, 0, 3], stages[i, 0, 4] = a1, b1
+    stages[i, 1, 0], stages[i, 1, 1], stages[i, 1, 2] = qd2, s2, c2
+    stages[i, 1, 3], stages[i, 1, 4] = a2, b2
+    stages[i, 2, 0], stages[i, 2, 1], stages[i, 2, 2] = qd3, s3, c3
+    stages[i, 2, 3], stages[i, 2, 4] = a3, b3
+    stages[i, 3, 0], stages[i, 3, 1], stages[i, 3, 2] = qd4, s4, c4
+    stages[i, 3, 3], stages[i, 3, 4] = a4, b4
+    xs[i + 1, 0] = p + dt / 6.0 * (pd + 2.0 * pd2 + 2.0 * pd3 + pd4)
+    xs[i + 1, 1] = pd + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    xs[i + 1, 2] = q + dt / 6.0 * (qd + 2.0 * qd2 + 2.0 * qd3 + qd4)
+    xs[i + 1, 3] = qd + dt / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
 
 
-@jit
-def _rk4_backward(xbar, u, m, l, M, g, dt, stages, kbar):
-    """Adjoint of :func:`_rk4_forward`: ``xbar (4,)`` in = dJ/dx_next, out = dJ/dx; returns dJ/du.
-
-    ``kbar (4, 4)`` is scratch for the adjoints of the stage rates.
-    """
+@jit(inline=True)
+def _rk4_backward(x0, x1, x2, x3, u, m, l, M, g, dt, stages, i):
+    """Adjoint of :func:`_rk4_forward` at step ``i``: ``(x0, x1, x2, x3)`` = dJ/dx_next in;
+    returns ``(dJ/du, dJ/dx's p_dot, q and q_dot parts)`` (its p part is ``x0``)."""
     h = 0.5 * dt
-    coef = (dt / 6.0, dt / 3.0, dt / 3.0, dt / 6.0)
-    for j in range(4):
-        for n in range(4):
-            kbar[j, n] = coef[j] * xbar[n]
+    sixth, third = dt / 6.0, dt / 3.0
+    e1, e2, e3 = x1, x2, x3  # the stage rates' adjoints start from dJ/dx_next
     ubar = 0.0
+    add1 = add2 = add3 = 0.0
     for j in range(3, -1, -1):
-        a_q, a_qd, a_u, b_q, b_qd, b_u = _acc_partials(stages[j, 6], stages[j, 7], u,
-                                                       stages[j, 4], stages[j, 5],
-                                                       stages[j, 3], m, l, M, g)
-        v0, v1, v2, v3 = kbar[j, 0], kbar[j, 1], kbar[j, 2], kbar[j, 3]
+        coef = sixth if j == 0 or j == 3 else third
+        v0 = coef * x0
+        if j == 3:
+            v1, v2, v3 = coef * e1, coef * e2, coef * e3
+        else:
+            v1, v2, v3 = coef * e1 + add1, coef * e2 + add2, coef * e3 + add3
+        a_q, a_qd, a_u, b_q, b_qd, b_u = _acc_partials(stages[i, j, 3], stages[i, j, 4], u,
+                                                       stages[i, j, 1], stages[i, j, 2],
+                                                       stages[i, j, 0], m, l, M, g)
         ybar1 = v0
         ybar2 = v1 * a_q + v3 * b_q
         ybar3 = v2 + v1 * a_qd + v3 * b_qd
         ubar += v1 * a_u + v3 * b_u
-        xbar[1] += ybar1
-        xbar[2] += ybar2
-        xbar[3] += ybar3
+        x1 += ybar1
+        x2 += ybar2
+        x3 += ybar3
         if j > 0:
             step = dt if j == 3 else h
-            kbar[j - 1, 1] += step * ybar1
-            kbar[j - 1, 2] += step * ybar2
-            kbar[j - 1, 3] += step * ybar3
-    return ubar
+            add1, add2, add3 = step * ybar1, step * ybar2, step * ybar3
+    return ubar, x1, x2, x3
 
 
 @jit(inline=True)
-def _state_cost(x, w, xbar, diag, a, b):
-    """``a (x - x_ref)^T diag(w[diag:diag+4]) (x - x_ref) + b soft limits``; adds its
-    gradient to ``xbar``."""
+def _state_cost(x0, x1, x2, x3, w0, w1, w2, w3, r0, r1, r2, r3, q_lim, w_lim, p_lim, w_track,
+                a, b):
+    """``a (x - x_ref)^T diag(w) (x - x_ref) + b soft limits`` and its gradient
+    ``(cost, g0, g1, g2, g3)``, each g_n = 0 + the terms in the order they are summed."""
+    d0, d1, d2, d3 = x0 - r0, x1 - r1, x2 - r2, x3 - r3
     cost = 0.0
-    for n in range(4):
-        d = x[n] - w[W_REF + n]
-        cost += a * w[diag + n] * d * d
-        xbar[n] += 2.0 * a * w[diag + n] * d
-    over = abs(x[2]) - w[W_QLIM]
+    cost += a * w0 * d0 * d0
+    cost += a * w1 * d1 * d1
+    cost += a * w2 * d2 * d2
+    cost += a * w3 * d3 * d3
+    g0 = 0.0 + 2.0 * a * w0 * d0
+    g1 = 0.0 + 2.0 * a * w1 * d1
+    g2 = 0.0 + 2.0 * a * w2 * d2
+    g3 = 0.0 + 2.0 * a * w3 * d3
+    over = abs(x2) - q_lim
     if over > 0.0 and b != 0.0:
-        cost += b * w[W_LIM] * over * over
-        xbar[2] += 2.0 * b * w[W_LIM] * over * (1.0 if x[2] > 0.0 else -1.0)
-    if w[W_TRACK] > 0.0 and b != 0.0:
-        off = abs(x[0]) - w[W_PLIM]
+        cost += b * w_lim * over * over
+        g2 += 2.0 * b * w_lim * over * (1.0 if x2 > 0.0 else -1.0)
+    if w_track > 0.0 and b != 0.0:
+        off = abs(x0) - p_lim
         if off > 0.0:
-            cost += b * w[W_TRACK] * off * off
-            xbar[0] += 2.0 * b * w[W_TRACK] * off * (1.0 if x[0] > 0.0 else -1.0)
-    return cost
+            cost += b * w_track * off * off
+            g0 += 2.0 * b * w_track * off * (1.0 if x0 > 0.0 else -1.0)
+    return cost, g0, g1, g2, g3
 
 
 @jit
@@ -175,12 +189,15 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad, scales):
     n_scen = thetas.shape[0]
     want_grad = grad.shape[0] > 0
     M, g, dt = weights[W_CART], weights[W_GRAV], weights[W_DT]
+    q0, q1, q2, q3 = weights[W_Q], weights[W_Q + 1], weights[W_Q + 2], weights[W_Q + 3]
+    f0, f1, f2, f3 = weights[W_QF], weights[W_QF + 1], weights[W_QF + 2], weights[W_QF + 3]
+    r0, r1, r2, r3 = weights[W_REF], weights[W_REF + 1], weights[W_REF + 2], weights[W_REF + 3]
+    q_lim, w_lim, p_lim, w_track = weights[W_QLIM], weights[W_LIM], weights[W_PLIM], weights[W_TRACK]
+    w_r = weights[W_R]
     costs = np.empty(n_scen)
     xs = np.empty((n_steps + 1, 4))
-    stages = np.empty((n_steps, 4, 8))
+    stages = np.empty((n_steps, 4, 5))
     xbar = np.zeros(4)
-    scratch = np.zeros(4)
-    k = np.empty((4, 4))
     for s in range(n_scen):
         m, l = thetas[s, 0], thetas[s, 1]
         a, b = scales[s, 0], scales[s, 1]
@@ -188,39 +205,42 @@ def plan_costs(x0, u, thetas, weights, terminal_p, grad, scales):
             xs[0, n] = x0[n]
         total = 0.0
         for i in range(n_steps):
-            total += (_state_cost(xs[i], weights, scratch, W_Q, a, b)
-                      + a * weights[W_R] * u[i] * u[i])
-            _rk4_forward(xs[i], u[i], m, l, M, g, dt, stages[i], k, xs[i + 1])
+            cost = _state_cost(xs[i, 0], xs[i, 1], xs[i, 2], xs[i, 3], q0, q1, q2, q3,
+                               r0, r1, r2, r3, q_lim, w_lim, p_lim, w_track, a, b)[0]
+            total += cost + a * w_r * u[i] * u[i]
+            _rk4_forward(xs, i, u[i], m, l, M, g, dt, stages)
         # terminal cost and its gradient dV_f/dx_N
-        for n in range(4):
-            xbar[n] = 0.0
-        xn = xs[n_steps]
-        total += _state_cost(xn, weights, xbar, W_QF, a, b)
+        e0, e1, e2, e3 = xs[n_steps, 0], xs[n_steps, 1], xs[n_steps, 2], xs[n_steps, 3]
+        cost, xbar[0], xbar[1], xbar[2], xbar[3] = _state_cost(
+            e0, e1, e2, e3, f0, f1, f2, f3, r0, r1, r2, r3, q_lim, w_lim, p_lim, w_track, a, b)
+        total += cost
         w_e = a * weights[W_ENERGY]
         if w_e > 0.0:
-            e = l * xn[3] * xn[3] / (2.0 * g) - trig.cos(xn[2])
+            e = l * e3 * e3 / (2.0 * g) - trig.cos(e2)
             total += w_e * (e - 1.0) ** 2
-            xbar[2] += 2.0 * w_e * (e - 1.0) * trig.sin(xn[2])
-            xbar[3] += 2.0 * w_e * (e - 1.0) * l * xn[3] / g
+            xbar[2] += 2.0 * w_e * (e - 1.0) * trig.sin(e2)
+            xbar[3] += 2.0 * w_e * (e - 1.0) * l * e3 / g
         for r in range(4):
-            dr = xn[r] - weights[W_REF + r]
+            dr = xs[n_steps, r] - weights[W_REF + r]
             for c in range(4):
                 pab = a * terminal_p[s, r, c]
                 if pab != 0.0:
-                    total += pab * dr * (xn[c] - weights[W_REF + c])
-                    xbar[r] += pab * (xn[c] - weights[W_REF + c])
+                    total += pab * dr * (xs[n_steps, c] - weights[W_REF + c])
+                    xbar[r] += pab * (xs[n_steps, c] - weights[W_REF + c])
                     xbar[c] += pab * dr
         costs[s] = total
         if not want_grad:
             continue
+        b0, b1, b2, b3 = xbar[0], xbar[1], xbar[2], xbar[3]
         for i in range(n_steps - 1, -1, -1):
-            ubar = _rk4_backward(xbar, u[i], m, l, M, g, dt, stages[i], k)
-            for n in range(4):
-                scratch[n] = 0.0
-            _state_cost(xs[i], weights, scratch, W_Q, a, b)
-            for n in range(4):
-                xbar[n] += scratch[n]
-            grad[s, i] = ubar + 2.0 * a * weights[W_R] * u[i]
+            ubar, b1, b2, b3 = _rk4_backward(b0, b1, b2, b3, u[i], m, l, M, g, dt, stages, i)
+            _, g0, g1, g2, g3 = _state_cost(xs[i, 0], xs[i, 1], xs[i, 2], xs[i, 3], q0, q1, q2,
+                                            q3, r0, r1, r2, r3, q_lim, w_lim, p_lim, w_track, a, b)
+            b0 += g0
+            b1 += g1
+            b2 += g2
+            b3 += g3
+            grad[s, i] = ubar + 2.0 * a * w_r * u[i]
     return costs
 
 
@@ -231,13 +251,12 @@ def rollout(x0, u, theta, weights):
         raise ValueError("rollout: x0 must have 4 entries")
     n_steps = u.shape[0]
     xs = np.empty((n_steps + 1, 4))
-    stages = np.empty((4, 8))
-    k = np.empty((4, 4))
+    stages = np.empty((n_steps, 4, 5))
     for n in range(4):
         xs[0, n] = x0[n]
     for i in range(n_steps):
-        _rk4_forward(xs[i], u[i], theta[0], theta[1], weights[W_CART], weights[W_GRAV],
-                     weights[W_DT], stages, k, xs[i + 1])
+        _rk4_forward(xs, i, u[i], theta[0], theta[1], weights[W_CART], weights[W_GRAV],
+                     weights[W_DT], stages)
     return xs
 
 

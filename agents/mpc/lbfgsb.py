@@ -449,11 +449,14 @@ def _subspace(state, xcp, c, free, z):
                 inner[j, col + i] = state.sy[i, j]
             inner[col + i, col + j] = theta * state.ss[min(i, j), max(i, j)]
     rhs = np.zeros(col2)
-    for q in range(n_free):
+    for q in range(n_free):  # inner is symmetric: its upper triangle, mirrored below
         for a in range(col2):
             rhs[a] += rows[q, a] * r[q]
-            for b in range(col2):
+            for b in range(a, col2):
                 inner[a, b] -= rows[q, a] * rows[q, b] / theta
+    for a in range(col2):
+        for b in range(a):
+            inner[a, b] = inner[b, a]
     if not _solve_dense(inner, rhs):
         return False
     d = np.empty(n_free)
