@@ -105,6 +105,14 @@ class GridPosterior:
         self._low, self._high = model.prior_low, model.prior_high
         self._min_width = 1e-9 * (self._high - self._low)
         self._log_volume = math.log(float(np.prod(self._high - self._low)))
+        n = self.n_nodes  # the log quadrature weights per unit cell, on all and every second node
+        trap = np.ones(n)
+        trap[[0, -1]] = 0.5
+        coarse = np.zeros(n)
+        coarse[::2] = 1.0
+        coarse[[0, -1]] = 0.5
+        self._log_trapezoid = _log(np.outer(trap, trap).ravel())
+        self._log_coarse = _log(np.outer(coarse, coarse).ravel())
         self.reset()
 
     # --- state -------------------------------------------------------------------------
@@ -132,14 +140,9 @@ class GridPosterior:
         if k:
             kernels.accumulate_loglik(self._params, self._m, self._l, self._transitions[:k],
                                       self._log_z[:k], self._log_lik, self._slack)
-        trap = np.ones(n)
-        trap[[0, -1]] = 0.5
-        coarse = np.zeros(n)
-        coarse[::2] = 1.0
-        coarse[[0, -1]] = 0.5
         cell = math.log(max(float(np.prod(self._spacing)), 1e-300))
-        self._log_w = _log(np.outer(trap, trap).ravel()) + cell
-        self._log_w2 = _log(np.outer(coarse, coarse).ravel()) + cell + math.log(4.0)
+        self._log_w = self._log_trapezoid + cell
+        self._log_w2 = self._log_coarse + cell + math.log(4.0)
 
     # --- updates -------------------------------------------------------------------------
     def update(self, x_prev: ArrayLike, u_prev: float, x: ArrayLike) -> None:
@@ -275,14 +278,19 @@ class GridPosterior:
         previous box (``A_k`` is a subset of ``A_{k-1}``), unless a node of ``A_k`` lies
         outside it: then the previous box missed part of ``A_{k-1}`` (its set was
         narrower than the node spacing of that grid) and the new box replaces it."""
-        half = 0.5 * self._spacing
-        if (np.any((set_box[:2] <= self.box_low + half) & (self.box_low > self._low))
-                or np.any((set_box[2:] >= self.box_high - half) & (self.box_high < self._high))):
-            return
-        low = np.maximum(set_box[:2] - self._spacing, self._low)
-        high = np.minimum(set_box[2:] + self._spacing, self._high)
-        if np.all(set_box[:2] >= self._box.low) and np.all(set_box[2:] <= self._box.high):
-            low, high = np.maximum(low, self._box.low), np.minimum(high, self._box.high)
+        sb, sp = set_box.tolist(), self._spacing.tolist()  # 2-vectors: Python floats are
+        grid_low, grid_high = self.box_low.tolist(), self.box_high.tolist()  # cheaper
+        prior_low, prior_high = self._low.tolist(), self._high.tolist()
+        for d in range(2):
+            if ((sb[d] <= grid_low[d] + 0.5 * sp[d] and grid_low[d] > prior_low[d])
+                    or (sb[d + 2] >= grid_high[d] - 0.5 * sp[d] and grid_high[d] < prior_high[d])):
+                return
+        low = [max(sb[d] - sp[d], prior_low[d]) for d in range(2)]
+        high = [min(sb[d + 2] + sp[d], prior_high[d]) for d in range(2)]
+        box_low, box_high = self._box.low.tolist(), self._box.high.tolist()
+        if all(sb[d] >= box_low[d] and sb[d + 2] <= box_high[d] for d in range(2)):
+            low = [max(low[d], box_low[d]) for d in range(2)]
+            high = [min(high[d], box_high[d]) for d in range(2)]
         if low[0] <= high[0] and low[1] <= high[1]:
             self._box = BoxRegion._from_box(np.array([low, high]), self.coverage)
 

@@ -63,6 +63,15 @@ def move_params(model: CartPoleModel, shrink: float, floor: NDArray[np.float64])
                      1.0 / model.noise_std ** 2])
 
 
+@jit(inline=True)
+def _residual(x0, x1, x2, x3, u, y0, y1, y2, y3, m, l, dt, cart_mass, gravity, inv_var):
+    """``min(||y - f(x, u, m, l)||^2 / sigma_w^2, D2_CAP)`` (a NaN counts as the cap)."""
+    p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m, l, dt, cart_mass, gravity, trig.sin,
+                                   trig.cos, _accelerations)
+    r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
+    return r if r <= D2_CAP else D2_CAP
+
+
 @jit
 def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
     shrink, fv0, fv1, lo0, lo1, hi0, hi1, dt, cart_mass, gravity, inv_var = params
@@ -95,10 +104,8 @@ def _move_and_residuals(params, particles, weights, copies, z, t, moved, d2):
         m_[i] = moved[i, 0] = _reflect(m, lo0, hi0)
         l_[i] = moved[i, 1] = _reflect(l, lo1, hi1)
     for i in range(n):
-        p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m_[i], l_[i], dt, cart_mass,
-                                       gravity, trig.sin, trig.cos, _accelerations)
-        r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
-        d2[i] = r if r <= D2_CAP else D2_CAP  # also catches NaN
+        d2[i] = _residual(x0, x1, x2, x3, u, y0, y1, y2, y3, m_[i], l_[i], dt, cart_mass,
+                          gravity, inv_var)
     d2_min = d2[0]
     for i in range(1, n):
         d2_min = min(d2_min, d2[i])
@@ -157,11 +164,23 @@ def accumulate_loglik(params, m, l, transitions, log_z, log_lik, slack):
         x0, x1, x2, x3, u, y0, y1, y2, y3 = transitions[j]
         lz = log_z[j]
         for i in range(m.shape[0]):
-            p, pd, q, qd = _rk4_components(x0, x1, x2, x3, u, m[i], l[i], dt, cart_mass,
-                                           gravity, trig.sin, trig.cos, _accelerations)
-            r = ((y0 - p) ** 2 + (y1 - pd) ** 2 + (y2 - q) ** 2 + (y3 - qd) ** 2) * inv_var
-            log_lik[i] -= 0.5 * (r if r <= D2_CAP else D2_CAP)
+            log_lik[i] -= 0.5 * _residual(x0, x1, x2, x3, u, y0, y1, y2, y3, m[i], l[i], dt,
+                                          cart_mass, gravity, inv_var)
             slack[i] = min(slack[i], log_lik[i] - lz)
+
+
+@jit
+def point_ssr(params, m, l, transitions):
+    """``SSR = sum_j d2_j`` of the transitions ``(K, 9)`` at one point ``(m, l)``, as
+    ``-2 log L`` of :func:`accumulate_loglik` (the same sum, the same bits) without its
+    arrays: the misspecification test's per-step bound."""
+    dt, cart_mass, gravity, inv_var = params[7], params[8], params[9], params[10]
+    log_lik = 0.0
+    for j in range(transitions.shape[0]):
+        x0, x1, x2, x3, u, y0, y1, y2, y3 = transitions[j]
+        log_lik -= 0.5 * _residual(x0, x1, x2, x3, u, y0, y1, y2, y3, m, l, dt, cart_mass,
+                                   gravity, inv_var)
+    return -2.0 * log_lik
 
 
 @jit

@@ -112,7 +112,8 @@ class MisspecificationTest:
         if self.n == 0:
             return False
         limit = threshold(self.n, self.alpha)
-        if float(self.ssr(theta_hat)) <= limit:
+        m, l = (float(v) for v in np.asarray(theta_hat, dtype=float).reshape(2))
+        if kernels.point_ssr(self._params, m, l, self._rows[:self.n]) <= limit:
             return False
         return self.fit(low, high)[1] > limit
 

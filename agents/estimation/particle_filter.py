@@ -188,6 +188,7 @@ class ParticleFilter:
         n = self.n_particles
         self._particles = self.model.sample_prior(self._rng, n)
         self._log_weights, self._weights = self._uniform_log_w, self._uniform_w
+        self._mean: NDArray[np.float64] | None = None
         self._copies = self._no_copies
         self._last: FilterStep | None = None
         self._n_updates = 0
@@ -260,6 +261,7 @@ class ParticleFilter:
                 copies[:n_new] = False
             log_w, weights = self._uniform_log_w, self._uniform_w
         self._particles, self._log_weights, self._weights = particles, log_w, weights
+        self._mean = None
         self._copies = copies
         self._n_updates += 1
         self._n_degenerate += int(degenerate)
@@ -299,8 +301,10 @@ class ParticleFilter:
 
     # --- posterior summaries -----------------------------------------------------------
     def mean(self) -> NDArray[np.float64]:
-        """Posterior mean ``(2,)`` [kg, m]."""
-        return kernels.weighted_moments(self._particles, self._weights)[0]
+        """Posterior mean ``(2,)`` [kg, m] (computed once per update)."""
+        if self._mean is None:
+            self._mean = kernels.weighted_moments(self._particles, self._weights)[0]
+        return self._mean.copy()
 
     def covariance(self) -> NDArray[np.float64]:
         """Posterior covariance ``(2, 2)`` [kg^2, kg m; kg m, m^2] of the weighted cloud."""
