@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import math
 from collections.abc import Iterable
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
@@ -225,6 +226,6 @@ def _as_observation(observation: ArrayLike) -> NDArray[np.float64]:
     obs = np.asarray(observation, dtype=float)
     if obs.shape != (4,):
         raise ValueError(f"observation must have shape (4,), got {obs.shape}")
-    if not np.all(np.isfinite(obs)):
+    if not all(map(math.isfinite, obs.tolist())):  # 4 numbers: cheaper than NumPy's reduction
         raise ValueError(f"observation must be finite, got {obs}")
     return obs

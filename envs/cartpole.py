@@ -219,9 +219,10 @@ class HiddenCartPoleEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         obs = np.array(nxt, dtype=np.float64)
         if model.noise_std > 0.0:
             obs = obs + model.noise_std * self.np_random.standard_normal(4)
-        if not np.all(np.isfinite(obs)):  # cannot happen for bounded forces; never hide it
+        state = tuple(obs.tolist())
+        if not all(map(math.isfinite, state)):  # cannot happen for bounded forces; never hide it
             raise FloatingPointError(f"the state became non-finite: {obs}")
-        self._state = tuple(obs.tolist())
+        self._state = state
         self._steps += 1
         angle, off_track = model.violations(self._state[0], self._state[2])
         info = {"stage_cost": float(cost),

@@ -247,7 +247,7 @@ class MPCAgent(BaseAgent):
         result = solver.solve(observation, thetas, aggregator, self._plan, p, guesses, scales,
                               track_start)
         plan = result.plan
-        if result.failed or not np.all(np.isfinite(plan)):
+        if result.failed or not all(map(math.isfinite, plan.tolist())):
             self._failures += 1
             plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
         self._plan = self._warm_start(observation, plan, thetas[:n_warm], solver,
