@@ -128,3 +128,60 @@ def test_a_warm_start_or_guess_of_the_wrong_length_raises():
 def test_aggregator_is_validated_when_built(kind, alpha, message):
     with pytest.raises(ValueError, match=message):
         Aggregator(kind, np.ones(1), alpha=alpha)
+
+
+def _composed_step(solver, x0, thetas, agg, warm, p, gains, n_warm, restarts):
+    """What an MPC agent did before the step was one compiled call: solve, fall back to
+    the warm start (clipped, NaN as 0) on a failure, then the eq. 19 warm start."""
+    from riskmpc.agents.mpc import kernels
+
+    bound = MODEL.force_bound
+    guesses = (np.full(len(warm), bound), np.full(len(warm), -bound)) if restarts else ()
+    result = solver.solve(x0, thetas, agg, warm, p, guesses)
+    plan, failed = result.plan, result.failed or not np.all(np.isfinite(result.plan))
+    if failed:
+        plan = np.nan_to_num(np.clip(warm, -bound, bound))
+    nxt = (np.append(plan[1:], 0.0) if gains is None else
+           kernels.shifted_plan(x0, plan, thetas[:n_warm], solver.weights, gains[:n_warm], bound))
+    return result, plan, failed, nxt
+
+
+@pytest.mark.parametrize("case", ["lqr-one", "energy-five", "restarts", "nan-warm", "nan-cost"])
+def test_the_compiled_step_is_solve_fallback_and_warm_start(case):
+    """``PlanSolver.step`` (one compiled call) gives the bits of the Python composition it
+    replaced: the solve with its restarts, the fallback on a failure, the next warm start."""
+    rng = np.random.default_rng(3)
+    terminal = "lqr" if case == "lqr-one" else "energy"
+    solver = PlanSolver(MODEL, 12, PlanningCost(terminal, 300.0), "suboptimal", 15, None)
+    thetas = THETA if case == "lqr-one" else np.column_stack([rng.uniform(0.05, 0.5, 5),
+                                                              rng.uniform(0.25, 1.0, 5)])
+    agg = (Aggregator("mean", np.ones(1)) if len(thetas) == 1
+           else Aggregator("max", np.full(5, 0.2), smoothing=0.01))
+    if terminal == "lqr":
+        p, gains = lqr_table(MODEL).lookup(thetas)
+    else:
+        p, gains = np.zeros((len(thetas), 4, 4)), None
+    warm = rng.uniform(-5, 5, 12)
+    if case == "nan-warm":
+        warm[3] = math.nan
+    if case == "nan-cost":
+        solver.weights[0] = math.nan
+    x0 = np.array([0.1, -0.2, 2.5, 0.4])
+    restarts = case in ("restarts", "energy-five")
+    result, nxt = solver.step(x0, thetas, agg, warm, p, gains, len(thetas), restarts)
+    ref, plan, failed, ref_next = _composed_step(solver, x0, thetas, agg, warm, p, gains,
+                                                 len(thetas), restarts)
+    assert result.failed == failed == (case.startswith("nan"))
+    np.testing.assert_array_equal(result.plan, plan)
+    np.testing.assert_array_equal(nxt, ref_next)
+    assert (result.iterations, result.evaluations) == (ref.iterations, ref.evaluations)
+    assert math.isnan(result.value) == math.isnan(ref.value)
+    if not failed:
+        assert result.value == ref.value and result.warm_value == ref.warm_value
+
+
+def test_the_compiled_step_refuses_the_anytime_mode():
+    solver = PlanSolver(MODEL, 5, PlanningCost("stage"), "optimal", 20, 0.01)
+    with pytest.raises(ValueError, match="time budget"):
+        solver.step(np.zeros(4), THETA, Aggregator("mean", np.ones(1)), np.zeros(5),
+                    np.zeros((1, 4, 4)), None, 1, False)

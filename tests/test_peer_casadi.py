@@ -120,6 +120,16 @@ def _spy(agent) -> list:
             return _solve(x0, thetas, aggregator, warm, terminal_p, guesses, *rest)
 
         solver.solve = spy
+        if hasattr(solver, "step"):  # our PlanSolver plans in one compiled call
+            step = solver.step
+
+            def step_spy(x0, thetas, aggregator, warm, terminal_p, gains, n_warm, restarts,
+                         *rest, _step=step):
+                seen.append((thetas.copy(), warm.copy(), terminal_p.copy(), 2 if restarts else 0))
+                return _step(x0, thetas, aggregator, warm, terminal_p, gains, n_warm, restarts,
+                             *rest)
+
+            solver.step = step_spy
     return seen
 
 

@@ -35,7 +35,7 @@ from riskmpc.agents.estimation.estimator import Estimator, FilterConfig, Misspec
 from riskmpc.agents.mpc import kernels
 from riskmpc.agents.mpc.aggregation import Aggregator
 from riskmpc.agents.mpc.lqr import LazyLqrTable, LqrTable, lqr_table
-from riskmpc.agents.mpc.solver import POLICIES, Planner, PlanningCost, PlanSolver
+from riskmpc.agents.mpc.solver import POLICIES, Planner, PlanningCost, PlanResult, PlanSolver
 from riskmpc.envs.model import CartPoleModel
 
 TERMINAL_COSTS = ("stage", "energy", "lqr", "hybrid")
@@ -240,18 +240,18 @@ class MPCAgent(BaseAgent):
             p, k = self._lqr_terms(thetas)
         else:
             p, k = np.zeros((len(thetas), 4, 4)), None
-        bound = self.model.force_bound
-        guesses: tuple[NDArray[np.float64], ...] = ()
-        if self.config.restarts and not near:
-            guesses = (np.full(self.config.horizon, bound), np.full(self.config.horizon, -bound))
-        result = solver.solve(observation, thetas, aggregator, self._plan, p, guesses, scales,
-                              track_start)
-        plan = result.plan
-        if result.failed or not all(map(math.isfinite, plan.tolist())):
-            self._failures += 1
-            plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
-        self._plan = self._warm_start(observation, plan, thetas[:n_warm], solver,
-                                      None if k is None else k[:n_warm])
+        restarts = self.config.restarts and not near
+        if isinstance(solver, PlanSolver) and solver.time_budget is None:  # one compiled call
+            result, next_plan = solver.step(observation, thetas, aggregator, self._plan, p, k,
+                                            n_warm, restarts, scales, track_start)
+            plan = result.plan
+            self._failures += int(result.failed)
+        else:  # a drop-in planner (the IPOPT peer), or the anytime mode
+            plan, result = self._solve(solver, observation, thetas, aggregator, p, restarts,
+                                       scales, track_start)
+            next_plan = self._warm_start(observation, plan, thetas[:n_warm], solver,
+                                         None if k is None else k[:n_warm])
+        self._plan = next_plan
         self._previous = (observation, float(np.float32(plan[0])))  # the force as applied
         self._diag = {"solve_time": result.solve_time, "iterations": result.iterations,
                       "evaluations": result.evaluations, "solver_failures": self._failures,
@@ -261,6 +261,25 @@ class MPCAgent(BaseAgent):
                       "scenarios": thetas,
                       "step_time": time.perf_counter() - start}
         return float(plan[0])
+
+    def _solve(self, solver: Planner, x: NDArray[np.float64], thetas: NDArray[np.float64],
+               aggregator: Aggregator, terminal_p: NDArray[np.float64], restarts: bool,
+               scales: NDArray[np.float64] | None,
+               track_start: float | None) -> tuple[NDArray[np.float64], PlanResult]:
+        """``(plan, result)`` of ``solver.solve`` from the warm start (and, with ``restarts``,
+        the constant plans ``+-u_max``); the warm start clipped, NaN as 0, if it failed
+        (counted) (what :meth:`PlanSolver.step` does compiled)."""
+        bound = self.model.force_bound
+        guesses: tuple[NDArray[np.float64], ...] = ()
+        if restarts:
+            guesses = (np.full(self.config.horizon, bound), np.full(self.config.horizon, -bound))
+        result = solver.solve(x, thetas, aggregator, self._plan, terminal_p, guesses, scales,
+                              track_start)
+        plan = result.plan
+        if result.failed or not all(map(math.isfinite, plan.tolist())):
+            self._failures += 1
+            plan = np.nan_to_num(np.clip(self._plan, -bound, bound))
+        return plan, result
 
     def _warm_start(self, x: NDArray[np.float64], plan: NDArray[np.float64],
                     thetas: NDArray[np.float64], solver: Planner,

@@ -833,3 +833,51 @@ def solve_plan(x0, candidates, thetas, weights, terminal_p, scales, kind, probab
     state = start(clipped[best], low, high, problem, memory)
     iterate(state, problem, iterations, maxiter, maxfun, ftol, gtol, maxls)
     return problem, state, values
+
+
+@jit
+def plan_step(x0, warm, thetas, weights, terminal_p, gains, n_warm, scales, kind, probabilities,
+              smoothing, alpha, bound, restarts, memory, maxiter, maxfun, ftol, gtol, maxls):
+    """One MPC agent's planning step in one call: :func:`solve_plan` from the warm start
+    ``warm (N,)`` (and, with ``restarts``, the constant plans ``+-bound`` [N]) to at most
+    ``maxiter`` iterations, the warm start kept if the solve failed, and the next warm start
+    (paper eq. 19: the plan shifted by one step, ending with the LQR law of ``gains (S, 4)``
+    for the first ``n_warm`` scenarios, :func:`kernels.shifted_plan`; with no gains
+    (shape ``(0, 4)``), ending with 0).
+
+    Returns:
+        ``(plan (N,), next_warm (N,), value, warm_value, iterations, evaluations, failed)``:
+        ``failed`` when the warm start's or the solve's objective was not finite or the plan
+        not finite (the plan is then the warm start clipped to the bounds, NaN as 0).
+    """
+    n = warm.shape[0]
+    n_cand = 3 if restarts else 1
+    candidates = np.empty((n_cand, n))
+    for i in range(n):
+        candidates[0, i] = warm[i]
+        if restarts:
+            candidates[1, i] = bound
+            candidates[2, i] = -bound
+    _, state, values = solve_plan(x0, candidates, thetas, weights, terminal_p, scales, kind,
+                                  probabilities, smoothing, alpha, bound, memory, maxiter, maxiter,
+                                  maxfun, ftol, gtol, maxls)
+    warm_value = values[0]
+    value = state.floats[F_BEST]
+    failed = not math.isfinite(warm_value) or state.ints[I_STATUS] == NOT_FINITE
+    if not math.isfinite(value):
+        failed, value = True, warm_value
+    plan = state.best.copy()
+    for i in range(n):
+        failed = failed or not math.isfinite(plan[i])
+    if failed:  # the warm start within the bounds, NaN as 0
+        for i in range(n):
+            plan[i] = 0.0 if math.isnan(warm[i]) else min(max(warm[i], -bound), bound)
+    if gains.shape[0] == 0:
+        next_warm = np.empty(n)
+        for i in range(n - 1):
+            next_warm[i] = plan[i + 1]
+        next_warm[n - 1] = 0.0
+    else:
+        next_warm = kernels.shifted_plan(x0, plan, thetas[:n_warm], weights, gains[:n_warm], bound)
+    return (plan, next_warm, value, warm_value, state.ints[I_ITER], n_cand + state.ints[I_NFEV],
+            failed)

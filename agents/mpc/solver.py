@@ -144,6 +144,8 @@ class PlanSolver:
         self.max_iterations = int(max_iterations)
         self.time_budget = time_budget
         self._no_grad = np.zeros((0, 0))
+        self._no_gains = np.zeros((0, 4))
+        self._plain_scales: dict[int, NDArray[np.float64]] = {}
         self._track = (self.weights[kernels.W_PLIM], self.weights[kernels.W_TRACK])
         self._high = np.full(self.horizon, model.force_bound)  # the plan's bounds [N]
         self._low = -self._high
@@ -168,6 +170,51 @@ class PlanSolver:
         weights[kernels.W_PLIM] = max(float(track_start), 0.0)
         return weights
 
+    def _limits(self) -> tuple[int, int, float, float, int]:
+        """``(maxiter, maxfun, ftol, gtol, maxls)`` of :func:`lbfgsb.iterate` for the policy."""
+        tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
+        return (self.max_iterations, 4 * self.max_iterations + 10, tolerance["ftol"],
+                tolerance["gtol"], MAX_LINE_SEARCH)
+
+    def step(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
+             warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
+             gains: NDArray[np.float64] | None, n_warm: int, restarts: bool,
+             scales: NDArray[np.float64] | None = None,
+             track_start: float | None = None) -> tuple[PlanResult, NDArray[np.float64]]:
+        """An MPC agent's planning step in one compiled call (:func:`lbfgsb.plan_step`):
+        :meth:`solve` from ``warm (N,)`` (and, with ``restarts``, the constant plans
+        ``+-u_max``), the warm start kept (clipped, NaN as 0) if the solve failed, and the
+        next step's warm start (paper eq. 19) from the first ``n_warm`` scenarios and their
+        LQR ``gains (S, 4)`` (None: the shifted plan ends with 0). Without a time budget only
+        (the anytime mode iterates in :meth:`solve`).
+
+        Returns:
+            ``(result, next_warm (N,))``; ``result.failed`` as the agent counts failures.
+        """
+        if self.time_budget is not None:
+            raise ValueError("PlanSolver.step plans without a time budget; use solve()")
+        start = time.perf_counter()
+        if scales is None:
+            scales = self._ones(len(thetas))
+        (plan, next_warm, value, warm_value, iterations, evaluations,
+         failed) = lbfgsb.plan_step(
+            np.asarray(x0, dtype=np.float64), np.asarray(warm, dtype=np.float64), thetas,
+            self.weights_for(track_start), terminal_p,
+            self._no_gains if gains is None else gains, int(n_warm),
+            np.asarray(scales, dtype=np.float64), aggregator.code, aggregator.weights,
+            aggregator.smoothing, aggregator.alpha, self.model.force_bound, bool(restarts), MEMORY,
+            *self._limits())
+        return PlanResult(plan=plan, value=float(value), warm_value=float(warm_value),
+                          iterations=int(iterations), evaluations=int(evaluations),
+                          failed=bool(failed), solve_time=time.perf_counter() - start), next_warm
+
+    def _ones(self, n_scenarios: int) -> NDArray[np.float64]:
+        """The plain scales ``(S, 2)`` (ones), kept per S."""
+        ones = self._plain_scales.get(n_scenarios)
+        if ones is None:
+            ones = self._plain_scales[n_scenarios] = np.ones((n_scenarios, 2))
+        return ones
+
     def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
               warm: NDArray[np.float64], terminal_p: NDArray[np.float64],
               guesses: tuple[NDArray[np.float64], ...] = (),
@@ -190,7 +237,7 @@ class PlanSolver:
         start = time.perf_counter()
         n, bound = self.horizon, self.model.force_bound
         if scales is None:
-            scales = np.ones((len(thetas), 2))
+            scales = self._ones(len(thetas))
         elif np.shape(scales) != (len(thetas), 2):
             raise ValueError(f"scales must have shape ({len(thetas)}, 2), got {np.shape(scales)}")
         weights = self.weights_for(track_start)
@@ -198,9 +245,7 @@ class PlanSolver:
             if np.shape(plan) != (n,):
                 raise ValueError(f"{name} start must have shape ({n},) (the horizon), "
                                  f"got {np.shape(plan)}")
-        tolerance = SUBOPTIMAL_TOLERANCE if self.policy == "suboptimal" else OPTIMAL_TOLERANCE
-        limits = (self.max_iterations, 4 * self.max_iterations + 10, tolerance["ftol"],
-                  tolerance["gtol"], MAX_LINE_SEARCH)
+        limits = self._limits()
         budget = self.time_budget
         candidates = np.array([warm, *guesses], dtype=np.float64)
         problem, state, values = lbfgsb.solve_plan(
