@@ -148,10 +148,12 @@ class GridPosterior:
     def update(self, x_prev: ArrayLike, u_prev: float, x: ArrayLike) -> None:
         """Assimilate the transition ``x_prev --u_prev--> x`` (states ``(4,)`` [m, m/s,
         rad, rad/s], force [N]); afterwards ``A_k`` and the posterior are those of step k."""
-        row = np.array([*np.asarray(x_prev, dtype=float), float(u_prev),
-                        *np.asarray(x, dtype=float)])
-        if row.shape != (9,) or not np.all(np.isfinite(row)):
+        before, after = np.asarray(x_prev, dtype=float), np.asarray(x, dtype=float)
+        values = ([*before.tolist(), float(u_prev), *after.tolist()]
+                  if before.shape == after.shape == (4,) else [])
+        if not values or not all(map(math.isfinite, values)):
             raise ValueError("x_prev and x must be 4 finite numbers each and u_prev finite")
+        row = np.array(values)
         k = self.n_updates
         if k == self._transitions.shape[0]:
             self._transitions = np.vstack([self._transitions, np.empty_like(self._transitions)])
@@ -159,10 +161,14 @@ class GridPosterior:
         self._transitions[k] = row
         self._log_z[k] = -np.inf
         self.n_updates = k + 1  # a regrid below replays this transition too
-        kernels.accumulate_loglik(self._params, self._m, self._l, row[None, :], _NO_Z,
-                                  self._log_lik, self._slack)
-        self._find_peak()
-        summary = self._summary()
+        resolved, best, summary = kernels.grid_step(
+            self._params, self._m, self._l, row, _NO_Z, self._log_lik, self._slack, self._log_w,
+            self._log_w2, self.bulk, self._threshold, self._log_volume, _RESOLVED_NODES)
+        if resolved:  # the nodes resolve the peak (summary: without one)
+            self._peak, self._peak_value = None, -np.inf
+        else:
+            self._find_peak(best)
+            summary = self._summary()
         for _ in range(self.max_regrids):
             box = self._next_box(summary[2])
             if box is None:
@@ -176,18 +182,14 @@ class GridPosterior:
         if n_set:  # else no node is left (an under-resolved set): keep A_{k-1}
             self._update_box(set_box)
 
-    def _find_peak(self) -> None:
+    def _find_peak(self, best: int) -> None:
         """The maximiser of ``log L_k`` over ``Theta``, between the nodes: damped Newton
         steps on a 9-point finite-difference stencil (in coordinates scaled to ``Theta``),
         from the best node and from the previous peak. With a wide prior and a few sharp
         transitions the likelihood is a ridge far narrower than the node spacing; without
         the peak the grid would zoom onto the nodes nearest the ridge, wherever that is.
-        Skipped (no peak) while at least ``_RESOLVED_NODES`` nodes lie within ``bulk`` of
-        the best one: the grid resolves the peak then."""
-        best = int(np.argmax(self._log_lik))
-        if np.count_nonzero(self._log_lik >= self._log_lik[best] - self.bulk) >= _RESOLVED_NODES:
-            self._peak, self._peak_value = None, -np.inf  # the nodes resolve the peak
-            return
+        Called while fewer than ``_RESOLVED_NODES`` nodes lie within ``bulk`` of the best
+        one, node ``best`` (:func:`kernels.grid_step`): else the grid resolves the peak."""
         width = self._high - self._low
         starts = [np.array([self._m[best], self._l[best]])]
         if self._peak is not None:

@@ -240,6 +240,33 @@ def grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volum
 
 
 @jit
+def grid_step(params, m, l, row, no_z, log_lik, slack, log_w, log_w2, bulk, threshold,
+              log_volume, resolved_nodes):
+    """The grid posterior's update by one transition ``row (9,)`` in one call:
+    :func:`accumulate_loglik` at its nodes, whether they resolve the likelihood's peak (at
+    least ``resolved_nodes`` of them within ``bulk`` of the best node) and
+    :func:`grid_summary` without a peak between the nodes.
+
+    Returns:
+        ``(resolved, best node, the summary)``; without ``resolved`` the caller finds the
+        peak and summarises again.
+    """
+    accumulate_loglik(params, m, l, row.reshape(1, row.shape[0]), no_z, log_lik, slack)
+    best = 0
+    for i in range(1, log_lik.shape[0]):
+        if log_lik[i] > log_lik[best]:
+            best = i
+    floor = log_lik[best] - bulk
+    near = 0
+    for i in range(log_lik.shape[0]):
+        if log_lik[i] >= floor:
+            near += 1
+    summary = grid_summary(m, l, log_lik, slack, log_w, log_w2, bulk, threshold, log_volume,
+                           -np.inf)
+    return near >= resolved_nodes, best, summary
+
+
+@jit
 def normalise(log_w, d2, beta, out_log_w, out_w):
     """``log w_i' = log w_i - beta d2_i / 2`` normalised (log-sum-exp) into ``out_log_w``
     and ``out_w``; returns ``(ESS, log sum_i exp(log w_i - beta d2_i / 2))``."""
