@@ -177,12 +177,29 @@ def test_risk_averse_keeps_a_corner_theta_and_swings_up(theta):
     assert np.all(np.abs(qs[-20:] - math.pi) < 0.2)
 
 
+def _closed_loop_cost(agent, x0, steps, theta):
+    """Total stage cost of ``agent`` over ``steps`` noise-free steps from ``x0``."""
+    agent.reset(np.array(x0), seed=1)
+    x, total = tuple(x0), 0.0
+    for _ in range(steps):
+        u = float(agent.act(np.array(x))[0])
+        total += MODEL.stage_cost_scalar(x, u)
+        x = MODEL.step_scalar(x, u, *theta)
+    return total
+
+
 def test_oracle_runs_the_candidate_of_lowest_simulated_cost():
+    from riskmpc.agents.mpc.variants import simulated_cost
+
     agent = CLASSES["oracle"](MODEL, params=(0.05, 0.25))
-    x0 = np.zeros(4)
-    agent.reset(x0, seed=0)
-    costs = {w: agent._simulated_cost(agent._candidate(w), x0, 0) for w in (5000.0, 2000.0, 20000.0)}
-    agent.reset(x0, seed=0)
+    x0 = (0.0, 0.0, 0.0, 0.0)
+    weights = (5000.0, 2000.0, 20000.0)
+    costs = {w: _closed_loop_cost(agent._candidate(w), x0, 100, (0.05, 0.25)) for w in weights}
+    # the kept simulation is the closed loop itself, whatever seed the episode has
+    assert costs == {w: simulated_cost(MODEL, agent._candidate(w).config, x0) for w in weights}
+    hits = simulated_cost.cache_info().hits
+    agent.reset(np.zeros(4), seed=0)  # simulates nothing: the three costs are kept
+    assert simulated_cost.cache_info().hits == hits + 3
     assert agent.diagnostics()["selected_energy_weight"] == min(costs, key=costs.get)
     assert len(set(costs.values())) == 3  # the candidates really differ
     plain = CLASSES["oracle"](MODEL, params=(0.05, 0.25), select_energy_weights=[])

@@ -16,6 +16,7 @@ Smooth max and CVaR: see :mod:`riskmpc.agents.mpc.aggregation` (log-sum-exp with
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import numpy as np
@@ -322,7 +323,8 @@ class OracleMPC(MPCAgent):
         self._delegate, self.selected_energy_weight = None, c.energy_weight
         weights = dict.fromkeys((c.energy_weight, *c.select_energy_weights))
         if len(weights) > 1 and c.selection_steps > 0:
-            costs = {w: self._simulated_cost(self._candidate(w), observation, seed) for w in weights}
+            x0 = tuple(np.asarray(observation, dtype=float).tolist())
+            costs = {w: simulated_cost(self.model, self._candidate(w).config, x0) for w in weights}
             self.selected_energy_weight = min(costs, key=costs.__getitem__)  # first of ties
             self._delegate = self._candidate(self.selected_energy_weight)
             self._delegate.reset(observation, seed=seed)
@@ -333,17 +335,6 @@ class OracleMPC(MPCAgent):
             config.update(energy_weight=energy_weight, select_energy_weights=())
             self._candidates[energy_weight] = OracleMPC(self.model, **config)
         return self._candidates[energy_weight]
-
-    def _simulated_cost(self, agent: OracleMPC, x0: NDArray[np.float64], seed: int | None) -> float:
-        """Total stage cost of ``agent`` over ``selection_steps`` noise-free steps from ``x0``."""
-        agent.reset(x0, seed=seed)
-        x, total = tuple(np.asarray(x0, dtype=float).tolist()), 0.0
-        mass, length = self._theta[0].tolist()
-        for _ in range(self.config.selection_steps):
-            u = float(agent.act(np.array(x))[0])
-            total += self.model.stage_cost_scalar(x, u)
-            x = self.model.step_scalar(x, u, mass, length)
-        return total
 
     def _act(self, observation: NDArray[np.float64]) -> float:
         if self._delegate is not None:
@@ -369,3 +360,25 @@ class OracleMPC(MPCAgent):
         base = agent.diagnostics() if agent is not self else super().diagnostics()
         return {**base, "estimate": agent._theta[0].copy(),  # with a schedule: the current one
                 "selected_energy_weight": self.selected_energy_weight}
+
+
+@functools.lru_cache(maxsize=256)
+def simulated_cost(model: CartPoleModel, config: OracleMPC.Config,
+                   x0: tuple[float, float, float, float]) -> float:
+    """Total stage cost of an oracle with ``config`` (no candidates of its own) over
+    ``config.selection_steps`` noise-free steps from ``x0`` [m, m/s, rad, rad/s], with its
+    true theta (``config.params``).
+
+    A function of its arguments alone (the oracle draws no random numbers), so it is kept:
+    the episodes of a study that start alike (every episode of a sweep cell, from rest)
+    simulate each candidate once per process, not once per episode.
+    """
+    agent = OracleMPC(model, **{f.name: getattr(config, f.name) for f in dataclasses.fields(config)})
+    agent.reset(np.array(x0), seed=0)
+    x, total = x0, 0.0
+    mass, length = config.params.as_array().tolist()
+    for _ in range(config.selection_steps):
+        u = float(agent.act(np.array(x))[0])
+        total += model.stage_cost_scalar(x, u)
+        x = model.step_scalar(x, u, mass, length)
+    return total
