@@ -121,6 +121,10 @@ def test_a_warm_start_or_guess_of_the_wrong_length_raises():
         solver.solve(np.zeros(4), THETA, agg, np.zeros(4), p)
     with pytest.raises(ValueError, match=r"guess start must have shape \(5,\)"):
         solver.solve(np.zeros(4), THETA, agg, np.zeros(5), p, (np.zeros(6),))
+    with pytest.raises(ValueError, match=r"warm start must have shape \(5,\).*\(4,\)"):
+        solver.step(np.zeros(4), THETA, agg, np.zeros(4), p, None, 1, False)
+    with pytest.raises(ValueError, match=r"scales must have shape \(1, 2\)"):
+        solver.step(np.zeros(4), THETA, agg, np.zeros(5), p, None, 1, False, np.ones((2, 2)))
 
 
 @pytest.mark.parametrize("kind, alpha, message", [("worst", 1.0, "kind must be one of"),

@@ -190,12 +190,15 @@ class PlanSolver:
 
         Returns:
             ``(result, next_warm (N,))``; ``result.failed`` as the agent counts failures.
+
+        Raises:
+            ValueError: under a time budget, or with a warm start or ``scales`` of the
+                wrong shape (as :meth:`solve`).
         """
         if self.time_budget is not None:
             raise ValueError("PlanSolver.step plans without a time budget; use solve()")
         start = time.perf_counter()
-        if scales is None:
-            scales = self._ones(len(thetas))
+        scales = self._checked(thetas, scales, (("warm", warm),))
         (plan, next_warm, value, warm_value, iterations, evaluations,
          failed) = lbfgsb.plan_step(
             np.asarray(x0, dtype=np.float64), np.asarray(warm, dtype=np.float64), thetas,
@@ -208,11 +211,26 @@ class PlanSolver:
                           iterations=int(iterations), evaluations=int(evaluations),
                           failed=bool(failed), solve_time=time.perf_counter() - start), next_warm
 
-    def _ones(self, n_scenarios: int) -> NDArray[np.float64]:
-        """The plain scales ``(S, 2)`` (ones), kept per S."""
-        ones = self._plain_scales.get(n_scenarios)
+    def _checked(self, thetas: NDArray[np.float64], scales: NDArray[np.float64] | None,
+                 starts: tuple[tuple[str, NDArray[np.float64]], ...]) -> NDArray[np.float64]:
+        """``scales``, or the plain ones ``(S, 2)`` (kept per S) for None, after checking
+        its shape and that of every named start plan ``(N,)``.
+
+        Raises:
+            ValueError: naming the start or ``scales`` of the wrong shape.
+        """
+        n = self.horizon
+        for name, plan in starts:
+            if np.shape(plan) != (n,):
+                raise ValueError(f"{name} start must have shape ({n},) (the horizon), "
+                                 f"got {np.shape(plan)}")
+        if scales is not None:
+            if np.shape(scales) != (len(thetas), 2):
+                raise ValueError(f"scales must have shape ({len(thetas)}, 2), got {np.shape(scales)}")
+            return scales
+        ones = self._plain_scales.get(len(thetas))
         if ones is None:
-            ones = self._plain_scales[n_scenarios] = np.ones((n_scenarios, 2))
+            ones = self._plain_scales[len(thetas)] = np.ones((len(thetas), 2))
         return ones
 
     def solve(self, x0: NDArray[np.float64], thetas: NDArray[np.float64], aggregator: Aggregator,
@@ -235,16 +253,9 @@ class PlanSolver:
                 not of shape ``(S, 2)``.
         """
         start = time.perf_counter()
-        n, bound = self.horizon, self.model.force_bound
-        if scales is None:
-            scales = self._ones(len(thetas))
-        elif np.shape(scales) != (len(thetas), 2):
-            raise ValueError(f"scales must have shape ({len(thetas)}, 2), got {np.shape(scales)}")
+        bound = self.model.force_bound
+        scales = self._checked(thetas, scales, (("warm", warm), *(("guess", g) for g in guesses)))
         weights = self.weights_for(track_start)
-        for name, plan in (("warm", warm), *(("guess", g) for g in guesses)):
-            if np.shape(plan) != (n,):
-                raise ValueError(f"{name} start must have shape ({n},) (the horizon), "
-                                 f"got {np.shape(plan)}")
         limits = self._limits()
         budget = self.time_budget
         candidates = np.array([warm, *guesses], dtype=np.float64)
