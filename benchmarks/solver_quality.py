@@ -1,6 +1,6 @@
 """The compiled L-BFGS-B against SciPy's on planning problems recorded in closed loop.
 
-Every ``PlanSolver.solve`` of the MPC agents' episodes on the given presets (default: the
+Every solve (``PlanSolver.step`` or ``.solve``) of the MPC agents' episodes on the given presets (default: the
 ``default`` preset and ``docs/prior-run/preset.toml``, theta* drawn from the prior) is
 recorded, then solved again by SciPy's ``minimize(method="L-BFGS-B")`` from the same start
 (the best of the clipped candidates), with the same objective (the aggregator's temperature
@@ -35,23 +35,36 @@ PRESETS = ("default", str(Path(__file__).resolve().parents[1] / "docs/prior-run/
 
 
 def record(presets: list[str], agents: list[str], episodes: int) -> list[tuple]:
-    """Run the episodes and return every solve's ``(solver, args, kwargs, result)``."""
+    """Run the episodes and return every solve's ``(solver, args, kwargs, result)``, in
+    :meth:`PlanSolver.solve`'s arguments (the agents plan with :meth:`PlanSolver.step`,
+    whose restarts are solve's ``guesses``)."""
     problems: list[tuple] = []
-    original = solver.PlanSolver.solve
+    original, original_step = solver.PlanSolver.solve, solver.PlanSolver.step
 
     def recording(self, *args, **kwargs):
         result = original(self, *args, **kwargs)
         problems.append((self, args, kwargs, result))
         return result
 
-    solver.PlanSolver.solve = recording
+    def recording_step(self, x0, thetas, aggregator, warm, terminal_p, gains, n_warm, restarts,
+                       scales=None, track_start=None):
+        result, next_warm = original_step(self, x0, thetas, aggregator, warm, terminal_p, gains,
+                                          n_warm, restarts, scales, track_start)
+        bound = self.model.force_bound
+        guesses = ((np.full(self.horizon, bound), np.full(self.horizon, -bound)) if restarts
+                   else ())
+        problems.append((self, (x0, thetas, aggregator, warm, terminal_p, guesses, scales,
+                                track_start), {}, result))
+        return result, next_warm
+
+    solver.PlanSolver.solve, solver.PlanSolver.step = recording, recording_step
     try:
         for preset in presets:
             for agent in agents:
                 config, _ = load_run_config(preset, agents=[agent])
                 step_times(config, agent, episodes)
     finally:
-        solver.PlanSolver.solve = original
+        solver.PlanSolver.solve, solver.PlanSolver.step = original, original_step
     return problems
 
 
