@@ -1,7 +1,7 @@
 """The compiled L-BFGS-B against SciPy's on planning problems recorded in closed loop.
 
-Every solve (``PlanSolver.step`` or ``.solve``) of the MPC agents' episodes on the given presets (default: the
-``default`` preset and ``docs/prior-run/preset.toml``, theta* drawn from the prior) is
+Every solve (``PlanSolver.step`` or ``.solve``) of the MPC agents' episodes on the given
+presets (default: the ``default`` preset and ``docs/prior-run/preset.toml``, theta* drawn from the prior) is
 recorded, then solved again by SciPy's ``minimize(method="L-BFGS-B")`` from the same start
 (the best of the clipped candidates), with the same objective (the aggregator's temperature
 fixed as the compiled solve fixes it), iteration cap, evaluation cap and tolerances. It

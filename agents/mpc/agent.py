@@ -191,7 +191,7 @@ class MPCAgent(BaseAgent):
                      solver: Planner) -> tuple[NDArray[np.float64], Aggregator,
                                                NDArray[np.float64] | None, float | None, int]:
         """How this step's constraints enter the plan: ``(thetas, aggregator, scales,
-        track_start, n_warm)`` for :meth:`PlanSolver.solve`; the warm start (eq. 19) is
+        track_start, n_warm)`` for :meth:`PlanSolver.step` (or ``solve``); the warm start (eq. 19) is
         built on the first ``n_warm`` scenarios. The default: the soft constraints are part
         of each scenario's cost (``scales`` None) and start where the cost says."""
         return thetas, aggregator, None, None, len(thetas)
