@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import json
+import math
 import os
 import signal
 import subprocess
@@ -212,6 +213,17 @@ def test_the_pool_takes_few_tasks_ahead():
         assert outcome.record["status"] == "ok"
         ahead.append(len(taken) - n)
     assert len(ahead) == 40 and max(ahead) <= 2 * DEPTH
+
+
+def test_parallel_map_keeps_the_order_and_raises_the_first_error():
+    from riskmpc.evaluation.run.backends import parallel_map
+
+    items = [9.0, 4.0, 1.0, 16.0, 25.0]
+    assert parallel_map(math.sqrt, items, 2) == [3.0, 2.0, 1.0, 4.0, 5.0]
+    assert parallel_map(math.sqrt, items, 1) == [3.0, 2.0, 1.0, 4.0, 5.0]
+    assert parallel_map(math.sqrt, [], 2) == []
+    with pytest.raises(ValueError, match="invalid literal for int"):
+        parallel_map(int, ["1", "2", "x", "4"], 2)
 
 
 # --- signals ----------------------------------------------------------------------------

@@ -199,9 +199,15 @@ def test_a_tiny_sweep_writes_the_csv_and_the_maps(tmp_path, monkeypatch, capsys)
     assert main(["evaluate", "tiny.toml", "--set", "env.params=[0.1, 1.5]", "--backend",
                  "serial", "--no-figures", "--no-progress", "--out", "one"]) == 0
     assert_identical(comparable(ResultsStore.open(tmp_path / "one")), comparable(stores[1]))
+    # the report rebuilt by two processes (the cells' rows, the figures) is the serial
+    # sweep's, byte for byte
+    made = {p.relative_to(sw): p.read_bytes()
+            for p in [sw / "sweep.csv", sw / "sweep.md", *(sw / "heatmaps").iterdir()]}
     (sw / "sweep.csv").unlink()
-    assert main(["report", "sw", "--no-figures"]) == 0
-    assert (sw / "sweep.csv").read_text().count("\n") == len(rows) + 1
+    assert main(["report", "sw", "--workers", "2"]) == 0
+    assert {p: (sw / p).read_bytes() for p in made} == made
+    assert main(["report", "sw", "--workers", "0"]) == 2
+    assert "--workers must be >= 1, got 0" in capsys.readouterr().err
     capsys.readouterr()
     assert main(["sweep", "tiny.toml", *SWEEP_ARGS, "--out", "sw", "--resume", "--backend",
                  "serial", "--no-figures"]) == 0

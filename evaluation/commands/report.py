@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 
 EXIT_CODES = ("exit codes: 0 report written; 2 DIR is no usable results folder (missing, "
-              "damaged config.json, a linked results.jsonl, a run and a sweep mixed); 3 an OS "
+              "damaged config.json, a linked results.jsonl, a run and a sweep mixed) or "
+              "--workers is below 1; 3 an OS "
               "error while reading or writing (a folder made read-only, a full disk), named in "
               "one line")
 
@@ -24,6 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=EXIT_CODES)
     p.add_argument("dir", type=Path, metavar="DIR", help="the results folder of a run")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes that compute a sweep's cells and figures (default: number "
+                        "of cores; the same report whatever the number)")
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an unusable folder or OS error (normally one line)")
     p.set_defaults(func=run)
@@ -36,11 +40,15 @@ def run(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.run.runner import os_error_message
     from riskmpc.evaluation.studies.sweep_report import is_sweep, write_sweep_report
 
+    if args.workers is not None and args.workers < 1:
+        print(f"riskmpc report: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
     try:
         check_single_kind(args.dir)
         sweep = is_sweep(args.dir)
         if sweep:
-            table = write_sweep_report(args.dir, figures=not args.no_figures)
+            table = write_sweep_report(args.dir, figures=not args.no_figures,
+                                       workers=args.workers)
         else:
             kept = [n for n in ("report.md", "summary.md") if (args.dir / n).exists()]
             if kept and (args.dir / CONFIG).exists() and not (args.dir / RESULTS).exists():

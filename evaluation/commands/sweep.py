@@ -92,7 +92,8 @@ def _sweep(args: argparse.Namespace) -> int:
                           progress=not args.no_progress, command=command,
                           connect_timeout=args.connect_timeout,
                           episode_timeout=args.episode_timeout, force=args.force),
-        lambda: write_sweep_report(out, figures=not args.no_figures))
+        lambda: write_sweep_report(out, figures=not args.no_figures,
+                                   workers=1 if args.backend == "serial" else args.workers))
     if code is not None:
         return code
     return finish("sweep", result, f"sweep.csv, sweep.md and heatmaps/ in {out}/",

@@ -23,6 +23,7 @@ from riskmpc.evaluation.analysis.metrics import metric_info
 from riskmpc.evaluation.analysis.statistics import MIN_PAIRS
 from riskmpc.evaluation.report.plots import figure, save
 from riskmpc.evaluation.report.style import color
+from riskmpc.evaluation.run.backends import parallel_map
 from riskmpc.evaluation.studies.rows import DIFFERENCE_METRICS, MAP_METRICS, Row
 
 #: Axis labels of well-known keys (with units); other keys are shown as they are.
@@ -47,31 +48,55 @@ def metric_label(metric: str) -> str:
     return f"{info.label} [{info.unit}]" if info.unit and info.unit != "fraction" else info.label
 
 
-def draw(folder: Path, index: dict[str, Any], agents: list[str], rows: list[Row]) -> list[str]:
-    """Write the sweep's figures into ``folder``; returns their file names."""
+def draw(folder: Path, index: dict[str, Any], agents: list[str], rows: list[Row],
+         workers: int | None = 1) -> list[str]:
+    """Write the sweep's figures into ``folder``, ``workers`` processes drawing them
+    (:func:`~riskmpc.evaluation.run.backends.parallel_map`: the same files whatever
+    ``workers``); returns their file names."""
     folder.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(folder, index, agents, rows)
+    drawn = parallel_map(_draw, [job for _, job in jobs], workers)
+    return [name for (name, _), kept in zip(jobs, drawn, strict=True) if kept]
+
+
+#: A figure to draw: its function, then the function's arguments (the first: the path).
+_Job = tuple[Any, ...]
+
+
+def _jobs(folder: Path, index: dict[str, Any], agents: list[str], rows: list[Row]
+          ) -> list[tuple[str, _Job]]:
+    """``(file name, job)`` of each figure, each job with the rows it draws only (they
+    travel to another process)."""
     axes = index["axes"]
     reference = index["reference"]
-    written = []
     learners = sorted({r.agent for r in rows if r.kind == "difference"}, key=agents.index)
+    jobs: list[tuple[str, _Job]] = []
     if len(axes) == 2:
         for agent in agents:
             name = f"{_safe(agent)}.png"
-            if _agent_maps(folder / name, axes, agent, rows):
-                written.append(name)
+            mine = [r for r in rows if r.kind == "mean" and r.agent == agent]
+            jobs.append((name, (_agent_maps, folder / name, axes, agent, mine)))
         for agent in learners:
             for metric in DIFFERENCE_METRICS:
                 name = f"{_safe(agent)}-minus-{_safe(reference)}_{metric}.png"
-                _difference_map(folder / name, axes, agent, reference, metric, rows)
-                written.append(name)
+                mine = [r for r in rows if r.metric == metric and (
+                    (r.kind == "difference" and r.agent == agent)
+                    or (r.kind == "mean" and r.agent == reference))]
+                jobs.append((name, (_difference_map, folder / name, axes, agent, reference,
+                                    metric, mine)))
     else:
-        _lines(folder / "agents.png", axes[0], agents, rows)
-        written.append("agents.png")
+        jobs.append(("agents.png", (_lines, folder / "agents.png", axes[0], agents, rows)))
         if learners:
-            _difference_lines(folder / f"minus-{_safe(reference)}.png", axes[0], learners,
-                              reference, rows)
-            written.append(f"minus-{_safe(reference)}.png")
-    return written
+            name = f"minus-{_safe(reference)}.png"
+            jobs.append((name, (_difference_lines, folder / name, axes[0], learners, reference,
+                                rows)))
+    return jobs
+
+
+def _draw(job: _Job) -> bool:
+    """Draw one figure of :func:`_jobs`; False when it had nothing to draw."""
+    function, *args = job
+    return function(*args) is not False
 
 
 def _safe(name: str) -> str:

@@ -28,6 +28,7 @@ from riskmpc.evaluation.analysis.statistics import ALPHA, holm, mean_interval, s
 from riskmpc.evaluation.analysis.summary import common_episodes, describe, metric_values, oracle_agent, paired
 from riskmpc.evaluation.report.style import FLOOR_AGENTS, ordered
 from riskmpc.evaluation.results.store import ResultsStore, StoreError, write_atomic
+from riskmpc.evaluation.run.backends import parallel_map
 from riskmpc.evaluation.studies.rows import COLUMNS, CSV_METRICS, DIFFERENCE_METRICS, Row
 from riskmpc.evaluation.studies.sweep import CELLS, INDEX
 
@@ -45,36 +46,42 @@ def is_sweep(out: Path) -> bool:
     return (Path(out) / INDEX).is_file()
 
 
-def sweep_rows(out: Path) -> tuple[dict[str, Any], list[str], list[Row]]:
+def sweep_rows(out: Path, workers: int | None = 1) -> tuple[dict[str, Any], list[str], list[Row]]:
     """``(index, agents, rows)`` of the sweep in ``out``; cells not started yet are left
-    out."""
+    out. ``workers`` processes compute the cells' rows
+    (:func:`~riskmpc.evaluation.run.backends.parallel_map`: the same rows whatever
+    ``workers``)."""
     index = read_index(out)
-    reference = index["reference"]
-    rows: list[Row] = []
-    agents: list[str] = []
-    for cell in index["cells"]:
-        root = Path(out) / CELLS / cell["name"]
-        if not (root / "config.json").is_file():
-            continue
-        store = ResultsStore.open(root)
-        agents = ordered(list(store.config["agents"]))
-        records = store.records()
-        values = metric_values(records, agents)
-        common = common_episodes(values)
-        base = dict(cell=cell["name"], values=cell["values"], in_prior=cell["in_prior"])
-        for agent in agents:
-            for metric in CSV_METRICS:
-                s = describe([v for e, v in values[agent][metric].items() if e in common],
-                             metric)
-                rows.append(Row(**base, kind="mean", agent=agent, metric=metric, n=s.n,
-                                mean=s.mean, ci_low=s.ci_low, ci_high=s.ci_high))
-        for agent in learners(agents, reference, oracle_agent(records, agents)):
-            for metric in DIFFERENCE_METRICS:
-                rows.append(_difference(base, values, agent, reference, metric, common))
-    if not rows:
+    started = [(Path(out), cell, index["reference"]) for cell in index["cells"]
+               if (Path(out) / CELLS / cell["name"] / "config.json").is_file()]
+    if not started:
         raise StoreError(f"no cell of the sweep in {out} has results (no {out}/{CELLS}/<cell>/"
                          "config.json): nothing to rebuild; run or resume the sweep")
-    return index, agents, _with_holm(rows)
+    cells = parallel_map(_cell_rows, started, workers)
+    rows = [row for _, cell_rows in cells for row in cell_rows]
+    return index, cells[-1][0], _with_holm(rows)
+
+
+def _cell_rows(job: tuple[Path, dict[str, Any], str]) -> tuple[list[str], list[Row]]:
+    """The agents of one started cell ``(out, cell of the index, reference)`` and its rows
+    (without Holm's adjustment, which spans the cells)."""
+    out, cell, reference = job
+    store = ResultsStore.open(Path(out) / CELLS / cell["name"])
+    agents = ordered(list(store.config["agents"]))
+    records = store.records()
+    values = metric_values(records, agents)
+    common = common_episodes(values)
+    base = dict(cell=cell["name"], values=cell["values"], in_prior=cell["in_prior"])
+    rows: list[Row] = []
+    for agent in agents:
+        for metric in CSV_METRICS:
+            s = describe([v for e, v in values[agent][metric].items() if e in common], metric)
+            rows.append(Row(**base, kind="mean", agent=agent, metric=metric, n=s.n,
+                            mean=s.mean, ci_low=s.ci_low, ci_high=s.ci_high))
+    for agent in learners(agents, reference, oracle_agent(records, agents)):
+        for metric in DIFFERENCE_METRICS:
+            rows.append(_difference(base, values, agent, reference, metric, common))
+    return agents, rows
 
 
 def learners(agents: list[str], reference: str, oracle: str | None) -> list[str]:
@@ -128,11 +135,12 @@ def _num(value: float | None) -> str:
     return "" if value is None or not math.isfinite(value) else repr(float(value))
 
 
-def write_sweep_report(out: Path, *, figures: bool = True) -> str:
-    """Write ``sweep.csv``, ``sweep.md`` and (with ``figures``) ``heatmaps/`` into ``out``;
-    returns a short text summary. Figures need the ``report`` extra."""
+def write_sweep_report(out: Path, *, figures: bool = True, workers: int | None = 1) -> str:
+    """Write ``sweep.csv``, ``sweep.md`` and (with ``figures``) ``heatmaps/`` into ``out``,
+    computed by ``workers`` processes (None: the cores; the same files whatever
+    ``workers``); returns a short text summary. Figures need the ``report`` extra."""
     out = Path(out)
-    index, agents, rows = sweep_rows(out)
+    index, agents, rows = sweep_rows(out, workers)
     write_atomic(out / "sweep.csv", rows_csv(index, rows))
     lines = _summary_lines(index, agents, rows)
     written: list[str] = []
@@ -145,7 +153,7 @@ def write_sweep_report(out: Path, *, figures: bool = True) -> str:
         else:
             from riskmpc.evaluation.studies import sweep_plots
 
-            written = sweep_plots.draw(out / "heatmaps", index, agents, rows)
+            written = sweep_plots.draw(out / "heatmaps", index, agents, rows, workers)
     text = "\n".join(lines)
     figures_md = "".join(f"\n![{name}](heatmaps/{name})\n" for name in written)
     write_atomic(out / "sweep.md", f"# Sweep of {index['preset']}\n\n{text}\n\n"
