@@ -215,15 +215,14 @@ def test_the_pool_takes_few_tasks_ahead():
     assert len(ahead) == 40 and max(ahead) <= 2 * DEPTH
 
 
-def test_parallel_map_keeps_the_order_and_raises_the_first_error():
-    from riskmpc.evaluation.run.backends import parallel_map
+def test_parallel_calls_keep_the_order_and_raise_the_first_error():
+    from riskmpc.evaluation.run.backends import parallel_calls
 
-    items = [9.0, 4.0, 1.0, 16.0, 25.0]
-    assert parallel_map(math.sqrt, items, 2) == [3.0, 2.0, 1.0, 4.0, 5.0]
-    assert parallel_map(math.sqrt, items, 1) == [3.0, 2.0, 1.0, 4.0, 5.0]
-    assert parallel_map(math.sqrt, [], 2) == []
+    calls = [(math.sqrt, 9.0), (math.hypot, 3.0, 4.0), (math.sqrt, 1.0), (max, 2, 7)]
+    assert parallel_calls(calls, 2) == parallel_calls(calls, 1) == [3.0, 5.0, 1.0, 7]
+    assert parallel_calls([], 2) == []
     with pytest.raises(ValueError, match="invalid literal for int"):
-        parallel_map(int, ["1", "2", "x", "4"], 2)
+        parallel_calls([(int, "1"), (int, "2"), (int, "x"), (int, "4")], 2)
 
 
 # --- signals ----------------------------------------------------------------------------

@@ -290,16 +290,15 @@ def test_files_honour_the_umask(tmp_path, umask, mode):
 @pytest.mark.slow  # long: runs in CI's slow pass (pytest -m slow)
 def test_report_rebuilds_everything_from_a_saved_run(tmp_path):
     root = saved_run(tmp_path / "run", episodes=8, missing=2)
-    assert main(["report", str(root)]) == 0
+    assert main(["report", str(root), "--workers", "1"]) == 0
     names = ("report.md", "summary.md", "summary.csv", "episodes.csv", "metrics.png",
              "outcomes.png", "angle.png", "estimates.png", "estimation_error.png", "radius.png")
     first = {n: (root / n).read_bytes() for n in names}
     for n in names:
         (root / n).unlink()
-    assert main(["report", str(root)]) == 0
+    # two processes drawing the figures and computing the claims' stability: the same bytes
+    assert main(["report", str(root), "--workers", "2"]) == 0
     for n in names:
-        assert (root / n).is_file(), n
-    for n in ("report.md", "summary.md", "summary.csv", "episodes.csv"):
         assert (root / n).read_bytes() == first[n], n  # deterministic: seeded bootstrap
     report = (root / "report.md").read_text()
     assert "finished ok: `risk-averse` 6, `nominal` 8" in report

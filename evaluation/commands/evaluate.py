@@ -88,7 +88,8 @@ def _evaluate(args: argparse.Namespace) -> int:
                          progress=not args.no_progress, connect_timeout=args.connect_timeout,
                          force=args.force, episode_timeout=args.episode_timeout,
                          command=shlex.join(["riskmpc", *getattr(args, "argv", [])])),
-        lambda: write_report(out, figures=not args.no_figures))
+        lambda: write_report(out, figures=not args.no_figures,
+                             workers=1 if args.backend == "serial" else args.workers))
     if code is not None:
         return code
     return finish("evaluate", result, f"results and report in {out}/ (report.md)",

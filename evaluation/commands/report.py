@@ -26,8 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("dir", type=Path, metavar="DIR", help="the results folder of a run")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--workers", type=int, default=None,
-                   help="processes that compute a sweep's cells and figures (default: number "
-                        "of cores; the same report whatever the number)")
+                   help="processes that draw the figures and compute the claims' stability "
+                        "(a sweep: its cells and maps); default: number of cores; the same "
+                        "report whatever the number")
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an unusable folder or OS error (normally one line)")
     p.set_defaults(func=run)
@@ -55,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
                 raise StoreError(f"{args.dir} holds no {RESULTS}: no episode to report, and "
                                  f"its {kept[0]} is left as it is (a folder kept without its "
                                  "results is made again by the command in its command.txt)")
-            table = write_report(args.dir, figures=not args.no_figures,
+            table = write_report(args.dir, figures=not args.no_figures, workers=args.workers,
                                  warn=lambda note: print(f"warning: {note}", file=sys.stderr))
     except (StoreError, FolderKindError, OSError) as exc:
         if args.debug:

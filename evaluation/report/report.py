@@ -36,6 +36,7 @@ from riskmpc.evaluation.report import style
 from riskmpc.evaluation.report import tables as tables
 from riskmpc.evaluation.results import provenance
 from riskmpc.evaluation.results.store import ResultsStore, TrajectoryError, write_atomic
+from riskmpc.evaluation.run.backends import parallel_calls
 
 #: Shown in the printed table and report.md; summary.csv/md hold every metric.
 MAIN_METRICS = ("total_cost", "tracking_error", "estimation_error", "violations", "success",
@@ -61,13 +62,16 @@ def format_table(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...] =
 
 
 def write_report(out: Path, *, figures: bool = True,
-                 warn: Callable[[str], None] | None = None) -> str:
+                 warn: Callable[[str], None] | None = None, workers: int | None = 1) -> str:
     """Write the summary, the tests, the claims, the figures and ``report.md`` into ``out``.
 
     Returns the printed table. Figures need the ``report`` extra; without it they are
     skipped with a note in ``report.md``. What was skipped (lines of ``results.jsonl``
     that are no records of the run, trajectories that do not open) is listed under
-    "Problems" in ``report.md`` and passed to ``warn`` one note at a time.
+    "Problems" in ``report.md`` and passed to ``warn`` one note at a time. ``workers``
+    processes draw the figures and compute the claims' stability
+    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`, None: the cores): the same
+    files whatever ``workers``.
     """
     out = Path(out)
     store = ResultsStore.open(out)
@@ -94,10 +98,11 @@ def write_report(out: Path, *, figures: bool = True,
                  + "\n\n## Paired Wilcoxon signed-rank tests\n\n"
                  + f"p (Holm): adjusted over all {family_size} tests of report.md (these and the "
                  "claims).\n\n" + tests_md + "\n")
-    figure_note = _write_figures(store, values, summary, records, agents, config, common) \
-        if figures else "figures not requested"
+    figure_note, drawings = _figure_calls(store, values, summary, records, agents, config,
+                                          common) if figures else ("figures not requested", [])
+    # the longest first: the stability's bootstrap
+    shares, *_ = parallel_calls([(claims_module.stability, values, claims), *drawings], workers)
     parts = _report_md(config, values, common, summary, tests_md, family_size, oracle)
-    shares = claims_module.stability(values, claims)
     parts += ["## The paper's claims (Section 7)", "", _CLAIMS_INTRO, "",
               tables.claims_markdown(claims, shares), ""]
     parts += _problems(records, store.notes)
@@ -241,19 +246,22 @@ def _figures_md(note: str | None) -> list[str]:
     return parts
 
 
-def _write_figures(store: ResultsStore, values: Values, summary: dict[str, dict[str, Stat]],
-                   records: list[dict[str, Any]], agents: list[str], config: dict[str, Any],
-                   common: set[int]) -> str | None:
+def _figure_calls(store: ResultsStore, values: Values, summary: dict[str, dict[str, Stat]],
+                  records: list[dict[str, Any]], agents: list[str], config: dict[str, Any],
+                  common: set[int]) -> tuple[str | None, list[tuple[Any, ...]]]:
+    """Why the figures are skipped (None: they are not), and the calls that draw them
+    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`), from the trajectories read
+    here one at a time."""
     try:
         import matplotlib  # noqa: F401
 
         from riskmpc.evaluation.report import plots
     except ImportError:
-        return "figures skipped: install the 'report' extra (pip install 'riskmpc[report]')"
+        return "figures skipped: install the 'report' extra (pip install 'riskmpc[report]')", []
     oks = sorted((r for r in records if r["status"] == "ok" and r["agent"] in agents),
                  key=lambda r: r["episode"])  # the figures keep each agent's first episodes
     if not oks:
-        return "figures skipped: no episode finished"
+        return "figures skipped: no episode finished", []
     first = min(common) if common else oks[0]["episode"]  # the episode of estimates.png
     series: dict[str, plots.AgentSeries] = {}
     estimates = {}
@@ -271,16 +279,17 @@ def _write_figures(store: ResultsStore, values: Values, summary: dict[str, dict[
         if rec.get("ambiguity_set"):
             hedging.add(rec["agent"])
     if not series:
-        return "figures skipped: no trajectory opens"
+        return "figures skipped: no trajectory opens", []
     series = {a: series[a] for a in agents if a in series}
     dt = EnvSpec(**config["env"]).model().dt
     root = store.root
-    plots.plot_distributions({a: values[a] for a in series}, root / "metrics.png", common)
-    plots.plot_outcomes({a: summary[a] for a in series}, root / "outcomes.png")
-    plots.plot_angle(series, root / "angle.png", dt)
     oracles = {r["agent"] for r in records if r.get("oracle")}  # estimate = the truth
-    plots.plot_estimates({a: t for a, t in estimates.items() if a not in oracles},
-                         root / "estimates.png", dt, first)
-    plots.plot_estimation_error(series, root / "estimation_error.png", dt)
-    plots.plot_radius({a: s for a, s in series.items() if a in hedging}, root / "radius.png", dt)
-    return None
+    return None, [
+        (plots.plot_distributions, {a: values[a] for a in series}, root / "metrics.png", common),
+        (plots.plot_outcomes, {a: summary[a] for a in series}, root / "outcomes.png"),
+        (plots.plot_angle, series, root / "angle.png", dt),
+        (plots.plot_estimates, {a: t for a, t in estimates.items() if a not in oracles},
+         root / "estimates.png", dt, first),
+        (plots.plot_estimation_error, series, root / "estimation_error.png", dt),
+        (plots.plot_radius, {a: s for a, s in series.items() if a in hedging},
+         root / "radius.png", dt)]

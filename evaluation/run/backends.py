@@ -21,8 +21,8 @@ import multiprocessing
 import os
 import re
 import signal
-from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
-from typing import TYPE_CHECKING, Any, TypeVar
+from collections.abc import Generator, Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 from riskmpc.agents.registry import MissingExtraError, install_command
 from riskmpc.evaluation.run import lifeline
@@ -33,8 +33,6 @@ if TYPE_CHECKING:
     from multiprocessing.context import ForkServerContext, SpawnContext
 
 BACKENDS = ("serial", "process", "dask")
-_Item = TypeVar("_Item")
-_Result = TypeVar("_Result")
 #: One thread per worker: the workers are the parallelism.
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                      "NUMBA_NUM_THREADS")
@@ -150,30 +148,34 @@ def fork_context(preload: list[str] | None = None) -> ForkServerContext | SpawnC
     return context
 
 
-def parallel_map(function: Callable[[_Item], _Result], items: Sequence[_Item],
-                 workers: int | None = None) -> list[_Result]:
-    """``[function(x) for x in items]``, in order, computed by ``workers`` processes
-    forked from the process backend's server (default: the cores); in this process when
-    one worker (or one item) would do. For the parts of a report that do not depend on
-    each other (a sweep's cells, its figures): the results are the same whatever
-    ``workers``. ``function`` must be defined at a module's top level and ``items`` and the
-    results picklable; the first exception of ``function`` is raised here, and the items
-    not started yet are dropped.
+def parallel_calls(calls: Sequence[tuple[Any, ...]], workers: int | None = None) -> list[Any]:
+    """``[function(*args) for function, *args in calls]``, in order, computed by ``workers``
+    processes forked from the process backend's server (default: the cores); in this
+    process when one worker (or one call) would do. For the parts of a report that do not
+    depend on each other (a sweep's cells, the figures): the results are the same whatever
+    ``workers``. Each function must be defined at a module's top level, and the arguments
+    and results picklable; the first exception of a call is raised here, and the calls not
+    started yet are dropped.
     """
-    count = min(workers or default_workers(), len(items))
+    count = min(workers or default_workers(), len(calls))
     if count <= 1:
-        return [function(x) for x in items]
+        return [_call(c) for c in calls]
     from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(count, mp_context=fork_context(), initializer=_map_worker)
     try:
-        return list(pool.map(function, items))
+        return list(pool.map(_call, calls))
     finally:
         pool.shutdown(cancel_futures=True)
 
 
+def _call(call: tuple[Any, ...]) -> Any:
+    function, *args = call
+    return function(*args)
+
+
 def _map_worker() -> None:
-    """A :func:`parallel_map` process: Ctrl-C is the parent's to handle, and it dies
+    """A :func:`parallel_calls` process: Ctrl-C is the parent's to handle, and it dies
     with the fork server (hence with the run's process)."""
     from riskmpc.evaluation.run.lifeline import die_with_parent
 

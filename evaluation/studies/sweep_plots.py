@@ -23,7 +23,7 @@ from riskmpc.evaluation.analysis.metrics import metric_info
 from riskmpc.evaluation.analysis.statistics import MIN_PAIRS
 from riskmpc.evaluation.report.plots import figure, save
 from riskmpc.evaluation.report.style import color
-from riskmpc.evaluation.run.backends import parallel_map
+from riskmpc.evaluation.run.backends import parallel_calls
 from riskmpc.evaluation.studies.rows import DIFFERENCE_METRICS, MAP_METRICS, Row
 
 #: Axis labels of well-known keys (with units); other keys are shown as they are.
@@ -51,12 +51,13 @@ def metric_label(metric: str) -> str:
 def draw(folder: Path, index: dict[str, Any], agents: list[str], rows: list[Row],
          workers: int | None = 1) -> list[str]:
     """Write the sweep's figures into ``folder``, ``workers`` processes drawing them
-    (:func:`~riskmpc.evaluation.run.backends.parallel_map`: the same files whatever
+    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`: the same files whatever
     ``workers``); returns their file names."""
     folder.mkdir(parents=True, exist_ok=True)
     jobs = _jobs(folder, index, agents, rows)
-    drawn = parallel_map(_draw, [job for _, job in jobs], workers)
-    return [name for (name, _), kept in zip(jobs, drawn, strict=True) if kept]
+    drawn = parallel_calls([job for _, job in jobs], workers)
+    # a function that had nothing to draw returns False
+    return [name for (name, _), kept in zip(jobs, drawn, strict=True) if kept is not False]
 
 
 #: A figure to draw: its function, then the function's arguments (the first: the path).
@@ -91,12 +92,6 @@ def _jobs(folder: Path, index: dict[str, Any], agents: list[str], rows: list[Row
             jobs.append((name, (_difference_lines, folder / name, axes[0], learners, reference,
                                 rows)))
     return jobs
-
-
-def _draw(job: _Job) -> bool:
-    """Draw one figure of :func:`_jobs`; False when it had nothing to draw."""
-    function, *args = job
-    return function(*args) is not False
 
 
 def _safe(name: str) -> str:

@@ -28,7 +28,7 @@ from riskmpc.evaluation.analysis.statistics import ALPHA, holm, mean_interval, s
 from riskmpc.evaluation.analysis.summary import common_episodes, describe, metric_values, oracle_agent, paired
 from riskmpc.evaluation.report.style import FLOOR_AGENTS, ordered
 from riskmpc.evaluation.results.store import ResultsStore, StoreError, write_atomic
-from riskmpc.evaluation.run.backends import parallel_map
+from riskmpc.evaluation.run.backends import parallel_calls
 from riskmpc.evaluation.studies.rows import COLUMNS, CSV_METRICS, DIFFERENCE_METRICS, Row
 from riskmpc.evaluation.studies.sweep import CELLS, INDEX
 
@@ -49,23 +49,22 @@ def is_sweep(out: Path) -> bool:
 def sweep_rows(out: Path, workers: int | None = 1) -> tuple[dict[str, Any], list[str], list[Row]]:
     """``(index, agents, rows)`` of the sweep in ``out``; cells not started yet are left
     out. ``workers`` processes compute the cells' rows
-    (:func:`~riskmpc.evaluation.run.backends.parallel_map`: the same rows whatever
+    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`: the same rows whatever
     ``workers``)."""
     index = read_index(out)
-    started = [(Path(out), cell, index["reference"]) for cell in index["cells"]
+    started = [(_cell_rows, Path(out), cell, index["reference"]) for cell in index["cells"]
                if (Path(out) / CELLS / cell["name"] / "config.json").is_file()]
     if not started:
         raise StoreError(f"no cell of the sweep in {out} has results (no {out}/{CELLS}/<cell>/"
                          "config.json): nothing to rebuild; run or resume the sweep")
-    cells = parallel_map(_cell_rows, started, workers)
+    cells = parallel_calls(started, workers)
     rows = [row for _, cell_rows in cells for row in cell_rows]
     return index, cells[-1][0], _with_holm(rows)
 
 
-def _cell_rows(job: tuple[Path, dict[str, Any], str]) -> tuple[list[str], list[Row]]:
-    """The agents of one started cell ``(out, cell of the index, reference)`` and its rows
+def _cell_rows(out: Path, cell: dict[str, Any], reference: str) -> tuple[list[str], list[Row]]:
+    """The agents of one started ``cell`` (an entry of the index's cells) and its rows
     (without Holm's adjustment, which spans the cells)."""
-    out, cell, reference = job
     store = ResultsStore.open(Path(out) / CELLS / cell["name"])
     agents = ordered(list(store.config["agents"]))
     records = store.records()
