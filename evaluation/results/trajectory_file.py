@@ -1,9 +1,9 @@
 """Reading a trajectory ``.npz`` file, checked before it takes memory.
 
 A file in a results folder may be damaged or hostile (an archive that inflates to
-gigabytes, an array header declaring a billion rows). :func:`read_trajectory` reads only
-the zip directory and each array's ``.npy`` header first and refuses the file, with one
-line naming it, unless every member is an array of :class:`~riskmpc.evaluation.results.trajectory.
+gigabytes, an array header declaring a billion rows). :func:`read_trajectory` reads the
+zip directory first, and each array's ``.npy`` header before its data, and refuses the
+file, with one line naming it, unless every member is an array of :class:`~riskmpc.evaluation.results.trajectory.
 Trajectory` (no other member), plain float64 in C order, of the shape that field has for
 an episode of ``T <= max_steps`` steps, and its declared size in the archive is exactly
 that array's (so what is inflated is bounded by the shapes: ``zipfile`` never inflates a
@@ -56,9 +56,11 @@ def _header(fh: IO[bytes]) -> tuple[tuple[int, ...], bool, np.dtype[Any], int]:
     return shape, fortran, dtype, fh.tell()
 
 
-def check_trajectory_file(path: Path, max_steps: int) -> None:
-    """Refuse (:class:`TrajectoryFileError`) a trajectory file that is not one an episode
-    of at most ``max_steps`` steps gives (see the module docstring), reading only headers."""
+def read_trajectory(path: Path, max_steps: int) -> Trajectory:
+    """The trajectory in ``path``, or :class:`TrajectoryFileError` naming the file if it is
+    not one an episode of at most ``max_steps`` steps gives (see the module docstring) or
+    its bytes do not read (a failed CRC). The zip directory is checked first, then each
+    member's ``.npy`` header before its data are read into an array of the checked shape."""
     try:
         with zipfile.ZipFile(path) as archive:
             members = {i.filename: i for i in archive.infolist()}
@@ -68,9 +70,7 @@ def check_trajectory_file(path: Path, max_steps: int) -> None:
                 raise ValueError(f"members that are no trajectory array: {stray[:5]}")
             if "actions" not in names:
                 raise ValueError("no actions.npy")
-            steps: int | None = None
-            for name in ["actions", *sorted(names - {"actions"})]:
-                info = members[f"{name}.npy"]
+            for info in members.values():
                 if info.flag_bits & 0x1:
                     raise ValueError(f"{info.filename} is encrypted")
                 if info.compress_type not in _METHODS:
@@ -79,35 +79,44 @@ def check_trajectory_file(path: Path, max_steps: int) -> None:
                 if info.file_size > 128 + 8 * 4 * (max_steps + 1) + 10_000:
                     raise ValueError(f"{info.filename} declares {info.file_size} bytes, more "
                                      f"than an episode of {max_steps} steps has")
+            steps: int | None = None
+            arrays: dict[str, np.ndarray] = {}
+            for name in ["actions", *sorted(names - {"actions"})]:
+                info = members[f"{name}.npy"]
                 with archive.open(info) as fh:
                     shape, fortran, dtype, header = _header(fh)
-                if steps is None:
-                    steps = shape[0] if len(shape) == 1 else -1
-                    if not 0 <= steps <= max_steps:
-                        raise ValueError(f"actions.npy has shape {shape}, not (T,) with T <= "
-                                         f"max_steps {max_steps}")
-                want = expected_shape(name, steps)
-                if dtype != _FLOAT or fortran or tuple(shape) != want:
-                    raise ValueError(f"{info.filename} is {dtype} {tuple(shape)}"
-                                     f"{' (Fortran order)' if fortran else ''}, not float64 "
-                                     f"{want}")
-                if info.file_size != header + 8 * math.prod(want):
-                    raise ValueError(f"{info.filename} declares {info.file_size} bytes, not "
-                                     f"the {header + 8 * math.prod(want)} its header gives")
+                    if steps is None:
+                        steps = shape[0] if len(shape) == 1 else -1
+                        if not 0 <= steps <= max_steps:
+                            raise ValueError(f"actions.npy has shape {shape}, not (T,) with T <= "
+                                             f"max_steps {max_steps}")
+                    want = expected_shape(name, steps)
+                    if dtype != _FLOAT or fortran or tuple(shape) != want:
+                        raise ValueError(f"{info.filename} is {dtype} {tuple(shape)}"
+                                         f"{' (Fortran order)' if fortran else ''}, not float64 "
+                                         f"{want}")
+                    if info.file_size != header + 8 * math.prod(want):
+                        raise ValueError(f"{info.filename} declares {info.file_size} bytes, not "
+                                         f"the {header + 8 * math.prod(want)} its header gives")
+                    arrays[name] = _read_data(fh, want, info.filename)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, RuntimeError,
             NotImplementedError) as exc:
         cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
         raise TrajectoryFileError(f"{path}: {type(exc).__name__}: {cause}") from None
+    return Trajectory.from_arrays(arrays)
 
 
-def read_trajectory(path: Path, max_steps: int) -> Trajectory:
-    """The trajectory in ``path`` once :func:`check_trajectory_file` passes;
-    :class:`TrajectoryFileError` naming the file if it does not, or if its bytes do not
-    read (a failed CRC: a member that inflates past its declared size)."""
-    check_trajectory_file(path, max_steps)
-    try:
-        with np.load(path, allow_pickle=False) as arrays:
-            return Trajectory.from_arrays(arrays)
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
-        raise TrajectoryFileError(f"{path}: {type(exc).__name__}: {cause}") from None
+def _read_data(fh: IO[bytes], shape: tuple[int, ...], member: str) -> np.ndarray:
+    """The float64 array ``shape`` that follows the header in ``fh``, read to the member's
+    end (where ``zipfile`` checks its CRC)."""
+    out = np.empty(shape, dtype=_FLOAT)
+    view = memoryview(out).cast("B")
+    done = 0
+    while done < len(view):
+        n = fh.readinto(view[done:])  # type: ignore[attr-defined]
+        if not n:
+            raise ValueError(f"{member} ends before its {len(view)} bytes of data")
+        done += n
+    if fh.read(1):
+        raise ValueError(f"{member} holds more than its header gives")
+    return out
