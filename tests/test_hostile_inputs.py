@@ -6,6 +6,7 @@ on stderr with exit code 2 and nothing of the run lost."""
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 import sys
 import zipfile
@@ -194,7 +195,19 @@ HOSTILE = {
     "a zip bomb": (lambda m: {**m, "radius.npy": npy_bytes(np.zeros(5)) + bytes(2**24)},
                    "radius.npy declares 16777384 bytes, more than an episode of 5 steps has"),
     "no zip": (None, "BadZipFile"),
+    "a flipped byte in the data": ("flip", "Bad CRC-32 for file 'stage_costs.npy'"),
 }
+
+
+def _flip_last_byte(path: Path, member: str) -> None:
+    """Flip the last byte of ``member``'s stored data in the .npz ``path`` (its CRC stays)."""
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(member)
+    assert info.compress_type == zipfile.ZIP_STORED
+    name, extra = struct.unpack("<HH", data[info.header_offset + 26:info.header_offset + 30])
+    data[info.header_offset + 30 + name + extra + info.compress_size - 1] ^= 0xFF
+    path.write_bytes(bytes(data))
 
 
 @pytest.mark.parametrize("kind", sorted(HOSTILE))
@@ -206,6 +219,8 @@ def test_a_hostile_trajectory_is_one_line_and_report_and_replay_go_on(folder, ca
     change, why = HOSTILE[kind]
     if change is None:
         path.write_bytes(b"not a zip" * 100)
+    elif change == "flip":
+        _flip_last_byte(path, "stage_costs.npy")
     else:
         _rewrite(path, change)
     with pytest.raises(TrajectoryError, match=why.replace("(", r"\(").replace(")", r"\)")

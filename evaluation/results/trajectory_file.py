@@ -3,11 +3,12 @@
 A file in a results folder may be damaged or hostile (an archive that inflates to
 gigabytes, an array header declaring a billion rows). :func:`read_trajectory` reads the
 zip directory first, and each array's ``.npy`` header before its data, and refuses the
-file, with one line naming it, unless every member is an array of :class:`~riskmpc.evaluation.results.trajectory.
-Trajectory` (no other member), plain float64 in C order, of the shape that field has for
-an episode of ``T <= max_steps`` steps, and its declared size in the archive is exactly
-that array's (so what is inflated is bounded by the shapes: ``zipfile`` never inflates a
-member past its declared size, and a stream longer than that fails its CRC check).
+file, with one line naming it, unless every member is an array of
+:class:`~riskmpc.evaluation.results.trajectory.Trajectory` (no other member), plain
+float64 in C order, of the shape that field has for an episode of ``T <= max_steps``
+steps, and its declared size in the archive is exactly that array's (so what is inflated
+is bounded by the shapes: ``zipfile`` never inflates a member past its declared size, and
+a stream longer than that fails its CRC check).
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ def _read_data(fh: IO[bytes], shape: tuple[int, ...], member: str) -> np.ndarray
     """The float64 array ``shape`` that follows the header in ``fh``, read to the member's
     end (where ``zipfile`` checks its CRC)."""
     out = np.empty(shape, dtype=_FLOAT)
-    view = memoryview(out).cast("B")
+    view = out.data.cast("B")
     done = 0
     while done < len(view):
         n = fh.readinto(view[done:])  # type: ignore[attr-defined]
