@@ -43,7 +43,8 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=BACKENDS, default="process",
                         help="where episodes run (default: process, a local pool)")
     parser.add_argument("--workers", type=int, default=None,
-                        help="worker processes for process/dask (default: number of cores)")
+                        help="worker processes for process/dask, and for the report after the run "
+                             "(default: number of cores)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="address of a running Dask scheduler (with --backend dask); "
                              "without it a local Dask cluster is started")
