@@ -11,6 +11,9 @@ The process backend (:mod:`riskmpc.evaluation.run.workers`) survives a worker th
 leaves no process behind when the run's process is killed. The serial backend runs
 everything in this process: an agent that kills its process (``os._exit``, a segfault)
 ends the run there (the finished episodes are kept).
+
+:func:`parallel_calls` runs other independent work (the parts of a report) on processes
+forked from the process backend's server, in order, the same results whatever their number.
 """
 
 from __future__ import annotations
