@@ -336,7 +336,7 @@ def test_a_report_past_the_figure_cap_draws_the_first_episodes(tmp_path, monkeyp
     seen = []
     monkeypatch.setattr(plots, "save", lambda fig, path: seen.append(
         (path.name, [t.get_text() for ax in fig.axes for t in (ax.title,)] + [fig.get_suptitle()])))
-    assert main(["report", str(root)]) == 0
+    assert main(["report", str(root), "--workers", "1"]) == 0  # drawn here, where `save` is patched
     titles = dict(seen)
     assert any(t.startswith("risk-averse\nn = 8, the first 3 drawn, ") for t in titles["angle.png"])
     assert "each agent's first 3" in " ".join(titles["estimation_error.png"])

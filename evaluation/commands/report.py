@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report.report import write_report
     from riskmpc.evaluation.results.folder_kind import FolderKindError, check_single_kind
     from riskmpc.evaluation.results.store import CONFIG, RESULTS, StoreError
+    from riskmpc.evaluation.run.backends import parallel_calls
     from riskmpc.evaluation.run.runner import os_error_message
     from riskmpc.evaluation.studies.sweep_report import is_sweep, write_sweep_report
 
@@ -56,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
                 raise StoreError(f"{args.dir} holds no {RESULTS}: no episode to report, and "
                                  f"its {kept[0]} is left as it is (a folder kept without its "
                                  "results is made again by the command in its command.txt)")
-            table = write_report(args.dir, figures=not args.no_figures, workers=args.workers,
+            table = write_report(args.dir, figures=not args.no_figures,
+                                 run_calls=functools.partial(parallel_calls, workers=args.workers),
                                  warn=lambda note: print(f"warning: {note}", file=sys.stderr))
     except (StoreError, FolderKindError, OSError) as exc:
         if args.debug:

@@ -10,7 +10,7 @@ report says how many episodes are present, not how many were planned.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,6 @@ from riskmpc.evaluation.report import style
 from riskmpc.evaluation.report import tables as tables
 from riskmpc.evaluation.results import provenance
 from riskmpc.evaluation.results.store import ResultsStore, TrajectoryError, write_atomic
-from riskmpc.evaluation.run.backends import parallel_calls
 
 #: Shown in the printed table and report.md; summary.csv/md hold every metric.
 MAIN_METRICS = ("total_cost", "tracking_error", "estimation_error", "violations", "success",
@@ -61,17 +60,29 @@ def format_table(summary: dict[str, dict[str, Stat]], metrics: tuple[str, ...] =
     return tables.plain(tables.HEADER, tables.rows(summary, metrics))
 
 
+#: Runs independent calls ``(function, *args)`` and returns their results in order.
+CallRunner = Callable[[Sequence[tuple[Any, ...]]], list[Any]]
+
+
+def one_by_one(calls: Sequence[tuple[Any, ...]]) -> list[Any]:
+    """``[function(*args) for function, *args in calls]``, here: the default
+    :data:`CallRunner`."""
+    return [function(*args) for function, *args in calls]
+
+
 def write_report(out: Path, *, figures: bool = True,
-                 warn: Callable[[str], None] | None = None, workers: int | None = 1) -> str:
+                 warn: Callable[[str], None] | None = None,
+                 run_calls: CallRunner = one_by_one) -> str:
     """Write the summary, the tests, the claims, the figures and ``report.md`` into ``out``.
 
     Returns the printed table. Figures need the ``report`` extra; without it they are
     skipped with a note in ``report.md``. What was skipped (lines of ``results.jsonl``
     that are no records of the run, trajectories that do not open) is listed under
-    "Problems" in ``report.md`` and passed to ``warn`` one note at a time. ``workers``
-    processes draw the figures and compute the claims' stability
-    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`, None: the cores): the same
-    files whatever ``workers``.
+    "Problems" in ``report.md`` and passed to ``warn`` one note at a time. ``run_calls``
+    computes the parts that do not depend on each other (the six figures and the claims'
+    stability), e.g. in other processes (``riskmpc report`` passes
+    :func:`~riskmpc.evaluation.run.backends.parallel_calls`): the files are the same
+    whichever it is.
     """
     out = Path(out)
     store = ResultsStore.open(out)
@@ -101,7 +112,7 @@ def write_report(out: Path, *, figures: bool = True,
     figure_note, drawings = _figure_calls(store, values, summary, records, agents, config,
                                           common) if figures else ("figures not requested", [])
     # the longest first: the stability's bootstrap
-    shares, *_ = parallel_calls([(claims_module.stability, values, claims), *drawings], workers)
+    shares, *_ = run_calls([(claims_module.stability, values, claims), *drawings])
     parts = _report_md(config, values, common, summary, tests_md, family_size, oracle)
     parts += ["## The paper's claims (Section 7)", "", _CLAIMS_INTRO, "",
               tables.claims_markdown(claims, shares), ""]
@@ -250,8 +261,7 @@ def _figure_calls(store: ResultsStore, values: Values, summary: dict[str, dict[s
                   records: list[dict[str, Any]], agents: list[str], config: dict[str, Any],
                   common: set[int]) -> tuple[str | None, list[tuple[Any, ...]]]:
     """Why the figures are skipped (None: they are not), and the calls that draw them
-    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`), from the trajectories read
-    here one at a time."""
+    (a :data:`CallRunner`'s), from the trajectories read here one at a time."""
     try:
         import matplotlib  # noqa: F401
 
