@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import secrets
 import shlex
 import sys
@@ -71,7 +70,7 @@ def guarded(command: str, body: Callable[[argparse.Namespace], int],
 
 def _evaluate(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report.report import write_report
-    from riskmpc.evaluation.run.backends import parallel_calls
+    from riskmpc.evaluation.run.backends import call_runner
     from riskmpc.evaluation.run.runner import evaluate
 
     if args.resume:
@@ -90,8 +89,8 @@ def _evaluate(args: argparse.Namespace) -> int:
                          progress=not args.no_progress, connect_timeout=args.connect_timeout,
                          force=args.force, episode_timeout=args.episode_timeout,
                          command=shlex.join(["riskmpc", *getattr(args, "argv", [])])),
-        lambda: write_report(out, figures=not args.no_figures, run_calls=functools.partial(
-            parallel_calls, workers=1 if args.backend == "serial" else args.workers)))
+        lambda: write_report(out, figures=not args.no_figures,
+                             run_calls=call_runner(args.backend, args.workers)))
     if code is not None:
         return code
     return finish("evaluate", result, f"results and report in {out}/ (report.md)",

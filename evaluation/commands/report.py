@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import sys
 from pathlib import Path
 
@@ -39,19 +38,20 @@ def run(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.report.report import write_report
     from riskmpc.evaluation.results.folder_kind import FolderKindError, check_single_kind
     from riskmpc.evaluation.results.store import CONFIG, RESULTS, StoreError
-    from riskmpc.evaluation.run.backends import parallel_calls
+    from riskmpc.evaluation.run.backends import call_runner
     from riskmpc.evaluation.run.runner import os_error_message
     from riskmpc.evaluation.studies.sweep_report import is_sweep, write_sweep_report
 
     if args.workers is not None and args.workers < 1:
         print(f"riskmpc report: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2
+    run_calls = call_runner("process", args.workers)
     try:
         check_single_kind(args.dir)
         sweep = is_sweep(args.dir)
         if sweep:
             table = write_sweep_report(args.dir, figures=not args.no_figures,
-                                       workers=args.workers)
+                                       run_calls=run_calls)
         else:
             kept = [n for n in ("report.md", "summary.md") if (args.dir / n).exists()]
             if kept and (args.dir / CONFIG).exists() and not (args.dir / RESULTS).exists():
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
                                  f"its {kept[0]} is left as it is (a folder kept without its "
                                  "results is made again by the command in its command.txt)")
             table = write_report(args.dir, figures=not args.no_figures,
-                                 run_calls=functools.partial(parallel_calls, workers=args.workers),
+                                 run_calls=run_calls,
                                  warn=lambda note: print(f"warning: {note}", file=sys.stderr))
     except (StoreError, FolderKindError, OSError) as exc:
         if args.debug:

@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from riskmpc.evaluation.config.presets import preset_table
+    from riskmpc.evaluation.run.backends import call_runner
     from riskmpc.evaluation.studies.sweep import (
         check_sweep_size,
         parse_grid,
@@ -93,7 +94,7 @@ def _sweep(args: argparse.Namespace) -> int:
                           connect_timeout=args.connect_timeout,
                           episode_timeout=args.episode_timeout, force=args.force),
         lambda: write_sweep_report(out, figures=not args.no_figures,
-                                   workers=1 if args.backend == "serial" else args.workers))
+                                   run_calls=call_runner(args.backend, args.workers)))
     if code is not None:
         return code
     return finish("sweep", result, f"sweep.csv, sweep.md and heatmaps/ in {out}/",

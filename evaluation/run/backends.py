@@ -18,13 +18,14 @@ forked from the process backend's server, in order, the same results whatever th
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import multiprocessing
 import os
 import re
 import signal
-from collections.abc import Generator, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 from riskmpc.agents.registry import MissingExtraError, install_command
@@ -170,6 +171,12 @@ def parallel_calls(calls: Sequence[tuple[Any, ...]], workers: int | None = None)
         return list(pool.map(_call, calls))
     finally:
         pool.shutdown(cancel_futures=True)
+
+
+def call_runner(backend: str, workers: int | None) -> Callable[[Sequence[tuple[Any, ...]]], list[Any]]:
+    """What a command hands its report as ``run_calls``: :func:`parallel_calls` on
+    ``workers`` processes (None: the cores), one process for the ``serial`` backend."""
+    return functools.partial(parallel_calls, workers=1 if backend == "serial" else workers)
 
 
 def _call(call: tuple[Any, ...]) -> Any:

@@ -22,8 +22,8 @@ import numpy as np
 from riskmpc.evaluation.analysis.metrics import metric_info
 from riskmpc.evaluation.analysis.statistics import MIN_PAIRS
 from riskmpc.evaluation.report.plots import figure, save
+from riskmpc.evaluation.report.report import CallRunner, one_by_one
 from riskmpc.evaluation.report.style import color
-from riskmpc.evaluation.run.backends import parallel_calls
 from riskmpc.evaluation.studies.rows import DIFFERENCE_METRICS, MAP_METRICS, Row
 
 #: Axis labels of well-known keys (with units); other keys are shown as they are.
@@ -49,13 +49,12 @@ def metric_label(metric: str) -> str:
 
 
 def draw(folder: Path, index: dict[str, Any], agents: list[str], rows: list[Row],
-         workers: int | None = 1) -> list[str]:
-    """Write the sweep's figures into ``folder``, ``workers`` processes drawing them
-    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`: the same files whatever
-    ``workers``); returns their file names."""
+         run_calls: CallRunner = one_by_one) -> list[str]:
+    """Write the sweep's figures into ``folder``, drawn by ``run_calls`` (e.g. in other
+    processes: the same files whichever it is); returns their file names."""
     folder.mkdir(parents=True, exist_ok=True)
     jobs = _jobs(folder, index, agents, rows)
-    drawn = parallel_calls([job for _, job in jobs], workers)
+    drawn = run_calls([job for _, job in jobs])
     # a function that had nothing to draw returns False
     return [name for (name, _), kept in zip(jobs, drawn, strict=True) if kept is not False]
 

@@ -26,9 +26,9 @@ import numpy as np
 from riskmpc.evaluation.analysis.metrics import metric_info
 from riskmpc.evaluation.analysis.statistics import ALPHA, holm, mean_interval, signed_rank
 from riskmpc.evaluation.analysis.summary import common_episodes, describe, metric_values, oracle_agent, paired
+from riskmpc.evaluation.report.report import CallRunner, one_by_one
 from riskmpc.evaluation.report.style import FLOOR_AGENTS, ordered
 from riskmpc.evaluation.results.store import ResultsStore, StoreError, write_atomic
-from riskmpc.evaluation.run.backends import parallel_calls
 from riskmpc.evaluation.studies.rows import COLUMNS, CSV_METRICS, DIFFERENCE_METRICS, Row
 from riskmpc.evaluation.studies.sweep import CELLS, INDEX
 
@@ -46,18 +46,18 @@ def is_sweep(out: Path) -> bool:
     return (Path(out) / INDEX).is_file()
 
 
-def sweep_rows(out: Path, workers: int | None = 1) -> tuple[dict[str, Any], list[str], list[Row]]:
+def sweep_rows(out: Path, run_calls: CallRunner = one_by_one
+               ) -> tuple[dict[str, Any], list[str], list[Row]]:
     """``(index, agents, rows)`` of the sweep in ``out``; cells not started yet are left
-    out. ``workers`` processes compute the cells' rows
-    (:func:`~riskmpc.evaluation.run.backends.parallel_calls`: the same rows whatever
-    ``workers``)."""
+    out. ``run_calls`` computes the cells' rows (e.g. in other processes: the same rows
+    whichever it is)."""
     index = read_index(out)
     started = [(_cell_rows, Path(out), cell, index["reference"]) for cell in index["cells"]
                if (Path(out) / CELLS / cell["name"] / "config.json").is_file()]
     if not started:
         raise StoreError(f"no cell of the sweep in {out} has results (no {out}/{CELLS}/<cell>/"
                          "config.json): nothing to rebuild; run or resume the sweep")
-    cells = parallel_calls(started, workers)
+    cells = run_calls(started)
     rows = [row for _, cell_rows in cells for row in cell_rows]
     return index, cells[-1][0], _with_holm(rows)
 
@@ -134,12 +134,14 @@ def _num(value: float | None) -> str:
     return "" if value is None or not math.isfinite(value) else repr(float(value))
 
 
-def write_sweep_report(out: Path, *, figures: bool = True, workers: int | None = 1) -> str:
+def write_sweep_report(out: Path, *, figures: bool = True,
+                       run_calls: CallRunner = one_by_one) -> str:
     """Write ``sweep.csv``, ``sweep.md`` and (with ``figures``) ``heatmaps/`` into ``out``,
-    computed by ``workers`` processes (None: the cores; the same files whatever
-    ``workers``); returns a short text summary. Figures need the ``report`` extra."""
+    the cells' rows and the maps computed by ``run_calls`` (as in
+    :func:`~riskmpc.evaluation.report.report.write_report`: the same files whichever it
+    is); returns a short text summary. Figures need the ``report`` extra."""
     out = Path(out)
-    index, agents, rows = sweep_rows(out, workers)
+    index, agents, rows = sweep_rows(out, run_calls)
     write_atomic(out / "sweep.csv", rows_csv(index, rows))
     lines = _summary_lines(index, agents, rows)
     written: list[str] = []
@@ -152,7 +154,7 @@ def write_sweep_report(out: Path, *, figures: bool = True, workers: int | None =
         else:
             from riskmpc.evaluation.studies import sweep_plots
 
-            written = sweep_plots.draw(out / "heatmaps", index, agents, rows, workers)
+            written = sweep_plots.draw(out / "heatmaps", index, agents, rows, run_calls)
     text = "\n".join(lines)
     figures_md = "".join(f"\n![{name}](heatmaps/{name})\n" for name in written)
     write_atomic(out / "sweep.md", f"# Sweep of {index['preset']}\n\n{text}\n\n"
