@@ -1,15 +1,18 @@
 """Errors a user meets before anything runs: one line naming the fix, a documented exit
 code. A missing extra (``--backend dask`` without ``cluster``; an agent whose entry point
-declares an extra that is not installed) and a ``--resume`` that contradicts the run."""
+declares an extra that is not installed), a ``--resume`` that contradicts the run and a
+script that starts worker processes without ``if __name__ == "__main__":``."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pytest
 
 from riskmpc.agents.registry import list_agents, missing_extras
 from riskmpc.evaluation.cli import main
+from riskmpc.evaluation.run import main_guard
 
 from .helpers import EVALUATE, GOOD, install_distribution
 
@@ -70,3 +73,51 @@ def test_the_casadi_peer_declares_the_bench_extra():
     spec = list_agents()["risk-averse-ipopt"][0]
     assert spec.extras == ("bench",)
     assert spec.target == "riskmpc.agents.mpc.peer_casadi:RiskAverseIpoptMPC"
+
+
+def _script(tmp_path, body: str):
+    path = tmp_path / "study.py"
+    path.write_text("import sys\n\nfrom riskmpc.evaluation.cli import main\n\n" + body)
+    return path
+
+
+RUN = ('main(["evaluate", "--agents", "random", "--episodes", "1", "--no-figures", '
+       '"--no-progress", "-q", "--out", "run"])')
+
+
+def test_a_script_without_the_main_guard_is_one_line_and_exit_2_before_anything_runs(tmp_path):
+    """The process backend's workers import the main module again: an unguarded call
+    would run in every worker and every episode would fail as "worker died"."""
+    script = _script(tmp_path, f"sys.exit({RUN})\n")
+    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr == (f"riskmpc evaluate: error: {script} calls riskmpc outside "
+                          '`if __name__ == "__main__":` (line 5); the worker processes import '
+                          "that script again and would run it again: put the call under that "
+                          "guard (or use --backend serial)\n")
+    assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_a_guarded_script_runs_on_the_process_backend(tmp_path):
+    script = _script(tmp_path, f'if __name__ == "__main__":\n    sys.exit({RUN})\n')
+    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "run" / "results.jsonl").read_text().count('"status": "ok"') == 1
+
+
+@pytest.mark.parametrize("source, line, guarded", [
+    ('if __name__ == "__main__":\n    run()\n', 2, True),
+    ('if "__main__" == __name__:\n    run()\n', 2, True),
+    ('try:\n    if __name__ == "__main__":\n        run()\nexcept KeyError:\n    pass\n', 3, True),
+    ('if __name__ == "__main__":\n    pass\nelse:\n    run()\n', 4, False),
+    ('if __name__ != "__main__":\n    run()\n', 2, False),
+    ("def go():\n    run()\n\n\ngo()\n", 5, False),
+    ("run()\n", 1, False),
+    ("this is not python (\n", 1, True),  # unparsable: the check stays out of the way
+])
+def test_the_main_guard_is_found_where_the_call_is(tmp_path, source, line, guarded):
+    path = tmp_path / "s.py"
+    path.write_text(source)
+    assert main_guard._guarded(str(path), line) is guarded

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 from riskmpc.agents.registry import MissingExtraError, install_command
 from riskmpc.evaluation.run import lifeline
 from riskmpc.evaluation.run.episode import Outcome, Task, failed_outcome, run_task
+from riskmpc.evaluation.run.main_guard import check_main_guard
 from riskmpc.evaluation.run.workers import DEPTH, run_pool
 
 if TYPE_CHECKING:
@@ -130,6 +131,7 @@ def fork_context(preload: list[str] | None = None) -> ForkServerContext | SpawnC
     lifeline`, the tracker when its pipe closes), and a Ctrl-C during their start-up
     makes no traceback of theirs. Without fork servers (not Linux): ``spawn``.
     """
+    check_main_guard("the worker processes")
     _limit_threads()  # inherited by the server and the workers
     if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
         return multiprocessing.get_context("spawn")
@@ -240,6 +242,7 @@ def connect_dask(scheduler: str | None, workers: int | None, timeout: float = 10
         raise ValueError(f"--connect-timeout must be a positive number of seconds, got {timeout!r}")
     _limit_threads()
     if scheduler is None:
+        check_main_guard("the local Dask cluster's workers")
         cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                                processes=True, dashboard_address=None)
         return DaskConnection(Client(cluster), cluster, cluster.scheduler_address)
