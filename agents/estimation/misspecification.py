@@ -38,6 +38,19 @@ from riskmpc.agents.estimation import kernels
 from riskmpc.envs.model import CartPoleModel
 
 
+def geomspace(start: float, stop: float, num: int) -> NDArray[np.float64]:
+    """``np.geomspace(start, stop, num)`` for ``0 < start``, ``0 < stop``, ``num >= 2``
+    (``(num,)``, the ends exactly ``start`` and ``stop``), with libm's scalar ``log10``
+    and ``pow`` in place of NumPy's loops: on a CPU with AVX-512 NumPy computes them with
+    SIMD code of its own that rounds differently (a recovery's grid, and so the episode,
+    would move with the CPU); elsewhere NumPy's loops call libm, so the numbers are the
+    same as ``np.geomspace``'s."""
+    exponents = np.linspace(math.log10(start), math.log10(stop), num)  # exact arithmetic
+    out = np.array([math.pow(10.0, e) for e in exponents.tolist()])
+    out[0], out[-1] = start, stop
+    return out
+
+
 @functools.lru_cache(maxsize=4096)
 def threshold(n: int, alpha: float) -> float:
     """The test's threshold on ``SSR_n``: the ``1 - alpha / (n (n + 1))`` quantile of
@@ -133,7 +146,8 @@ class MisspecificationTest:
         reach = np.full(2, 1.02)  # the local grid spans [best / reach, best * reach]
         for _ in range(12):
             lo, hi = np.maximum(best / reach, low), np.minimum(best * reach, high)
-            axes = [np.geomspace(a, b, self.grid) for a, b in zip(lo, hi, strict=True)]
+            axes = [geomspace(a, b, self.grid) for a, b in zip(lo.tolist(), hi.tolist(),
+                                                                 strict=True)]
             nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
             ok = nodes[self.ssr(nodes) <= limit]
             ok = np.vstack([ok, best[None]])
@@ -141,7 +155,7 @@ class MisspecificationTest:
             if not at_edge.any():
                 break
             reach = np.where(at_edge, reach ** 2, reach)
-        step = (hi / lo) ** (1.0 / (self.grid - 1))
+        step = np.array([math.pow(r, 1.0 / (self.grid - 1)) for r in (hi / lo).tolist()])
         return np.maximum(ok.min(axis=0) / step, low), np.minimum(ok.max(axis=0) * step, high)
 
     def change_point(self, low: ArrayLike, high: ArrayLike, window: int) -> int:
@@ -167,7 +181,8 @@ class MisspecificationTest:
         from scipy import optimize  # here: importing riskmpc.agents.estimation need not
 
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
-        axes = [np.geomspace(lo, hi, self.grid) for lo, hi in zip(low, high, strict=True)]
+        axes = [geomspace(lo, hi, self.grid) for lo, hi in zip(low.tolist(), high.tolist(),
+                                                               strict=True)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
         values = self.ssr(nodes, rows)
         best = int(np.argmin(values))
