@@ -1,12 +1,14 @@
 """Do the records depend on the CPU's kernels? The same run under other CPUs' code paths.
 
-Runs ``riskmpc evaluate`` (default preset, ``--agents``, ``--episodes`` episodes) once as
-is, then again under each variant that makes a library take another CPU's code path on
-this machine:
+Runs ``riskmpc evaluate`` (``--preset``, default ``default``; ``--agents``, ``--episodes``
+episodes) once as is, then again under each variant that makes a library take another
+CPU's code path on this machine:
 
 - ``OPENBLAS_CORETYPE=<core>``: OpenBLAS's kernels for that core (the ones this CPU can
   run: a core whose instructions it lacks fails and is reported as such);
-- ``NPY_DISABLE_CPU_FEATURES``: NumPy's SIMD dispatch limited to its baseline;
+- ``NPY_DISABLE_CPU_FEATURES``: NumPy's SIMD dispatch limited to its baseline (on a CPU
+  with AVX-512 this includes NumPy's own exp, log, log10, pow and tanh loops, which round
+  otherwise than libm);
 - ``GLIBC_TUNABLES=glibc.cpu.hwcaps=-FMA,-AVX2``: the C library's libm without its FMA /
   AVX2 variants (those give other last bits for sin, cos, exp, tanh: as on a CPU without
   FMA).
@@ -16,6 +18,7 @@ its trajectory file (every array but the timings), bit for bit, with the plain r
 
     python benchmarks/portability.py
     python benchmarks/portability.py --agents nominal,sac --episodes 1
+    python benchmarks/portability.py --preset outside --agents nominal,cvar --episodes 9
 """
 
 from __future__ import annotations
@@ -50,9 +53,9 @@ def variants() -> list[tuple[str, dict[str, str]]]:
     return out
 
 
-def run(folder: Path, env: dict[str, str], agents: str, episodes: int) -> str | None:
+def run(folder: Path, env: dict[str, str], preset: str, agents: str, episodes: int) -> str | None:
     """One ``riskmpc evaluate`` into ``folder``; None, or the last line of its error."""
-    command = [sys.executable, "-m", "riskmpc", "evaluate", "default", "--agents", agents,
+    command = [sys.executable, "-m", "riskmpc", "evaluate", preset, "--agents", agents,
                "--episodes", str(episodes), "--out", str(folder), "--no-figures",
                "--no-progress", "-q"]
     done = subprocess.run(command, env={**os.environ, **env}, capture_output=True, text=True)
@@ -83,19 +86,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", default="risk-averse,nominal,stochastic,tube,sac")
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--preset", default="default",
+                        help="a shipped preset or a TOML file (outside: the recovery path)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="riskmpc-portability-") as tmp:
         reference = None
         for n, (label, env) in enumerate(variants()):
             folder = Path(tmp) / f"run-{n}"
-            error = run(folder, env, args.agents, args.episodes)
+            error = run(folder, env, args.preset, args.agents, args.episodes)
             if error is not None:
                 print(f"{label}: did not run ({error})")
                 continue
             found = episodes(folder)
             if reference is None:
                 reference = found
-                print(f"{label}: {len(found)} episodes ({args.agents}, {args.episodes} each)")
+                print(f"{label}: {len(found)} episodes ({args.preset}: {args.agents}, "
+                      f"{args.episodes} each)")
                 continue
             differ = sorted(key for key in reference if key not in found
                             or not same(reference[key], found[key]))
