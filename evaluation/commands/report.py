@@ -28,7 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="processes that draw the figures and compute the claims' stability "
                         "(a sweep: its cells and maps); default: number of cores; the same "
-                        "report whatever the number")
+                        "report whatever the number; each holds its own plotting libraries, "
+                        "so 1 needs the least memory")
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an unusable folder or OS error (normally one line)")
     p.set_defaults(func=run)
