@@ -95,8 +95,20 @@ def test_a_script_without_the_main_guard_is_one_line_and_exit_2_before_anything_
     assert res.stderr == (f"riskmpc evaluate: error: {script} calls riskmpc outside "
                           '`if __name__ == "__main__":` (line 5); the worker processes import '
                           "that script again and would run it again: put the call under that "
-                          "guard (or use --backend serial)\n")
+                          "guard (or stay in one process: --backend serial, or --workers 1 for "
+                          "a report)\n")
     assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_an_unguarded_script_may_run_serially_but_not_report_on_two_processes(tmp_path):
+    serial = RUN.replace('"--out"', '"--backend", "serial", "--out"')
+    script = _script(tmp_path, f'{serial}\nsys.exit(main(["report", "run", "--workers", "2"]))\n')
+    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 2, res.stderr
+    assert (tmp_path / "run" / "results.jsonl").read_text().count('"status": "ok"') == 1
+    assert res.stderr.startswith(f"riskmpc report: error: {script} calls riskmpc outside ")
+    assert res.stderr.count("\n") == 1 and "(line 6); the report's worker processes" in res.stderr
 
 
 def test_a_guarded_script_runs_on_the_process_backend(tmp_path):

@@ -46,7 +46,11 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         print(f"riskmpc report: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2
-    run_calls = call_runner("process", args.workers)
+    try:
+        run_calls = call_runner("process", args.workers)
+    except ValueError as exc:  # a script without its main guard
+        print(f"riskmpc report: error: {exc}", file=sys.stderr)
+        return 2
     try:
         check_single_kind(args.dir)
         sweep = is_sweep(args.dir)

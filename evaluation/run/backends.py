@@ -52,13 +52,18 @@ def default_workers() -> int:
 
 
 def check_backend(backend: str, workers: int | None, scheduler: str | None) -> None:
-    """Raise ``ValueError`` (saying what is allowed) for an impossible backend choice."""
+    """Raise ``ValueError`` (saying what is allowed) for an impossible backend choice, and
+    (:func:`~riskmpc.evaluation.run.main_guard.check_main_guard`) for a backend other
+    than ``serial`` called from a script's top level outside ``if __name__ ==
+    "__main__":`` (its worker processes, and the report's, would run the script again)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {list(BACKENDS)}")
     if scheduler is not None and backend != "dask":
         raise ValueError("--scheduler needs --backend dask")
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if backend != "serial":
+        check_main_guard("the worker processes")
 
 
 def run_tasks(tasks: Iterable[Task], backend: str = "process", *, workers: int | None = None,
@@ -131,7 +136,6 @@ def fork_context(preload: list[str] | None = None) -> ForkServerContext | SpawnC
     lifeline`, the tracker when its pipe closes), and a Ctrl-C during their start-up
     makes no traceback of theirs. Without fork servers (not Linux): ``spawn``.
     """
-    check_main_guard("the worker processes")
     _limit_threads()  # inherited by the server and the workers
     if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
         return multiprocessing.get_context("spawn")
@@ -177,8 +181,17 @@ def parallel_calls(calls: Sequence[tuple[Any, ...]], workers: int | None = None)
 
 def call_runner(backend: str, workers: int | None) -> Callable[[Sequence[tuple[Any, ...]]], list[Any]]:
     """What a command hands its report as ``run_calls``: :func:`parallel_calls` on
-    ``workers`` processes (None: the cores), one process for the ``serial`` backend."""
-    return functools.partial(parallel_calls, workers=1 if backend == "serial" else workers)
+    ``workers`` processes (None: the cores), one process for the ``serial`` backend.
+
+    Raises:
+        ValueError: more than one process, asked for from a script's top level outside
+            ``if __name__ == "__main__":`` (:func:`~riskmpc.evaluation.run.main_guard.
+            check_main_guard`).
+    """
+    count = 1 if backend == "serial" else workers
+    if (count or default_workers()) > 1:
+        check_main_guard("the report's worker processes")
+    return functools.partial(parallel_calls, workers=count)
 
 
 def _call(call: tuple[Any, ...]) -> Any:
@@ -242,7 +255,6 @@ def connect_dask(scheduler: str | None, workers: int | None, timeout: float = 10
         raise ValueError(f"--connect-timeout must be a positive number of seconds, got {timeout!r}")
     _limit_threads()
     if scheduler is None:
-        check_main_guard("the local Dask cluster's workers")
         cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                                processes=True, dashboard_address=None)
         return DaskConnection(Client(cluster), cluster, cluster.scheduler_address)

@@ -6,7 +6,10 @@ report import the main module of the process that starts them again (multiproces
 can be unpickled there). A script that calls riskmpc at its top level outside that guard
 would run again in every worker, and every worker would die starting a run of its own:
 ``worker died: exit code 1`` on every episode. :func:`check_main_guard` says so in one
-line instead, before anything runs.
+line instead, before anything runs: :func:`~riskmpc.evaluation.run.backends.check_backend`
+calls it for every backend but ``serial`` (a remote Dask cluster's run still makes its
+report here) and :func:`~riskmpc.evaluation.run.backends.call_runner` for a report on
+more than one process.
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ def check_main_guard(what: str) -> None:
         return
     raise ValueError(f"{path} calls riskmpc outside `if __name__ == \"__main__\":` (line "
                      f"{frame.f_lineno}); {what} import that script again and would run it "
-                     "again: put the call under that guard (or use --backend serial)")
+                     "again: put the call under that guard (or stay in one process: "
+                     "--backend serial, or --workers 1 for a report)")
 
 
 @functools.lru_cache(maxsize=16)
