@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 EXIT_CODES = ("exit codes: 0 report written; 2 DIR is no usable results folder (missing, "
-              "damaged config.json, a linked results.jsonl, a run and a sweep mixed) or "
-              "--workers is below 1; 3 an OS "
+              "damaged config.json, a linked results.jsonl, a run and a sweep mixed), "
+              "--workers is below 1, or a Python script called it for several processes "
+              "outside `if __name__ == \"__main__\":`; 3 an OS "
               "error while reading or writing (a folder made read-only, a full disk), named in "
               "one line")
 
