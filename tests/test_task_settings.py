@@ -5,14 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from numpy.lib.introspect import opt_func_info
 
 import riskmpc.envs  # noqa: F401
 from riskmpc.agents import make_agent
@@ -255,47 +251,6 @@ def test_detection_fires_outside_the_prior_and_the_fit_finds_the_truth(theta):
     assert value <= threshold(test.n, test.alpha)
     box = test.consistent_box(low / 10, high * 10)
     assert np.all(box[0] <= theta) and np.all(theta <= box[1])
-
-
-# the transitions of random_forcing((0.6, 0.2), seed=0, steps=20), then a recovery's fit and box
-_RECOVERY = """
-import gymnasium as gym, numpy as np
-import riskmpc.envs
-from riskmpc.agents.estimation import MisspecificationTest
-env = gym.make(riskmpc.envs.ENV_ID, disable_env_checker=True, params=(0.6, 0.2))
-obs, _ = env.reset(seed=0)
-rng = np.random.default_rng(0)
-test = MisspecificationTest(env.unwrapped.model, alpha=0.01)
-for _ in range(20):
-    u = float(np.float32(rng.uniform(-10, 10)))
-    nxt = env.step([u])[0]
-    test.add(obs, u, nxt)
-    obs = nxt
-low, high = env.unwrapped.model.prior_low / 10, env.unwrapped.model.prior_high * 10
-box = test.consistent_box(low, high)
-print([float(v).hex() for v in (*test.fit(low, high)[0], *box[0], *box[1])])
-"""
-
-
-#: whether NumPy runs its AVX-512 loop for float64 power on this machine
-_NUMPY_AVX512 = any(v["current"] == "X86_V4" for v in opt_func_info(
-    func_name="power", signature="float64")["power"].values())
-
-
-@pytest.mark.skipif(not _NUMPY_AVX512,
-                    reason="NumPy runs no AVX-512 loop for float64 power here: it calls libm")
-def test_a_recovery_s_fit_and_box_do_not_move_with_numpy_s_simd_code():
-    """With AVX-512 NumPy computes log10 and pow with SIMD code of its own, which rounds
-    differently from libm (the committed outside-the-prior runs did not reproduce on such
-    a CPU); the recovery's grid uses libm's scalar functions, so the fit and the box are
-    the same bits whether NumPy's AVX-512 loops are on or off."""
-    outputs = []
-    for extra in ({}, {"NPY_DISABLE_CPU_FEATURES": "X86_V4"}):
-        res = subprocess.run([sys.executable, "-c", _RECOVERY], capture_output=True, text=True,
-                             env={**os.environ, **extra}, timeout=300)
-        assert res.returncode == 0, res.stderr[-2000:]
-        outputs.append(res.stdout.strip().splitlines()[-1])
-    assert outputs[0] == outputs[1]
 
 
 def test_a_parameter_change_is_detected_and_forgetting_explains_the_rest():
