@@ -146,9 +146,7 @@ class MisspecificationTest:
         reach = np.full(2, 1.02)  # the local grid spans [best / reach, best * reach]
         for _ in range(12):
             lo, hi = np.maximum(best / reach, low), np.minimum(best * reach, high)
-            axes = [geomspace(a, b, self.grid) for a, b in zip(lo.tolist(), hi.tolist(),
-                                                                 strict=True)]
-            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+            nodes = self._nodes(lo, hi)
             ok = nodes[self.ssr(nodes) <= limit]
             ok = np.vstack([ok, best[None]])
             at_edge = ((ok.min(axis=0) <= lo) & (lo > low)) | ((ok.max(axis=0) >= hi) & (hi < high))
@@ -173,6 +171,12 @@ class MisspecificationTest:
                 best_w, best_value = w, value
         return best_w
 
+    def _nodes(self, low: NDArray[np.float64], high: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The ``(grid^2, 2)`` nodes of the geometric grid over the box ``[low, high]``
+        (:func:`geomspace` per axis, mass-major)."""
+        axes = [geomspace(a, b, self.grid) for a, b in zip(low.tolist(), high.tolist(), strict=True)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+
     def fit(self, low: ArrayLike, high: ArrayLike, rows: slice = slice(None)
             ) -> tuple[NDArray[np.float64], float]:
         """``(theta (2,), SSR)``: the best fit in the box ``[low, high]`` to the stored
@@ -181,9 +185,7 @@ class MisspecificationTest:
         from scipy import optimize  # here: importing riskmpc.agents.estimation need not
 
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
-        axes = [geomspace(lo, hi, self.grid) for lo, hi in zip(low.tolist(), high.tolist(),
-                                                               strict=True)]
-        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+        nodes = self._nodes(low, high)
         values = self.ssr(nodes, rows)
         best = int(np.argmin(values))
         start, start_value = nodes[best], float(values[best])
